@@ -1,0 +1,39 @@
+"""The paper's sizes (Casas et al. 2020, supplementary "ILVM Details"): 0.2 m voxels, the full
+two-stream backbone, 40 x 40 RoI, 512-d actor features, Adam at 1.25e-5, 40k-step cyclic
+beta warm-up in 10k-step cycles. Far too large for CPU training; for accelerators.
+
+    python train.py --config configs/paper.py --workdir runs/paper
+"""
+import ml_collections
+
+from configs import default
+
+
+def get_config() -> ml_collections.ConfigDict:
+  c = default.get_config()
+  d = c.data
+  d.data_dir = "data_cache/sumo_paper"
+  d.cell_m = 0.2
+  d.height_bin_m = 0.2
+  d.lidar.num_beams = 64
+  d.lidar.azimuth_steps = 2048
+
+  m = c.model
+  m.lidar_layers = (2, 2, 3, 6)
+  m.lidar_filters = (32, 64, 128, 256)
+  m.map_layers = (2, 2, 3, 3)
+  m.map_filters = (16, 32, 64, 128)
+  m.header_layers = 4
+  m.header_filters = 256
+  m.groups = 32
+  m.det_hidden = 256
+  m.roi_size = 40
+  m.actor_cnn_filters = (256, 256, 512, 512)
+  m.actor_feature_dim = 512
+
+  t = c.train
+  t.learning_rate = 1.25e-5
+  t.num_steps = 100_000
+  t.beta_cycle_steps = 10_000
+  t.beta_warmup_steps = 40_000
+  return c

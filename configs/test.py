@@ -1,0 +1,50 @@
+"""Tiny CPU configuration used by the test suite (train.py end to end in well under a minute).
+
+    python train.py --config configs/test.py --workdir /tmp/ilvm_test
+"""
+import ml_collections
+
+from configs import default
+
+
+def get_config() -> ml_collections.ConfigDict:
+  c = default.get_config()
+  d = c.data
+  d.data_dir = "data_cache/sumo_test"
+  d.network = "grid"
+  d.num_scenes = 12
+  d.scenes_per_network = 4
+  d.max_actors = 64
+  d.cell_m = 1.0
+  d.lidar.num_beams = 16
+  d.lidar.azimuth_steps = 360
+  d.lidar.num_sweeps = 10
+  d.sim.warmup_s = 40.0
+  d.sim.duration_s = 60.0
+
+  m = c.model
+  m.lidar_layers = (1, 1, 1, 1)
+  m.lidar_filters = (8, 8, 16, 16)
+  m.map_layers = (1, 1, 1, 1)
+  m.map_filters = (4, 4, 8, 8)
+  m.header_layers = 1
+  m.header_filters = 16
+  m.groups = 4
+  m.det_hidden = 16
+  m.roi_size = 8
+  m.actor_cnn_filters = (8, 8, 16, 16)
+  m.actor_feature_dim = 16
+  m.sim_hidden = 16
+  m.latent_dim = 8
+  m.sample_chunk = 8
+
+  t = c.train
+  t.batch_size = 2
+  t.num_steps = 6
+  t.log_every = 2
+  t.checkpoint_every = 3
+  t.beta_cycle_steps = 4
+  t.beta_warmup_steps = 8
+
+  c.eval.num_samples = 4
+  return c
