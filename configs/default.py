@@ -72,6 +72,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.sim_hidden = 64
   m.latent_dim = 64
   m.future_embed = "mlp"       # mlp | gru  (encoder's ground-truth future embedding)
+  m.future_embed_dim = 64      # paper: 64
   m.nms_iou = 0.1
   m.max_detections = 64
   m.sample_chunk = 250         # S is decoded in chunks of this many samples

@@ -1,0 +1,211 @@
+"""Generates the embedded SUMO dataset.
+
+    python -m ilvm_jax.data.generate --out_dir DIR --num_scenes N --seed S \
+        --network grid|spider|random|mixed --workers K
+
+One *network* is generated and simulated per task; `data.scenes_per_network` scenes are
+cut from its simulation (`ilvm_jax.data.scenes`), so splits by network
+(`ilvm_jax.data.loader`) never share a map. Network j of a dataset has family
+`FAMILIES[j % 3]` under `mixed` and seed `hash(seed, j)`; every random choice downstream is
+seeded from (seed, j), so the same seed gives identical arrays whatever the worker count.
+
+Resumable: a network whose scene files all exist (or whose `netNNNN.done` marker exists)
+is skipped; files are written atomically
+(`store.write_scene`), so a killed run never leaves a half-written scene under its final
+name. A `manifest.json` records the generating configuration; generating into a directory
+whose manifest disagrees is refused with the differing key named.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import shutil
+import sys
+import tempfile
+
+import numpy as np
+
+FAMILIES = ("grid", "spider", "random")
+MANIFEST = "manifest.json"
+# Data config keys that change the arrays; a manifest mismatch on any of them is refused.
+_MANIFEST_KEYS = ("network", "generate_seed", "scenes_per_network", "num_past", "num_future",
+                  "future_dt_s", "length_m", "width_m", "cell_m", "height_m", "height_bin_m",
+                  "lidar", "sim")
+
+
+def network_family(network: str, index: int) -> str:
+  if network == "mixed":
+    return FAMILIES[index % len(FAMILIES)]
+  if network not in FAMILIES:
+    raise ValueError(f"config key 'data.network': unknown network family {network!r}; "
+                     f"choose one of {FAMILIES + ('mixed',)}")
+  return network
+
+
+def network_seed(seed: int, index: int) -> int:
+  return int(np.random.default_rng([seed, index]).integers(0, 2**31 - 1))
+
+
+def scene_path(out_dir: str, net_index: int, scene_index: int) -> str:
+  return os.path.join(out_dir, f"net{net_index:04d}_scene{scene_index:03d}.npz")
+
+
+def _manifest(data_config, num_scenes: int) -> dict:
+  d = data_config.to_dict() if hasattr(data_config, "to_dict") else dict(data_config)
+  m = {k: d[k] for k in _MANIFEST_KEYS if k in d}
+  m["num_scenes"] = int(num_scenes)
+  m["format"] = "ilvm_jax.data.store"
+  return m
+
+
+def check_manifest(out_dir: str, data_config, num_scenes: int) -> None:
+  """Writes the manifest, or refuses if an existing one disagrees (naming the key)."""
+  want = _manifest(data_config, num_scenes)
+  path = os.path.join(out_dir, MANIFEST)
+  if os.path.exists(path):
+    try:
+      with open(path) as f:
+        have = json.load(f)
+    except (OSError, json.JSONDecodeError) as err:
+      raise ValueError(f"{path}: unreadable manifest ({err})") from err
+    for key in sorted(set(want) | set(have)):
+      if key == "num_scenes":
+        continue
+      if json.dumps(have.get(key), sort_keys=True) != json.dumps(want.get(key), sort_keys=True):
+        raise ValueError(
+            f"{path}: existing dataset was generated with data.{key}={have.get(key)!r}, "
+            f"the config asks for {want.get(key)!r}; use another data_dir")
+  tmp = path + ".tmp"
+  with open(tmp, "w") as f:
+    json.dump(want, f, indent=1, sort_keys=True)
+  os.replace(tmp, path)
+
+
+def generate_network_scenes(task) -> int:
+  """Simulates network `net_index` and writes its missing scene files. Returns #written.
+
+  Runs in a worker process (libsumo allows one simulation per process at a time).
+  """
+  out_dir, net_index, num_for_net, data_config = task
+  # Imported here: workers are spawned, and the parent need not load SUMO.
+  from ilvm_jax import geometry, types
+  from ilvm_jax.data import buildings, hdmap, lidar, scenes, store
+  from ilvm_jax.data.sumo import simulate
+
+  done_marker = os.path.join(out_dir, f"net{net_index:04d}.done")
+  wanted = [i for i in range(num_for_net)
+            if not os.path.exists(scene_path(out_dir, net_index, i))]
+  if not wanted or os.path.exists(done_marker):
+    return 0
+  seed = network_seed(data_config.generate_seed, net_index)
+  family = network_family(data_config.network, net_index)
+  grid = geometry.BevGrid(data_config.length_m, data_config.width_m, data_config.cell_m)
+  work = tempfile.mkdtemp(prefix=f"ilvm_net{net_index:04d}_")
+  written = 0
+  try:
+    net_file, tracks = simulate.simulate_network(family, seed, work, data_config.sim)
+    rng = np.random.default_rng([seed, 1])
+    building_boxes = buildings.buildings_from_net(net_file, np.random.default_rng([seed, 2]))
+    rasterizer = hdmap.MapRasterizer(net_file, data_config.cell_m)
+    # Oversample windows so that dropping degenerate ones still leaves enough.
+    windows = scenes.candidate_windows(tracks, data_config, rng, max_windows=num_for_net)
+    for scene_index, window in enumerate(windows):
+      if scene_index not in wanted:
+        continue
+      actors, ego = scenes.extract_actors(tracks, window, data_config, grid)
+      k, e = window.t_index, window.ego
+      past = range(k - data_config.lidar.num_sweeps + 1, k + 1)
+      poses = np.stack([[tracks.xy_m[s, e, 0], tracks.xy_m[s, e, 1], tracks.yaw_rad[s, e]]
+                        for s in past]).astype(np.float64)
+      boxes = [np.concatenate([scenes.vehicle_boxes(tracks, s, exclude=e), building_boxes])
+               for s in past]
+      lidar_rng = np.random.default_rng([seed, 3, scene_index])
+      indices = lidar.lidar_bev(poses, boxes, poses[-1], data_config, lidar_rng)
+      map_raster = rasterizer.crop(tracks.xy_m[k, e], tracks.yaw_rad[k, e], grid,
+                                   scenes.tls_state_at(tracks, k))
+      scene = types.Scene(lidar=None, map=map_raster, actors=actors, ego=ego)
+      meta = dict(network_id=int(net_index), network_family=family, network_seed=int(seed),
+                  scene_index=int(scene_index), time_s=float(tracks.time_s[k]),
+                  ego_vehicle_id=str(tracks.vehicle_ids[e]),
+                  generate_seed=int(data_config.generate_seed))
+      store.write_scene(scene_path(out_dir, net_index, scene_index), scene, meta,
+                        lidar_indices=indices, grid=grid, data_config=data_config)
+      written += 1
+    # A network may offer fewer collision-free windows than asked; the marker records that
+    # it is finished so a resumed run does not simulate it again.
+    with open(done_marker + ".tmp", "w") as f:
+      json.dump({"num_windows": len(windows), "num_asked": num_for_net}, f)
+    os.replace(done_marker + ".tmp", done_marker)
+  finally:
+    shutil.rmtree(work, ignore_errors=True)
+  return written
+
+
+def generate_dataset(out_dir: str, num_scenes: int, data_config, *, workers: int = 1,
+                     progress: bool = True) -> str:
+  """Generates (or completes) `num_scenes` scenes under `out_dir`. Returns out_dir."""
+  if num_scenes <= 0:
+    raise ValueError(f"config key 'data.num_scenes' must be positive, got {num_scenes}")
+  network_family(data_config.network, 0)  # validates the family early
+  os.makedirs(out_dir, exist_ok=True)
+  check_manifest(out_dir, data_config, num_scenes)
+  per = int(data_config.scenes_per_network)
+  num_nets = -(-num_scenes // per)
+  tasks = [(out_dir, j, min(per, num_scenes - j * per), data_config) for j in range(num_nets)]
+  from tqdm import tqdm
+  bar = tqdm(total=num_nets, desc="networks", unit="net", disable=not progress, file=sys.stderr)
+  if workers <= 1:
+    for task in tasks:
+      generate_network_scenes(task)
+      bar.update(1)
+  else:
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(workers, maxtasksperchild=1) as pool:
+      for _ in pool.imap_unordered(generate_network_scenes, tasks):
+        bar.update(1)
+  bar.close()
+  return out_dir
+
+
+def ensure_dataset(data_config) -> str:
+  """The dataset at `data_config.data_dir`, generated once (and completed if interrupted)."""
+  out_dir = data_config.data_dir
+  generate_dataset(out_dir, data_config.num_scenes, data_config, workers=data_config.workers)
+  return out_dir
+
+
+def main(argv=None) -> int:
+  from configs import default
+  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  p.add_argument("--out_dir", required=True)
+  p.add_argument("--num_scenes", type=int, default=100)
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--network", default="mixed", choices=FAMILIES + ("mixed",))
+  p.add_argument("--workers", type=int, default=2)
+  p.add_argument("--scenes_per_network", type=int, default=None)
+  p.add_argument("--config", default=None,
+                 help="a configs/*.py file whose data section is used (default: configs/default.py)")
+  args = p.parse_args(argv)
+  if args.config:
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("cfg", args.config)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    config = mod.get_config()
+  else:
+    config = default.get_config()
+  d = config.data
+  d.network = args.network
+  d.generate_seed = args.seed
+  if args.scenes_per_network:
+    d.scenes_per_network = args.scenes_per_network
+  generate_dataset(args.out_dir, args.num_scenes, d, workers=args.workers)
+  n = len([f for f in os.listdir(args.out_dir) if f.endswith(".npz")])
+  print(json.dumps({"out_dir": args.out_dir, "num_scene_files": n}))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,193 @@
+"""Two-stream residual BEV backbone (paper: supplementary, "Shared Perception Backbone").
+
+Architecture (choices where the paper is silent are marked *):
+
+* Two streams, one for the voxelised LiDAR `(B, nx, ny, C_lidar)` and one for the rasterised
+  map `(B, nx, ny, C_map)`, each made of 4 residual blocks (`config.lidar_layers` /
+  `config.map_layers` conv layers, `*_filters` filters, `config.strides`; paper: LiDAR 2,2,3,6
+  layers with 32/64/128/256 filters, map 2,2,3,3 with 16/32/64/128, strides 1,2,2,2).
+* A residual block (*, ResNet "basic" style): `L` 3x3 convs, GroupNorm after each, ReLU after
+  all but the last; the first conv carries the block's stride; the shortcut is the identity
+  when shape is unchanged, otherwise a strided 1x1 conv + GroupNorm; ReLU after the sum.
+  There is no separate stem (*): block 1's first conv maps the input channels to its filters.
+* Multi-resolution concatenation (Vote3Deep-style, as the paper says): every block's output is
+  resampled to the 4x down-sampled grid (`FEATURE_STRIDE`) and the four are concatenated.
+  With strides 1,2,2,2 the blocks sit at 1x, 2x, 4x, 8x down-sampling, so (*) blocks 1-2 are
+  average-pooled (window = stride = 4 and 2), block 3 is used as is and block 4 is up-sampled
+  2x bilinearly with `jax.image.resize` (parameter-free both ways). The code derives these
+  factors from `config.strides`, so other stride patterns work as long as their cumulative
+  strides are powers of two.
+* The two streams' outputs are concatenated feature-wise and fused by a header of
+  `config.header_layers` 3x3 convs with `config.header_filters` filters, GroupNorm and ReLU.
+* GroupNorm everywhere, with `num_groups(config.groups, C)` groups: the largest number of
+  groups <= `config.groups` that divides `C`.
+
+Grid sizes: the output is on `BevGrid.downsampled(FEATURE_STRIDE)` (see
+`feature_grid`), so nx and ny must be multiples of 4 (a clear `ValueError` names the
+`data.length_m / data.width_m / data.cell_m` config keys otherwise). When they are not
+multiples of the total stride (8), the inputs are zero-padded at the high-index end to the next
+multiple and the 4x output is cropped back to (nx/4, ny/4).
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from ilvm_jax.geometry import BevGrid
+
+# Down-sampling of the backbone's output with respect to its input grid (paper: 4x).
+FEATURE_STRIDE = 4
+
+
+def num_groups(groups: int, channels: int) -> int:
+  """The largest group count <= `groups` that divides `channels` (>= 1)."""
+  g = max(1, min(int(groups), int(channels)))
+  while channels % g:
+    g -= 1
+  return g
+
+
+def feature_grid(grid: BevGrid) -> BevGrid:
+  """The BEV grid of the backbone's output features for input grid `grid`."""
+  return grid.downsampled(FEATURE_STRIDE)
+
+
+def check_grid_shape(nx: int, ny: int) -> None:
+  """Raises ValueError unless (nx, ny) are multiples of FEATURE_STRIDE."""
+  if nx % FEATURE_STRIDE or ny % FEATURE_STRIDE:
+    raise ValueError(
+        f"backbone: input grid (nx, ny) = ({nx}, {ny}) must be multiples of {FEATURE_STRIDE} "
+        f"(the feature stride) so that features align with BevGrid.downsampled({FEATURE_STRIDE}); "
+        "choose data.cell_m (and data.length_m / data.width_m) so that length_m / cell_m and "
+        f"width_m / cell_m are multiples of {FEATURE_STRIDE}")
+
+
+class ConvGN(nn.Module):
+  """3x3 (or `kernel`) conv -> GroupNorm -> optional ReLU. (..., H, W, C) -> (..., H', W', F)."""
+  features: int
+  groups: int
+  kernel: int = 3
+  stride: int = 1
+  dilation: int = 1
+  relu: bool = True
+
+  @nn.compact
+  def __call__(self, x):
+    x = nn.Conv(self.features, (self.kernel, self.kernel), strides=(self.stride, self.stride),
+                kernel_dilation=(self.dilation, self.dilation), padding="SAME",
+                use_bias=False)(x)
+    x = nn.GroupNorm(num_groups=num_groups(self.groups, self.features))(x)
+    return nn.relu(x) if self.relu else x
+
+
+class ResidualBlock(nn.Module):
+  """`layers` 3x3 conv+GN layers with a shortcut (see module docstring).
+
+  (B, H, W, C) -> (B, ceil(H / stride), ceil(W / stride), features).
+  """
+  features: int
+  layers: int
+  stride: int
+  groups: int
+
+  @nn.compact
+  def __call__(self, x):
+    if self.layers < 1:
+      raise ValueError(f"backbone: a residual block needs >= 1 layer, got {self.layers} "
+                       "(config.model.lidar_layers / map_layers)")
+    shortcut = x
+    if self.stride != 1 or x.shape[-1] != self.features:
+      shortcut = ConvGN(self.features, self.groups, kernel=1, stride=self.stride, relu=False,
+                        name="shortcut")(x)
+    y = x
+    for k in range(self.layers):
+      y = ConvGN(self.features, self.groups, stride=self.stride if k == 0 else 1,
+                 relu=k < self.layers - 1, name=f"conv{k}")(y)
+    return nn.relu(y + shortcut)
+
+
+def resample(x, factor: float):
+  """Resamples (B, H, W, C) by `factor` (< 1: average pooling by 1/factor, > 1: bilinear
+  up-sampling with jax.image.resize, 1: identity)."""
+  if factor == 1:
+    return x
+  if factor < 1:
+    k = int(round(1 / factor))
+    return nn.avg_pool(x, (k, k), strides=(k, k), padding="VALID")
+  b, h, w, c = x.shape
+  k = int(round(factor))
+  return jax.image.resize(x, (b, h * k, w * k, c), method="bilinear")
+
+
+class Stream(nn.Module):
+  """One residual stream with its multi-resolution concatenation.
+
+  (B, H, W, C) with H, W multiples of the total stride ->
+  (B, H / FEATURE_STRIDE, W / FEATURE_STRIDE, sum(filters)).
+  """
+  layers: Sequence[int]
+  filters: Sequence[int]
+  strides: Sequence[int]
+  groups: int
+
+  @nn.compact
+  def __call__(self, x):
+    if not len(self.layers) == len(self.filters) == len(self.strides):
+      raise ValueError(
+          "backbone: config.model.{lidar,map}_layers, *_filters and strides must have the same "
+          f"length, got {tuple(self.layers)}, {tuple(self.filters)}, {tuple(self.strides)}")
+    outs, cum = [], 1
+    for k, (l, f, s) in enumerate(zip(self.layers, self.filters, self.strides)):
+      x = ResidualBlock(f, l, s, self.groups, name=f"block{k}")(x)
+      cum *= s
+      outs.append(resample(x, cum_factor(cum)))
+    return jnp.concatenate(outs, axis=-1)
+
+
+def cum_factor(cum_stride: int) -> float:
+  """Resampling factor taking a map at `cum_stride` down-sampling to FEATURE_STRIDE."""
+  if cum_stride & (cum_stride - 1) or cum_stride < 1:
+    raise ValueError(f"backbone: cumulative strides must be powers of two, got {cum_stride} "
+                     "(config.model.strides)")
+  return cum_stride / FEATURE_STRIDE
+
+
+class Backbone(nn.Module):
+  """The shared perception backbone.
+
+  Attributes:
+    config: the model ConfigDict (`config.model`, or a FrozenConfigDict of it); uses
+      lidar_layers, lidar_filters, map_layers, map_filters, strides, header_layers,
+      header_filters, groups.
+
+  __call__(lidar (B, nx, ny, C_lidar) f32, map (B, nx, ny, C_map) f32)
+    -> (B, nx / 4, ny / 4, header_filters) f32 features on `feature_grid(grid)`.
+  """
+  config: object
+
+  @nn.compact
+  def __call__(self, lidar, map):  # noqa: A002 (the paper's name for the input)
+    cfg = self.config
+    if lidar.shape[:-1] != map.shape[:-1]:
+      raise ValueError(f"backbone: lidar grid {lidar.shape[:-1]} differs from map grid "
+                       f"{map.shape[:-1]}")
+    _, nx, ny, _ = lidar.shape
+    check_grid_shape(nx, ny)
+    total = math.prod(cfg.strides)
+    px, py = -nx % total, -ny % total
+    if px or py:
+      pad = ((0, 0), (0, px), (0, py), (0, 0))
+      lidar, map = jnp.pad(lidar, pad), jnp.pad(map, pad)
+    a = Stream(tuple(cfg.lidar_layers), tuple(cfg.lidar_filters), tuple(cfg.strides),
+               cfg.groups, name="lidar")(lidar)
+    b = Stream(tuple(cfg.map_layers), tuple(cfg.map_filters), tuple(cfg.strides),
+               cfg.groups, name="map")(map)
+    x = jnp.concatenate([a, b], axis=-1)
+    x = x[:, :nx // FEATURE_STRIDE, :ny // FEATURE_STRIDE]
+    for k in range(cfg.header_layers):
+      x = ConvGN(cfg.header_filters, cfg.groups, name=f"header{k}")(x)
+    return x

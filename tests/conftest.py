@@ -1,0 +1,28 @@
+"""Shared fixtures: a tiny SUMO dataset generated once per test session."""
+import os
+
+import pytest
+
+from configs import test as test_config
+
+
+@pytest.fixture(scope="session")
+def tiny_config():
+  """configs/test.py (fresh copy per session; tests must not mutate it)."""
+  return test_config.get_config()
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory, tiny_config):
+  """Directory of a tiny generated SUMO dataset (configs/test.py data section).
+
+  Generated once for the whole suite with the real pipeline (SUMO, LiDAR, map); 3
+  networks so that train / val / test splits are each non-empty.
+  """
+  from ilvm_jax.data import generate
+  out = str(tmp_path_factory.mktemp("tiny_sumo"))
+  d = tiny_config.data.copy_and_resolve_references()
+  d.data_dir = out
+  generate.generate_dataset(out, d.num_scenes, d, workers=1, progress=False)
+  assert any(f.endswith(".npz") for f in os.listdir(out))
+  return out
