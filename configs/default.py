@@ -92,6 +92,13 @@ def get_config() -> ml_collections.ConfigDict:
   t.log_every = 50
   t.checkpoint_every = 500
   t.keep_checkpoints = 3
+  t.beta_ramp_fraction = 0.5   # Fu et al. 2019: beta rises over the first half of a cycle
+  t.hard_negative_ratio = 3    # paper: 3 negatives per positive
+  t.min_hard_negatives = 32    # per scene, so scenes without actors still train the classifier
+  t.val_batches = -1           # validation summary at the end: -1 = the whole val split
+  # Persistent XLA compilation cache ("" disables); speeds up restarts and test runs.
+  t.compilation_cache_dir = "~/.cache/ilvm_jax/jax_cache"
+  t.distributed = False        # True: jax.distributed.initialize() (multi-host data parallel)
 
   # ---------------------------------------------------------------- eval
   e = c.eval = ml_collections.ConfigDict()

@@ -102,6 +102,10 @@ def generate_network_scenes(task) -> int:
   seed = network_seed(data_config.generate_seed, net_index)
   family = network_family(data_config.network, net_index)
   grid = geometry.BevGrid(data_config.length_m, data_config.width_m, data_config.cell_m)
+  grid_meta = dict(length_m=grid.length_m, width_m=grid.width_m, cell_m=grid.cell_m,
+                   height_m=float(data_config.height_m),
+                   height_bin_m=float(data_config.height_bin_m),
+                   num_sweeps=int(data_config.lidar.num_sweeps))
   work = tempfile.mkdtemp(prefix=f"ilvm_net{net_index:04d}_")
   written = 0
   try:
@@ -126,12 +130,14 @@ def generate_network_scenes(task) -> int:
       map_raster = rasterizer.crop(tracks.xy_m[k, e], tracks.yaw_rad[k, e], grid,
                                    scenes.tls_state_at(tracks, k))
       scene = types.Scene(lidar=None, map=map_raster, actors=actors, ego=ego)
-      meta = dict(network_id=int(net_index), network_family=family, network_seed=int(seed),
+      meta = dict(network_id=int(net_index), network_family=family, seed=int(seed),
                   scene_index=int(scene_index), time_s=float(tracks.time_s[k]),
-                  ego_vehicle_id=str(tracks.vehicle_ids[e]),
-                  generate_seed=int(data_config.generate_seed))
+                  ego_id=str(tracks.vehicle_ids[e]), grid=grid_meta,
+                  generate_seed=int(data_config.generate_seed),
+                  map_channels=list(hdmap.MAP_CHANNELS), num_past=int(data_config.num_past),
+                  num_future=int(data_config.num_future))
       store.write_scene(scene_path(out_dir, net_index, scene_index), scene, meta,
-                        lidar_indices=indices, grid=grid, data_config=data_config)
+                        lidar_indices=indices)
       written += 1
     # A network may offer fewer collision-free windows than asked; the marker records that
     # it is finished so a resumed run does not simulate it again.

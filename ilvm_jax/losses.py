@@ -1,0 +1,186 @@
+"""ILVM training objective (paper, "Learning"; supplementary, "Optimization Details").
+
+    L = L_det + lambda * L_forecast
+    L_det = L_cls + alpha * L_reg
+    L_forecast = Huber(Y - Y_gt) + beta * KL(q(Z | X, Y_gt) || p(Z | X))
+
+Every function here is pure, jittable and shape-static, and reduces with masks: padding
+(invalid actors, invalid waypoints, non-positive cells for box regression) is replaced by
+neutral values with `jnp.where` *before* any arithmetic that could produce inf / NaN, so it can
+never reach a gradient, whatever the padded entries hold. A batch with no valid actor (or no
+positive cell) gives a finite loss of 0 for that term and finite (zero) gradients.
+
+Normalisations (the paper writes sums; we divide by counts so that the loss scale does not
+depend on the batch size or traffic density, and document the choice):
+  * L_cls: binary cross-entropy summed over the selected cells (all positives + hard
+    negatives) divided by the number of selected cells in the batch.
+  * L_reg: smooth-L1 summed over the 6 box parameters and over positive cells, divided by the
+    number of positive cells in the batch (max 1).
+  * Huber: summed over waypoints and (x, y) (as in the paper), averaged over the valid actors
+    of the batch (max 1).
+  * KL: summed over latent dimensions, averaged over the valid actors of the batch (max 1).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def smooth_l1(x, delta: float = 1.0):
+  """Huber / smooth-L1, elementwise: 0.5 x^2 for |x| <= delta, delta (|x| - delta / 2) beyond.
+
+  With delta = 1 this is the smooth-L1 of Fast R-CNN. Same shape as `x`.
+  """
+  ax = jnp.abs(x)
+  quad = jnp.minimum(ax, delta)
+  return 0.5 * quad * quad + delta * (ax - quad)
+
+
+def sigmoid_bce(logits, labels):
+  """Numerically stable binary cross-entropy with logits, elementwise (nats)."""
+  return jnp.maximum(logits, 0) - logits * labels + jnp.log1p(jnp.exp(-jnp.abs(logits)))
+
+
+def hard_negative_mask(neg_loss, negative, num_negatives):
+  """Selects, per example, the `num_negatives` negatives with the largest loss.
+
+  Fixed shapes: the cells are ranked with a double argsort (rank 0 = largest loss) instead of
+  a data-dependent top-k; ties are broken by cell index (stable sort).
+
+  Args:
+    neg_loss: (B, M) per-cell loss (gradients are not propagated through the selection).
+    negative: (B, M) bool, cells eligible as negatives.
+    num_negatives: (B,) int, how many to select per example (clipped to the available count).
+  Returns:
+    (B, M) bool, the selected hard negatives.
+  """
+  score = jnp.where(negative, jax.lax.stop_gradient(neg_loss), -jnp.inf)
+  order = jnp.argsort(-score, axis=-1, stable=True)
+  rank = jnp.argsort(order, axis=-1, stable=True)
+  return negative & (rank < num_negatives[:, None])
+
+
+def detection_loss(logits, box_params, cls_target, box_target, positive, *, alpha: float,
+                   neg_ratio: int = 3, min_negatives: int = 32):
+  """Detection loss with hard negative mining.
+
+  Per example: all positive cells, and the `neg_ratio` x #positives hardest negatives
+  (largest BCE), at least `min_negatives` of them (so an example with no actor still trains
+  the classifier against false positives), at most all negatives.
+
+  Args:
+    logits: (B, fx, fy) classification logits.
+    box_params: (B, fx, fy, 6) predicted box parameters (PIXOR coding, see model.detection).
+    cls_target: (B, fx, fy) float target in [0, 1].
+    box_target: (B, fx, fy, 6) box targets (read only at positive cells).
+    positive: (B, fx, fy) bool.
+    alpha: box regression weight (paper: 0.1).
+    neg_ratio: negatives per positive (paper: 3).
+    min_negatives: minimum number of negatives per example.
+  Returns:
+    (loss, terms): loss = cls + alpha * reg; terms has 'det_cls', 'det_reg',
+    'num_positives', 'num_negatives' (batch totals).
+  """
+  b = logits.shape[0]
+  positive = positive.reshape(b, -1)
+  negative = ~positive
+  logits = logits.reshape(b, -1).astype(jnp.float32)
+  labels = jnp.clip(cls_target.reshape(b, -1).astype(jnp.float32), 0.0, 1.0)
+  bce = sigmoid_bce(logits, labels)  # (B, M)
+
+  num_pos = jnp.sum(positive, -1)  # (B,)
+  num_neg = jnp.minimum(jnp.maximum(neg_ratio * num_pos, min_negatives), jnp.sum(negative, -1))
+  hard_neg = hard_negative_mask(bce, negative, num_neg)
+  selected = positive | hard_neg
+  num_selected = jnp.sum(selected)
+  cls = jnp.sum(jnp.where(selected, bce, 0.0)) / jnp.maximum(num_selected, 1)
+
+  pos6 = positive[..., None]
+  pred = jnp.where(pos6, box_params.reshape(b, -1, box_params.shape[-1]), 0.0)
+  tgt = jnp.where(pos6, box_target.reshape(b, -1, box_target.shape[-1]), 0.0)
+  total_pos = jnp.sum(num_pos)
+  reg = jnp.sum(jnp.where(pos6, smooth_l1(pred - tgt), 0.0)) / jnp.maximum(total_pos, 1)
+  terms = {"det_cls": cls, "det_reg": reg,
+           "num_positives": total_pos.astype(jnp.float32),
+           "num_negatives": jnp.sum(hard_neg).astype(jnp.float32)}
+  return cls + alpha * reg, terms
+
+
+def gaussian_kl(mu_q, sigma_q, mu_p, sigma_p):
+  """KL(N(mu_q, diag sigma_q^2) || N(mu_p, diag sigma_p^2)), summed over the last axis.
+
+  Args: (..., D) means and standard deviations (sigmas > 0). Returns: (...) nats.
+  """
+  var_q, var_p = sigma_q * sigma_q, sigma_p * sigma_p
+  kl = jnp.log(sigma_p) - jnp.log(sigma_q) + (var_q + (mu_q - mu_p) ** 2) / (2.0 * var_p) - 0.5
+  return jnp.sum(kl, -1)
+
+
+def forecast_loss(traj, target, target_valid, actor_valid, prior_mu, prior_sigma, post_mu,
+                  post_sigma, *, beta, huber_delta: float):
+  """Forecasting loss: Huber reconstruction + beta KL(q || p).
+
+  Args:
+    traj: (B, N, T, 2) predicted waypoints (actor frame, metres), decoded from a posterior
+      sample.
+    target: (B, N, T, 2) ground-truth waypoints (actor frame, metres).
+    target_valid: (B, N, T) bool.
+    actor_valid: (B, N) bool.
+    prior_mu, prior_sigma, post_mu, post_sigma: (B, N, D) diagonal Gaussians.
+    beta: () KL weight (from the cyclic schedule).
+    huber_delta: Huber threshold, metres.
+  Returns:
+    (loss, terms): loss = huber + beta * kl; terms 'huber', 'kl', 'num_actors'.
+  """
+  actor_valid = actor_valid.astype(bool)
+  mask = target_valid.astype(bool) & actor_valid[..., None]  # (B, N, T)
+  m2 = mask[..., None]
+  pred = jnp.where(m2, traj.astype(jnp.float32), 0.0)
+  gt = jnp.where(m2, target.astype(jnp.float32), 0.0)
+  per_actor = jnp.sum(jnp.where(m2, smooth_l1(pred - gt, huber_delta), 0.0), (-1, -2))  # (B, N)
+  num_actors = jnp.sum(actor_valid)
+  denom = jnp.maximum(num_actors, 1)
+  huber = jnp.sum(jnp.where(actor_valid, per_actor, 0.0)) / denom
+
+  v = actor_valid[..., None]
+  kl_actor = gaussian_kl(jnp.where(v, post_mu, 0.0), jnp.where(v, post_sigma, 1.0),
+                         jnp.where(v, prior_mu, 0.0), jnp.where(v, prior_sigma, 1.0))
+  kl = jnp.sum(jnp.where(actor_valid, kl_actor, 0.0)) / denom
+  terms = {"huber": huber, "kl": kl, "num_actors": num_actors.astype(jnp.float32)}
+  return huber + beta * kl, terms
+
+
+def ilvm_loss(outputs, cls_target, box_target, positive, *, beta, alpha: float, lam: float,
+              huber_delta: float, neg_ratio: int = 3, min_negatives: int = 32):
+  """The full objective L = L_det + lambda * L_forecast.
+
+  Args:
+    outputs: the dict returned by `ILVM.apply` ('det_logits', 'det_box_params', 'traj',
+      'target', 'target_valid', 'actor_valid', 'prior_mu', 'prior_sigma', 'post_mu',
+      'post_sigma'; shapes in `detection_loss` / `forecast_loss`).
+    cls_target, box_target, positive: detection targets on the feature grid.
+    beta, alpha, lam, huber_delta, neg_ratio, min_negatives: weights (see above).
+  Returns:
+    (loss, terms): terms holds 'loss', 'det', 'det_cls', 'det_reg', 'forecast', 'huber',
+    'kl', 'beta' and the counts 'num_positives', 'num_negatives', 'num_actors'.
+  """
+  det, det_terms = detection_loss(outputs["det_logits"], outputs["det_box_params"], cls_target,
+                                  box_target, positive, alpha=alpha, neg_ratio=neg_ratio,
+                                  min_negatives=min_negatives)
+  fc, fc_terms = forecast_loss(outputs["traj"], outputs["target"], outputs["target_valid"],
+                               outputs["actor_valid"], outputs["prior_mu"],
+                               outputs["prior_sigma"], outputs["post_mu"], outputs["post_sigma"],
+                               beta=beta, huber_delta=huber_delta)
+  loss = det + lam * fc
+  terms = {"loss": loss, "det": det, "forecast": fc, "beta": jnp.asarray(beta, jnp.float32),
+           **det_terms, **fc_terms}
+  return loss, terms
+
+
+def ilvm_loss_from_config(outputs, cls_target, box_target, positive, *, beta, train_config):
+  """`ilvm_loss` with the weights of a `config.train` ConfigDict."""
+  return ilvm_loss(outputs, cls_target, box_target, positive, beta=beta,
+                   alpha=float(train_config.alpha), lam=float(train_config.lam),
+                   huber_delta=float(train_config.huber_delta),
+                   neg_ratio=int(train_config.get("hard_negative_ratio", 3)),
+                   min_negatives=int(train_config.get("min_hard_negatives", 32)))

@@ -1,0 +1,351 @@
+"""Rotated-box IoU and the scene collision rate (SCR_T, paper "Scene Level Motion Forecasting
+Metrics").
+
+Boxes are arrays `(..., 5)` = [x_m, y_m, yaw_rad, length_m, width_m] in a common frame (the ego
+frame), length along the heading. Two IoUs are provided:
+
+- :func:`box_iou_shapely`: exact, through shapely 2 polygons (float64). The reference.
+- :func:`box_iou`: a vectorised numpy / jax.numpy closed form (intersection polygon = the
+  convex hull of the corners of each box inside the other plus the edge crossings, ordered by
+  angle, shoelace area). Agrees with shapely to 1e-5 in float64 (tested); jittable, so that
+  other code (e.g. NMS) can use it on device.
+
+SCR_T (paper): the fraction of actor trajectory samples whose future box overlaps (IoU >
+eps_IOU) the box of another actor of the *same* scene sample at any of the first T waypoints.
+The paper's formula sums over j > i only, which would count a colliding pair for the lower
+index only; the text ("percentage of trajectory samples that collide with any other
+trajectory") counts both actors of the pair, and so do we (symmetric, j != i).
+Box sizes are those of the detections (constant over the future); future headings come from
+finite differences of the waypoints (:func:`future_headings`).
+"""
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from ilvm_jax import geometry
+
+# --------------------------------------------------------------------------- IoU
+
+
+def box_polygons(boxes):
+  """(..., 5) boxes -> (...) object array of shapely Polygons (float64 corners)."""
+  boxes = np.asarray(boxes, np.float64)
+  corners = geometry.box_corners(boxes[..., :2], boxes[..., 2], boxes[..., 3], boxes[..., 4])
+  return shapely.polygons(corners)
+
+
+def _iou_from_polygons(pa, pb):
+  inter = shapely.area(shapely.intersection(pa, pb))
+  union = shapely.area(pa) + shapely.area(pb) - inter
+  return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
+def box_iou_shapely(boxes_a, boxes_b):
+  """Exact rotated-box IoU via shapely polygons.
+
+  Args:
+    boxes_a, boxes_b: (..., 5) [x_m, y_m, yaw_rad, length_m, width_m], broadcast together
+      (e.g. `a[:, None]` against `b[None]` for a pairwise matrix).
+  Returns:
+    (...) float64 IoU in [0, 1]; 0 where the union has zero area (degenerate boxes).
+  """
+  return _iou_from_polygons(box_polygons(boxes_a), box_polygons(boxes_b))
+
+
+def box_iou(boxes_a, boxes_b, eps: float | None = None):
+  """Vectorised rotated-box IoU (numpy or jax.numpy, jittable, fixed shapes).
+
+  The intersection of two rectangles is convex; its vertices are among the 4 + 4 corners of
+  each box lying inside the other and the 16 edge-edge crossings. These 24 candidates are
+  masked, sorted by angle around their mean and summed with the shoelace formula (masked
+  candidates are replaced by the first valid vertex, adding zero area).
+
+  Args:
+    boxes_a, boxes_b: (..., 5) [x_m, y_m, yaw_rad, length_m, width_m], broadcast together.
+    eps: tolerance (metres) of the inside / on-segment tests; default 1e-9 for float64 and
+      1e-4 otherwise (float32 rounding of corners is ~1e-6 m at 100 m from the origin).
+  Returns:
+    (...) IoU in [0, 1] in the input dtype (use float64 inputs for 1e-5 agreement with
+    :func:`box_iou_shapely`; float32 agrees to ~1e-4).
+  """
+  xp = geometry._xp(boxes_a)
+  if xp is np:
+    xp = geometry._xp(boxes_b)
+  boxes_a = xp.asarray(boxes_a)
+  boxes_b = xp.asarray(boxes_b)
+  shape = np.broadcast_shapes(boxes_a.shape, boxes_b.shape)
+  f64 = boxes_a.dtype == np.float64 or boxes_b.dtype == np.float64
+  if eps is None:
+    eps = 1e-9 if f64 else 1e-4
+  par_tol = 1e-12 if f64 else 1e-6
+  boxes_a = xp.broadcast_to(boxes_a, shape)
+  boxes_b = xp.broadcast_to(boxes_b, shape)
+  ca = geometry.box_corners(boxes_a[..., :2], boxes_a[..., 2], boxes_a[..., 3], boxes_a[..., 4])
+  cb = geometry.box_corners(boxes_b[..., :2], boxes_b[..., 2], boxes_b[..., 3], boxes_b[..., 4])
+
+  def inside(pts, box):
+    # pts (..., K, 2) in box's frame: |x| <= l/2, |y| <= w/2.
+    local = geometry.to_frame(pts, box[..., None, :2], box[..., None, 2])
+    return ((xp.abs(local[..., 0]) <= box[..., None, 3] / 2 + eps)
+            & (xp.abs(local[..., 1]) <= box[..., None, 4] / 2 + eps))
+
+  a_in_b = inside(ca, boxes_b)  # (..., 4)
+  b_in_a = inside(cb, boxes_a)
+
+  # Edge crossings: edge i of a (p -> p + r) against edge j of b (q -> q + s).
+  p = ca[..., :, None, :]
+  r = (xp.roll(ca, -1, axis=-2) - ca)[..., :, None, :]
+  q = cb[..., None, :, :]
+  s = (xp.roll(cb, -1, axis=-2) - cb)[..., None, :, :]
+
+  def cross(u, v):
+    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+  denom = cross(r, s)  # (..., 4, 4)
+  parallel = xp.abs(denom) < par_tol * xp.sqrt(xp.sum(r * r, -1) * xp.sum(s * s, -1))
+  safe = xp.where(parallel, 1.0, denom)
+  qp = q - p
+  t = cross(qp, s) / safe
+  u = cross(qp, r) / safe
+  tol_t = eps / xp.maximum(xp.sqrt(xp.sum(r * r, -1)), 1e-12)
+  tol_u = eps / xp.maximum(xp.sqrt(xp.sum(s * s, -1)), 1e-12)
+  hit = ((~parallel) & (t >= -tol_t) & (t <= 1 + tol_t) & (u >= -tol_u) & (u <= 1 + tol_u))
+  crossings = p + t[..., None] * r  # (..., 4, 4, 2)
+
+  pts = xp.concatenate([ca, cb, crossings.reshape(crossings.shape[:-3] + (16, 2))], -2)
+  mask = xp.concatenate([a_in_b, b_in_a, hit.reshape(hit.shape[:-2] + (16,))], -1)
+  count = xp.sum(mask, -1)
+  w = mask.astype(pts.dtype)
+  centre = xp.sum(pts * w[..., None], -2) / xp.maximum(count, 1)[..., None].astype(pts.dtype)
+  d = pts - centre[..., None, :]
+  ang = xp.arctan2(d[..., 1], d[..., 0])
+  ang = xp.where(mask, ang, 10.0)  # invalid last
+  order = xp.argsort(ang, axis=-1)
+  pts_sorted = xp.take_along_axis(pts, order[..., None], axis=-2)
+  mask_sorted = xp.take_along_axis(mask, order, axis=-1)
+  first = pts_sorted[..., :1, :]
+  pts_sorted = xp.where(mask_sorted[..., None], pts_sorted, first)
+  nxt = xp.roll(pts_sorted, -1, axis=-2)
+  inter = 0.5 * xp.abs(xp.sum(cross(pts_sorted, nxt), -1))
+  inter = xp.where(count >= 3, inter, 0.0)
+  area_a = boxes_a[..., 3] * boxes_a[..., 4]
+  area_b = boxes_b[..., 3] * boxes_b[..., 4]
+  union = area_a + area_b - inter
+  ok = union > 0
+  return xp.clip(xp.where(ok, inter / xp.where(ok, union, 1.0), 0.0), 0.0, 1.0)
+
+
+def boxes_overlap(boxes_a, boxes_b, eps: float = 1e-9):
+  """Separating-axis test: (..., 5) boxes broadcast together -> (...) bool, True where the
+  two rotated rectangles intersect (touching within `eps` metres counts). numpy only."""
+  a = np.asarray(boxes_a, np.float64)
+  b = np.asarray(boxes_b, np.float64)
+  d = b[..., :2] - a[..., :2]
+  ca, sa = np.cos(a[..., 2]), np.sin(a[..., 2])
+  cb, sb = np.cos(b[..., 2]), np.sin(b[..., 2])
+  cos_d = np.abs(ca * cb + sa * sb)
+  sin_d = np.abs(sa * cb - ca * sb)
+  hla, hwa, hlb, hwb = a[..., 3] / 2, a[..., 4] / 2, b[..., 3] / 2, b[..., 4] / 2
+  sep = np.abs(d[..., 0] * ca + d[..., 1] * sa) > hla + hlb * cos_d + hwb * sin_d + eps
+  sep |= np.abs(-d[..., 0] * sa + d[..., 1] * ca) > hwa + hlb * sin_d + hwb * cos_d + eps
+  sep |= np.abs(d[..., 0] * cb + d[..., 1] * sb) > hlb + hla * cos_d + hwa * sin_d + eps
+  sep |= np.abs(-d[..., 0] * sb + d[..., 1] * cb) > hwb + hla * sin_d + hwa * cos_d + eps
+  return ~sep
+
+
+# --------------------------------------------------------------------------- headings
+
+
+def future_headings(traj, xy0, yaw0, min_move_m: float = 0.05):
+  """Headings of future waypoints by backward finite differences.
+
+  heading_t = atan2 of (waypoint_t - waypoint_{t-1}), with waypoint_{-1} the current
+  position `xy0`; where an actor moves less than `min_move_m` in a step the previous heading
+  is kept (the current heading `yaw0` before any motion), so that parked actors keep their
+  detected heading instead of a noisy one.
+
+  Args:
+    traj: (..., N, T, 2) waypoints in the ego frame, metres (e.g. (S, N, T, 2) samples).
+    xy0: (N, 2) current centres, metres (broadcast against traj[..., 0, :]).
+    yaw0: (N,) current headings, rad.
+    min_move_m: step length below which the heading is held.
+  Returns:
+    (..., N, T) headings, rad (numpy or jax.numpy like `traj`).
+  """
+  xp = geometry._xp(traj)
+  traj = xp.asarray(traj)
+  xy0 = xp.asarray(xy0, traj.dtype)
+  yaw0 = xp.asarray(yaw0, traj.dtype)
+  prev = xp.concatenate([xp.broadcast_to(xy0[..., None, :], traj[..., :1, :].shape),
+                         traj[..., :-1, :]], -2)
+  d = traj - prev
+  moving = xp.sum(d * d, -1) >= min_move_m ** 2  # (..., N, T)
+  raw = xp.arctan2(d[..., 1], d[..., 0])
+  num_steps = traj.shape[-2]
+  idx = xp.where(moving, xp.arange(num_steps), -1)
+  if xp is np:
+    last = np.maximum.accumulate(idx, axis=-1)
+  else:
+    import jax
+    last = jax.lax.cummax(idx, axis=idx.ndim - 1)
+  held = xp.take_along_axis(raw, xp.maximum(last, 0), axis=-1)
+  return xp.where(last >= 0, held, xp.broadcast_to(yaw0[..., None], raw.shape))
+
+
+# --------------------------------------------------------------------------- collisions
+
+
+def first_collision_step(xy, yaw, length, width, box_valid, iou_eps: float = 1e-3,
+                         exact: str = "shapely"):
+  """Earliest waypoint at which each actor sample overlaps another actor of its sample.
+
+  Pairs are pruned in three stages so that dense scenes stay cheap: centre distance below
+  the sum of the half diagonals (numpy broadcasting), then the separating-axis test
+  (:func:`boxes_overlap`, numpy), then the exact IoU only on the overlapping pairs.
+
+  Args:
+    xy: (S, N, T, 2) box centres, metres. yaw: (S, N, T) rad.
+    length, width: (N,) box size, metres (the detection's size, constant in time).
+    box_valid: (S, N, T) bool; invalid boxes collide with nothing.
+    iou_eps: a pair collides at t when IoU > iou_eps.
+    exact: "shapely" (exact polygons, default) or "numpy" (:func:`box_iou`, same to 1e-5)
+      for the last stage.
+  Returns:
+    (S, N) int: first colliding step in [0, T), or T where the sample never collides.
+  """
+  xy = np.asarray(xy, np.float64)
+  yaw = np.asarray(yaw, np.float64)
+  length = np.asarray(length, np.float64)
+  width = np.asarray(width, np.float64)
+  box_valid = np.asarray(box_valid, bool)
+  num_s, num_n, num_t = yaw.shape
+  first = np.full((num_s, num_n), num_t, np.int64)
+  if num_n < 2:
+    return first
+  half_diag = 0.5 * np.sqrt(length ** 2 + width ** 2)  # (N,)
+  # (S, T, N, N) centre-distance test in float32 with a 1 cm margin (a superset of the
+  # overlapping pairs), upper triangle only.
+  xy32 = np.moveaxis(xy, 2, 1).astype(np.float32)  # (S, T, N, 2)
+  dx = xy32[..., :, None, 0] - xy32[..., None, :, 0]
+  dy = xy32[..., :, None, 1] - xy32[..., None, :, 1]
+  reach = (half_diag[:, None] + half_diag[None, :] + 0.01).astype(np.float32) ** 2
+  v_t = np.moveaxis(box_valid, 2, 1)
+  near = ((dx * dx + dy * dy) < reach) & v_t[..., :, None] & v_t[..., None, :]
+  near &= np.triu(np.ones((num_n, num_n), bool), 1)
+  s_idx, t_idx, i_idx, j_idx = np.nonzero(near)
+  if s_idx.size == 0:
+    return first
+  ba = np.concatenate([xy[s_idx, i_idx, t_idx], yaw[s_idx, i_idx, t_idx, None],
+                       length[i_idx, None], width[i_idx, None]], -1)
+  bb = np.concatenate([xy[s_idx, j_idx, t_idx], yaw[s_idx, j_idx, t_idx, None],
+                       length[j_idx, None], width[j_idx, None]], -1)
+  overlap = boxes_overlap(ba, bb)
+  iou = np.zeros(s_idx.shape, np.float64)
+  if np.any(overlap):
+    if exact == "shapely":
+      iou[overlap] = box_iou_shapely(ba[overlap], bb[overlap])
+    elif exact == "numpy":
+      iou[overlap] = box_iou(ba[overlap], bb[overlap])
+    else:
+      raise ValueError(f"collision.first_collision_step: exact must be 'shapely' or "
+                       f"'numpy', got {exact!r}")
+  hit = iou > iou_eps
+  s_h, t_h, i_h, j_h = s_idx[hit], t_idx[hit], i_idx[hit], j_idx[hit]
+  np.minimum.at(first, (s_h, i_h), t_h)
+  np.minimum.at(first, (s_h, j_h), t_h)
+  return first
+
+
+def _actor_step_valid(valid, num_t):
+  valid = np.asarray(valid, bool)
+  if valid.ndim == 1:
+    valid = np.broadcast_to(valid[:, None], (valid.shape[0], num_t))
+  return valid
+
+
+def _rate(first, step_valid, num_s, horizon_steps):
+  """SCR within the first `horizon_steps` waypoints from first-collision steps."""
+  num_t = step_valid.shape[-1]
+  k = num_t if horizon_steps is None else int(horizon_steps)
+  if not 1 <= k <= num_t:
+    raise ValueError(f"collision: horizon_steps must be in [1, {num_t}], got {horizon_steps}")
+  counted = np.any(step_valid[:, :k], -1)  # (N,)
+  num_samples = int(np.sum(counted)) * num_s
+  colliding = int(np.sum((first < k) & counted[None]))
+  scr = colliding / num_samples if num_samples else 0.0
+  return dict(scr=scr, num_colliding=colliding, num_actor_samples=num_samples)
+
+
+def scene_collision_rate(traj, xy0, yaw0, length, width, valid, iou_eps: float = 1e-3,
+                         horizon_steps: int | None = None, min_move_m: float = 0.05,
+                         exact: str = "shapely"):
+  """SCR_T of one scene's forecast samples.
+
+  Args:
+    traj: (S, N, T, 2) sampled waypoints in the ego frame, metres.
+    xy0: (N, 2) current (detected) centres, metres. yaw0: (N,) current headings, rad.
+    length, width: (N,) detected box sizes, metres.
+    valid: (N,) actor mask or (N, T) waypoint mask; invalid actors / waypoints neither
+      collide nor count.
+    iou_eps: collision when IoU > iou_eps (config eval.collision_iou).
+    horizon_steps: T of SCR_T: only the first `horizon_steps` waypoints; None = all
+      (SCR_5s with 10 waypoints at 0.5 s).
+    min_move_m: see :func:`future_headings`.
+    exact: last-stage IoU, see :func:`first_collision_step`.
+  Returns:
+    dict(scr: fraction of valid actor samples that collide, num_colliding,
+         num_actor_samples: S x number of actors valid within the horizon). A scene without
+    valid actors gives scr 0 and weight 0.
+  """
+  traj = np.asarray(traj, np.float64)
+  num_s, num_n, num_t, _ = traj.shape
+  step_valid = _actor_step_valid(valid, num_t)
+  if step_valid.shape != (num_n, num_t):
+    raise ValueError(f"scene_collision_rate: valid has shape {np.shape(valid)}, expected "
+                     f"({num_n},) or ({num_n}, {num_t})")
+  yaw = future_headings(traj, np.asarray(xy0, np.float64), np.asarray(yaw0, np.float64),
+                        min_move_m)
+  first = first_collision_step(traj, yaw, length, width,
+                               np.broadcast_to(step_valid, (num_s, num_n, num_t)), iou_eps,
+                               exact)
+  return _rate(first, step_valid, num_s, horizon_steps)
+
+
+def collision_rate_by_horizon(traj, xy0, yaw0, length, width, valid, iou_eps: float = 1e-3,
+                              min_move_m: float = 0.05):
+  """SCR_T for every horizon T = 1..num_steps at the cost of one evaluation.
+
+  Returns:
+    dict(scr: (T,) float, num_colliding: (T,) int, num_actor_samples: (T,) int).
+  """
+  traj = np.asarray(traj, np.float64)
+  num_s, num_n, num_t, _ = traj.shape
+  step_valid = _actor_step_valid(valid, num_t)
+  yaw = future_headings(traj, np.asarray(xy0, np.float64), np.asarray(yaw0, np.float64),
+                        min_move_m)
+  first = first_collision_step(traj, yaw, length, width,
+                               np.broadcast_to(step_valid, (num_s, num_n, num_t)), iou_eps)
+  rows = [_rate(first, step_valid, num_s, k) for k in range(1, num_t + 1)]
+  return {key: np.asarray([r[key] for r in rows]) for key in rows[0]}
+
+
+def ground_truth_overlap_rate(gt, gt_yaw, length, width, valid, iou_eps: float = 1e-3,
+                              horizon_steps: int | None = None):
+  """The SCR of the ground-truth futures (S = 1, true headings): the reference row.
+
+  Non-zero values come from label noise / box sizes (real traffic never overlaps) and bound
+  what a perfect forecaster can reach.
+
+  Args:
+    gt: (N, T, 2) future centres, metres. gt_yaw: (N, T) future headings, rad.
+    length, width: (N,) metres. valid: (N, T) or (N,) mask.
+  Returns:
+    dict as :func:`scene_collision_rate`.
+  """
+  gt = np.asarray(gt, np.float64)
+  num_n, num_t, _ = gt.shape
+  step_valid = _actor_step_valid(valid, num_t)
+  first = first_collision_step(gt[None], np.asarray(gt_yaw, np.float64)[None], length, width,
+                               step_valid[None], iou_eps)
+  return _rate(first, step_valid, 1, horizon_steps)

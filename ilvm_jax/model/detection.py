@@ -1,0 +1,332 @@
+"""Detection head, box coding, targets, rotated IoU, rotated NMS, recall threshold.
+
+Paper ("Object Detection", supplementary): two conv layers output a confidence score and a
+box per location of the 4x down-sampled feature map, with PIXOR's parameterisation; NMS at
+IoU 0.1, then a score threshold chosen for a common recall.
+
+Box parameterisation (per feature cell, 6 numbers, PIXOR-style):
+
+    (dx, dy) = (box_xy - cell_centre_xy) / cell_m      offset in feature cells, ego frame
+    log(length_m), log(width_m)                        natural log of the size in metres
+    cos(yaw), sin(yaw)                                 heading, decoded with atan2
+
+`cos(yaw), sin(yaw)` (not `cos 2yaw`): the heading matters for forecasting (the actor frame),
+so the head must tell front from back. Decoding clips the log sizes to [-6, 6] (0.0025 m to
+403 m) so that an untrained head cannot overflow `exp`; encode/decode invert each other
+for every size inside that range.
+
+Boxes for IoU / NMS are packed as (..., 5) arrays: columns
+`BOX_COLUMNS = (x_m, y_m, length_m, width_m, yaw_rad)`, see `pack_boxes`.
+"""
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ilvm_jax.geometry import BevGrid, box_corners
+from ilvm_jax.model.backbone import num_groups
+
+BOX_COLUMNS = ("x_m", "y_m", "length_m", "width_m", "yaw_rad")
+LOG_SIZE_CLIP = 6.0
+# Prior probability of the initial classification bias (RetinaNet-style; the paper is silent):
+# the head starts predicting ~1% positives, which keeps the early BCE loss from exploding.
+PRIOR_PROBABILITY = 0.01
+
+
+class DetectionHead(nn.Module):
+  """Two conv layers: 3x3 conv (`det_hidden`) + GroupNorm + ReLU, then a 1x1 conv to 7 outputs.
+
+  Attributes:
+    hidden: hidden width (config.model.det_hidden).
+    groups: GroupNorm groups (config.model.groups).
+
+  __call__(features (B, fx, fy, C)) -> (logits (B, fx, fy), box_params (B, fx, fy, 6)).
+  """
+  hidden: int
+  groups: int = 8
+
+  @nn.compact
+  def __call__(self, features):
+    x = nn.Conv(self.hidden, (3, 3), padding="SAME", use_bias=False)(features)
+    x = nn.relu(nn.GroupNorm(num_groups=num_groups(self.groups, self.hidden))(x))
+    bias0 = float(-np.log((1 - PRIOR_PROBABILITY) / PRIOR_PROBABILITY))
+
+    def bias_init(key, shape, dtype=jnp.float32):
+      del key
+      return jnp.zeros(shape, dtype).at[0].set(bias0)
+
+    out = nn.Conv(7, (1, 1), bias_init=bias_init, name="out")(x)
+    return out[..., 0], out[..., 1:]
+
+
+# ------------------------------------------------------------------------------- box coding
+
+
+def encode_boxes(xy_m, yaw_rad, length_m, width_m, cell_centres_xy, *, cell_m):
+  """Boxes -> (..., 6) parameters relative to cells.
+
+  Args:
+    xy_m: (..., 2) box centres. yaw_rad, length_m, width_m: (...).
+    cell_centres_xy: (..., 2) centres of the cells the boxes are coded at (broadcast).
+    cell_m: the feature cell size (feature_grid.cell_m).
+  Returns:
+    (..., 6): dx, dy (in cells), log length, log width, cos yaw, sin yaw.
+  """
+  d = (xy_m - cell_centres_xy) / cell_m
+  return jnp.concatenate([
+      d, jnp.log(length_m)[..., None], jnp.log(width_m)[..., None],
+      jnp.cos(yaw_rad)[..., None], jnp.sin(yaw_rad)[..., None]], axis=-1)
+
+
+def decode_boxes(box_params, feature_grid: BevGrid):
+  """(..., fx, fy, 6) parameters -> boxes in the ego frame.
+
+  Returns:
+    xy (..., fx, fy, 2) metres, yaw (..., fx, fy) rad in (-pi, pi], length, width (...) m.
+  """
+  centres = jnp.asarray(feature_grid.cell_centres())
+  xy = centres + box_params[..., 0:2] * feature_grid.cell_m
+  length = jnp.exp(jnp.clip(box_params[..., 2], -LOG_SIZE_CLIP, LOG_SIZE_CLIP))
+  width = jnp.exp(jnp.clip(box_params[..., 3], -LOG_SIZE_CLIP, LOG_SIZE_CLIP))
+  yaw = jnp.arctan2(box_params[..., 5], box_params[..., 4])
+  return xy, yaw, length, width
+
+
+def pack_boxes(xy_m, yaw_rad, length_m, width_m):
+  """(..., 2), (...), (...), (...) -> (..., 5) boxes in BOX_COLUMNS order."""
+  return jnp.concatenate([xy_m, length_m[..., None], width_m[..., None], yaw_rad[..., None]], -1)
+
+
+# ---------------------------------------------------------------------------------- targets
+
+
+def detection_targets(actors, feature_grid: BevGrid):
+  """Classification and box targets on the feature grid (jittable).
+
+  A cell is positive when its centre lies inside a valid actor's box (the full box, no
+  shrinking), or when it is the cell containing a valid actor's centre (so that even a car
+  smaller than a feature cell gets one positive). A cell claimed by several actors takes the
+  one whose centre is nearest (in metres) to the cell centre; its box target encodes that
+  actor (`encode_boxes` relative to the cell centre).
+
+  Args:
+    actors: `ilvm_jax.types.Actors` with leading batch shape (B,), N padded actors
+      (uses xy_m, yaw_rad, length_m, width_m, valid).
+    feature_grid: the detection grid (fx, fy).
+  Returns:
+    cls_target (B, fx, fy) f32 in {0, 1}, box_target (B, fx, fy, 6) f32 (zeros at negatives),
+    positive (B, fx, fy) bool.
+  """
+  fx, fy = feature_grid.shape
+  valid = jnp.asarray(actors.valid)
+  # Sanitise padding (which may hold anything) before any arithmetic.
+  xy = jnp.where(valid[..., None], actors.xy_m, 0.0).astype(jnp.float32)     # (B, N, 2)
+  yaw = jnp.where(valid, actors.yaw_rad, 0.0).astype(jnp.float32)
+  length = jnp.where(valid, actors.length_m, 1.0).astype(jnp.float32)
+  width = jnp.where(valid, actors.width_m, 1.0).astype(jnp.float32)
+
+  centres = jnp.asarray(feature_grid.cell_centres()).reshape(-1, 2)          # (F, 2)
+  d = centres[None, :, None, :] - xy[:, None, :, :]                            # (B, F, N, 2)
+  c, s = jnp.cos(yaw)[:, None], jnp.sin(yaw)[:, None]                          # (B, 1, N)
+  lx = c * d[..., 0] + s * d[..., 1]
+  ly = -s * d[..., 0] + c * d[..., 1]
+  inside = (jnp.abs(lx) <= length[:, None] / 2) & (jnp.abs(ly) <= width[:, None] / 2)
+  # The cell that contains each actor's centre.
+  ij = jnp.floor(feature_grid.xy_to_ij(xy)).astype(jnp.int32)                 # (B, N, 2)
+  in_grid = (ij[..., 0] >= 0) & (ij[..., 0] < fx) & (ij[..., 1] >= 0) & (ij[..., 1] < fy)
+  centre_cell = jnp.where(in_grid, ij[..., 0] * fy + ij[..., 1], -1)           # (B, N)
+  is_centre = jnp.arange(fx * fy)[None, :, None] == centre_cell[:, None, :]    # (B, F, N)
+  claim = (inside | is_centre) & valid[:, None, :]
+  dist2 = jnp.where(claim, jnp.sum(d * d, -1), jnp.inf)
+  best = jnp.argmin(dist2, axis=-1)                                            # (B, F)
+  positive = jnp.any(claim, axis=-1)
+  take = lambda a: jnp.take_along_axis(a, best, axis=1)                        # (B, N) -> (B, F)
+  bxy = jnp.stack([take(xy[..., 0]), take(xy[..., 1])], -1)
+  box = encode_boxes(bxy, take(yaw), take(length), take(width), centres[None],
+                     cell_m=feature_grid.cell_m)
+  box = jnp.where(positive[..., None], box, 0.0)
+  b = xy.shape[0]
+  return (positive.astype(jnp.float32).reshape(b, fx, fy), box.reshape(b, fx, fy, 6),
+          positive.reshape(b, fx, fy))
+
+
+# ------------------------------------------------------------------------------ rotated IoU
+
+
+def _cross(a, b):
+  return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _pair_intersection(ca, cb, eps):
+  """Intersection area of convex CCW quads ca, cb (..., 4, 2), coordinates near the origin.
+
+  The intersection polygon's vertices are the corners of each box inside the other plus the
+  edge-edge crossings (at most 4 + 4 + 16 candidates, masked); they are sorted by angle around
+  their mean and summed with the shoelace formula (masked points repeat the first vertex,
+  contributing zero area).
+  """
+  def inside(p, quad):  # p (..., K, 2) inside quad (..., 4, 2) (CCW), with tolerance
+    e = jnp.roll(quad, -1, axis=-2) - quad                                    # (..., 4, 2)
+    rel = p[..., :, None, :] - quad[..., None, :, :]                          # (..., K, 4, 2)
+    cr = _cross(e[..., None, :, :], rel)
+    scale = jnp.sqrt(jnp.sum(e * e, -1))[..., None, :]
+    return jnp.all(cr >= -eps * scale, axis=-1)
+
+  a_in_b = inside(ca, cb)
+  b_in_a = inside(cb, ca)
+  # Edge crossings: edge i of a (p + t r), edge j of b (q + u s).
+  p = ca[..., :, None, :]
+  r = (jnp.roll(ca, -1, axis=-2) - ca)[..., :, None, :]
+  q = cb[..., None, :, :]
+  s = (jnp.roll(cb, -1, axis=-2) - cb)[..., None, :, :]
+  den = _cross(r, s)                                                          # (..., 4, 4)
+  ok_den = jnp.abs(den) > 1e-12
+  safe = jnp.where(ok_den, den, 1.0)
+  qp = q - p
+  t = _cross(qp, s) / safe
+  u = _cross(qp, r) / safe
+  hit = ok_den & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+  xpt = p + t[..., None] * r                                                  # (..., 4, 4, 2)
+  lead = xpt.shape[:-3]
+  pts = jnp.concatenate([ca, cb, xpt.reshape(lead + (16, 2))], axis=-2)       # (..., 24, 2)
+  mask = jnp.concatenate([a_in_b, b_in_a, hit.reshape(lead + (16,))], axis=-1)
+  m = mask.astype(pts.dtype)
+  count = jnp.sum(m, -1)
+  centre = jnp.sum(pts * m[..., None], -2) / jnp.maximum(count, 1.0)[..., None]
+  rel = pts - centre[..., None, :]
+  ang = jnp.where(mask, jnp.arctan2(rel[..., 1], rel[..., 0]), 10.0)          # masked last
+  order = jnp.argsort(ang, axis=-1)
+  rel = jnp.take_along_axis(rel, order[..., None], axis=-2)
+  msort = jnp.take_along_axis(mask, order, axis=-1)
+  rel = jnp.where(msort[..., None], rel, rel[..., :1, :])
+  area = 0.5 * jnp.sum(_cross(rel, jnp.roll(rel, -1, axis=-2)), -1)
+  return jnp.where(count >= 3, jnp.maximum(area, 0.0), 0.0)
+
+
+def rotated_iou_aligned(boxes_a, boxes_b, eps: float = 1e-6):
+  """IoU of corresponding rotated boxes, (..., 5) x (..., 5) -> (...) (BOX_COLUMNS order)."""
+  boxes_a, boxes_b = jnp.broadcast_arrays(jnp.asarray(boxes_a, jnp.float32),
+                                          jnp.asarray(boxes_b, jnp.float32))
+  origin = boxes_a[..., :2]  # work near the origin for float32 accuracy
+  ca = box_corners(boxes_a[..., :2] - origin, boxes_a[..., 4], boxes_a[..., 2], boxes_a[..., 3])
+  cb = box_corners(boxes_b[..., :2] - origin, boxes_b[..., 4], boxes_b[..., 2], boxes_b[..., 3])
+  inter = _pair_intersection(ca, cb, eps)
+  area_a = boxes_a[..., 2] * boxes_a[..., 3]
+  area_b = boxes_b[..., 2] * boxes_b[..., 3]
+  union = area_a + area_b - inter
+  return jnp.where(union > 0, inter / jnp.maximum(union, 1e-12), 0.0)
+
+
+def rotated_iou(boxes_a, boxes_b):
+  """Pairwise IoU of rotated boxes (jittable, exact for convex quads).
+
+  Args:
+    boxes_a: (N, 5), boxes_b: (M, 5) in BOX_COLUMNS order (x_m, y_m, length_m, width_m,
+      yaw_rad).
+  Returns:
+    (N, M) float32 IoU in [0, 1].
+  """
+  return rotated_iou_aligned(boxes_a[:, None, :], boxes_b[None, :, :])
+
+
+# ---------------------------------------------------------------------------------- NMS
+
+
+def nms(boxes, scores, iou_threshold: float, max_out: int, *, valid=None, top_k: int = 256):
+  """Greedy rotated non-maximum suppression with fixed shapes (jittable).
+
+  The `top_k` highest-scoring valid boxes are preselected; a box is kept if no kept box of
+  higher score overlaps it with IoU > `iou_threshold`.
+
+  Args:
+    boxes: (K, 5) BOX_COLUMNS. scores: (K,). valid: optional (K,) bool (invalid never kept).
+    iou_threshold, max_out: static. top_k: preselection size (min(top_k, K)).
+  Returns:
+    indices (max_out,) int32 into the K boxes, in decreasing score order (0 where invalid),
+    valid (max_out,) bool.
+  """
+  k_total = scores.shape[0]
+  k = min(int(top_k), k_total)
+  scores = jnp.asarray(scores, jnp.float32)
+  ok = jnp.ones((k_total,), bool) if valid is None else jnp.asarray(valid, bool)
+  ranked = jnp.where(ok, scores, -jnp.inf)
+  top_scores, top_idx = jax.lax.top_k(ranked, k)                             # sorted, desc
+  alive0 = top_scores > -jnp.inf
+  iou = rotated_iou(boxes[top_idx], boxes[top_idx])                           # (k, k)
+  later = jnp.arange(k)[None, :] > jnp.arange(k)[:, None]
+  suppresses = (iou > iou_threshold) & later
+
+  def body(i, alive):
+    return alive & ~(alive[i] & suppresses[i])
+
+  keep = jax.lax.fori_loop(0, k, body, alive0)
+  pos = jnp.nonzero(keep, size=max_out, fill_value=0)[0]
+  out_valid = jnp.arange(max_out) < jnp.sum(keep)
+  indices = jnp.where(out_valid, top_idx[pos], 0).astype(jnp.int32)
+  return indices, out_valid
+
+
+def detect(logits, box_params, feature_grid: BevGrid, *, max_detections: int, nms_iou: float,
+           score_threshold: float, top_k: int = 256):
+  """Head outputs -> detections after score thresholding and rotated NMS (jittable).
+
+  Args:
+    logits: (B, fx, fy). box_params: (B, fx, fy, 6).
+    feature_grid: the grid of the head's outputs.
+    max_detections (D), nms_iou, score_threshold (on sigmoid scores, kept if >=), top_k.
+  Returns:
+    dict of xy_m (B, D, 2), yaw_rad, length_m, width_m, score (B, D) and valid (B, D) bool,
+    sorted by decreasing score; invalid rows are zeros (length/width 1 m, so that boxes of
+    padding stay well defined).
+  """
+  b = logits.shape[0]
+  xy, yaw, length, width = decode_boxes(box_params, feature_grid)
+  xy, yaw = xy.reshape(b, -1, 2), yaw.reshape(b, -1)
+  length, width = length.reshape(b, -1), width.reshape(b, -1)
+  score = jax.nn.sigmoid(logits.reshape(b, -1))
+
+  def one(xy, yaw, length, width, score):
+    boxes = pack_boxes(xy, yaw, length, width)
+    idx, ok = nms(boxes, score, nms_iou, max_detections, valid=score >= score_threshold,
+                  top_k=top_k)
+    g = lambda a, fill: jnp.where(ok.reshape(ok.shape + (1,) * (a.ndim - 1)), a[idx], fill)
+    return dict(xy_m=g(xy, 0.0), yaw_rad=g(yaw, 0.0), length_m=g(length, 1.0),
+                width_m=g(width, 1.0), score=g(score, 0.0), valid=ok)
+
+  return jax.vmap(one)(xy, yaw, length, width, score)
+
+
+# ------------------------------------------------------------------------ recall threshold
+
+
+def recall_threshold(scores, is_true_positive, num_gt: int, recall: float) -> float:
+  """The highest score threshold whose detections (score >= threshold) reach `recall`.
+
+  Args:
+    scores: (K,) detection scores (numpy, any split pooled). is_true_positive: (K,) bool,
+      each detection matched to a distinct ground-truth box. num_gt: ground-truth count.
+    recall: target recall in (0, 1].
+  Returns:
+    The threshold (a score value). If the target recall is unreachable, the lowest score
+    (keep every detection: the maximum reachable recall); with num_gt == 0, +inf.
+  """
+  scores = np.asarray(scores, np.float64).reshape(-1)
+  tp = np.asarray(is_true_positive, bool).reshape(-1)
+  if scores.shape != tp.shape:
+    raise ValueError(f"recall_threshold: scores {scores.shape} and is_true_positive "
+                     f"{tp.shape} differ")
+  if num_gt <= 0:
+    return float("inf")
+  if scores.size == 0:
+    return float("inf")
+  order = np.argsort(-scores, kind="stable")
+  s, t = scores[order], tp[order]
+  rec = np.cumsum(t) / float(num_gt)
+  # Thresholds must not split tied scores: evaluate recall only at the last of a tie group.
+  last_of_tie = np.r_[s[1:] != s[:-1], True]
+  reached = np.nonzero((rec >= recall - 1e-12) & last_of_tie)[0]
+  if reached.size == 0:
+    return float(s[-1])
+  return float(s[reached[0]])

@@ -1,0 +1,175 @@
+"""Rotated RoI Align and the per-actor CNN (paper: "Actor Feature Extraction").
+
+For every actor a `(R, R)` grid of points is laid out in the actor's frame (its centre and
+heading): rows along the heading from `-behind_m` to `+ahead_m`, columns across it from
+`-side_m` (the actor's right) to `+side_m` (its left), one point at the centre of each of the
+R x R bins (one sample per bin: the paper's bins, 2 m at 40 x 40 over 80 m, are about the size
+of a feature cell, so RoI Align's multi-sample averaging is left out). Each point is read from
+the BEV feature map by bilinear interpolation between the four surrounding cell centres;
+cells outside the map read as zeros (so points within half a cell of the border blend towards
+zero, points further out are exactly zero).
+
+Gradients: `rotated_roi_align` has a custom VJP. The backward of a gather is a scatter-add,
+which on XLA CPU was measured at 30-40x the forward; the custom backward does ONE
+scatter-add of all four bilinear corners over flattened (batch, cell) indices, which halved
+it. Gradients flow to the features only: sampling positions (detections or ground-truth
+boxes) are treated as constants, their cotangents are zero. `rotated_roi_align_reference`
+is the same computation differentiated by plain autodiff (for tests and comparison).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from ilvm_jax.geometry import BevGrid
+from ilvm_jax.model.backbone import num_groups
+
+
+def roi_sample_points(xy_m, yaw_rad, *, behind_m: float, ahead_m: float, side_m: float,
+                      size: int):
+  """Sampling points of the RoI grids, in the frame of the feature map.
+
+  Args:
+    xy_m: (..., 2) actor centres, yaw_rad: (...) headings (ego frame).
+  Returns:
+    (..., R, R, 2) points in metres; [r, c] is at `-behind + (r + 0.5) * (behind + ahead) / R`
+    along the heading and `-side + (c + 0.5) * 2 side / R` across it (towards the left).
+  """
+  u = -behind_m + (jnp.arange(size, dtype=jnp.float32) + 0.5) * (behind_m + ahead_m) / size
+  v = -side_m + (jnp.arange(size, dtype=jnp.float32) + 0.5) * (2 * side_m) / size
+  uu, vv = jnp.meshgrid(u, v, indexing="ij")                                   # (R, R)
+  c = jnp.cos(yaw_rad)[..., None, None]
+  s = jnp.sin(yaw_rad)[..., None, None]
+  x = xy_m[..., 0, None, None] + c * uu - s * vv
+  y = xy_m[..., 1, None, None] + s * uu + c * vv
+  return jnp.stack([x, y], -1)
+
+
+def _bilinear_corners(points, grid: BevGrid):
+  """(B, P, 2) metres -> flat cell indices (B, P, 4) int32 and weights (B, P, 4) f32.
+
+  Corners outside the map get weight 0 (and a clipped, valid index).
+  """
+  fx, fy = grid.shape
+  ij = grid.xy_to_ij(points) - 0.5     # array-index coordinates: cell centres at integers
+  i0 = jnp.floor(ij[..., 0])
+  j0 = jnp.floor(ij[..., 1])
+  wi1 = ij[..., 0] - i0
+  wj1 = ij[..., 1] - j0
+  idx, wts = [], []
+  for di, wi in ((0, 1 - wi1), (1, wi1)):
+    for dj, wj in ((0, 1 - wj1), (1, wj1)):
+      ii = (i0 + di).astype(jnp.int32)
+      jj = (j0 + dj).astype(jnp.int32)
+      inb = (ii >= 0) & (ii < fx) & (jj >= 0) & (jj < fy)
+      idx.append(jnp.clip(ii, 0, fx - 1) * fy + jnp.clip(jj, 0, fy - 1))
+      wts.append(jnp.where(inb, wi * wj, 0.0))
+  return jnp.stack(idx, -1), jnp.stack(wts, -1)
+
+
+def _gather(features_flat, idx, w):
+  """(B, F, C), (B, P, 4), (B, P, 4) -> (B, P, C): sum_k w_k * features[b, idx_k]."""
+  b, p, _ = idx.shape
+  g = jax.vmap(lambda f, i: f[i])(features_flat, idx.reshape(b, p * 4))       # (B, P*4, C)
+  return jnp.einsum("bpkc,bpk->bpc", g.reshape(b, p, 4, -1), w)
+
+
+@jax.custom_vjp
+def _gather_custom(features_flat, idx, w):
+  return _gather(features_flat, idx, w)
+
+
+def _gather_fwd(features_flat, idx, w):
+  return _gather(features_flat, idx, w), (idx, w, features_flat.shape)
+
+
+def _gather_bwd(res, g):
+  idx, w, shape = res
+  b, f, c = shape
+  p = idx.shape[1]
+  flat = (idx + (jnp.arange(b, dtype=idx.dtype) * f)[:, None, None]).reshape(-1)  # (B*P*4,)
+  vals = (g[:, :, None, :] * w[..., None]).reshape(-1, c)                         # (B*P*4, C)
+  d_feat = jax.ops.segment_sum(vals, flat, num_segments=b * f).reshape(b, f, c)
+  del p
+  return d_feat.astype(g.dtype), None, None
+
+
+_gather_custom.defvjp(_gather_fwd, _gather_bwd)
+
+
+def _roi_align(gather, features, grid, xy_m, yaw_rad, valid, behind_m, ahead_m, side_m, size):
+  b, fx, fy, c = features.shape
+  if (fx, fy) != grid.shape:
+    raise ValueError(f"rotated_roi_align: features grid {(fx, fy)} differs from "
+                     f"feature_grid.shape {grid.shape} (check model strides and data.cell_m)")
+  n = xy_m.shape[1]
+  if valid is not None:  # padding may hold anything (NaN): sanitise before any arithmetic
+    xy_m = jnp.where(valid[..., None], xy_m, 0.0)
+    yaw_rad = jnp.where(valid, yaw_rad, 0.0)
+  xy_m = jax.lax.stop_gradient(jnp.asarray(xy_m, jnp.float32))
+  yaw_rad = jax.lax.stop_gradient(jnp.asarray(yaw_rad, jnp.float32))
+  pts = roi_sample_points(xy_m, yaw_rad, behind_m=behind_m, ahead_m=ahead_m, side_m=side_m,
+                          size=size)                                          # (B, N, R, R, 2)
+  idx, w = _bilinear_corners(pts.reshape(b, n * size * size, 2), grid)
+  if valid is not None:
+    w = w * jnp.repeat(valid.astype(w.dtype), size * size, axis=1)[..., None]
+  out = gather(features.reshape(b, fx * fy, c), idx, w)
+  return out.reshape(b, n, size, size, c)
+
+
+def rotated_roi_align(features, feature_grid: BevGrid, xy_m, yaw_rad, *, valid=None,
+                      behind_m: float = 10.0, ahead_m: float = 70.0, side_m: float = 40.0,
+                      size: int = 40):
+  """Bilinear rotated RoI Align in each actor's frame (custom VJP, see module docstring).
+
+  Args:
+    features: (B, fx, fy, C) on `feature_grid`.
+    xy_m: (B, N, 2) actor centres, yaw_rad: (B, N) headings (ego frame); not differentiated.
+    valid: optional (B, N) bool; padded actors get all-zero features (and may hold NaN).
+    behind_m, ahead_m, side_m, size (R): the region and resolution
+      (config.model.roi_behind_m / roi_ahead_m / roi_side_m / roi_size).
+  Returns:
+    (B, N, R, R, C): [b, n, r, c] is `features` at the r-th point along actor n's heading
+    (from -behind to +ahead) and the c-th across (from -side, its right, to +side).
+  """
+  return _roi_align(_gather_custom, features, feature_grid, xy_m, yaw_rad, valid,
+                    behind_m, ahead_m, side_m, size)
+
+
+def rotated_roi_align_reference(features, feature_grid: BevGrid, xy_m, yaw_rad, *, valid=None,
+                                behind_m: float = 10.0, ahead_m: float = 70.0,
+                                side_m: float = 40.0, size: int = 40):
+  """`rotated_roi_align` differentiated by plain autodiff of the gather (for tests)."""
+  return _roi_align(_gather, features, feature_grid, xy_m, yaw_rad, valid,
+                    behind_m, ahead_m, side_m, size)
+
+
+class ActorCNN(nn.Module):
+  """Per-actor CNN: 4 down-sampling convs (3x3, stride 2, dilation 2, GroupNorm, ReLU),
+  spatial max-pool, then Dense to `feature_dim` (the paper's 512-d x_n; the final Dense is
+  ours (*) so that the width is free of the last conv's filters).
+
+  Attributes:
+    filters: conv widths (config.model.actor_cnn_filters). feature_dim:
+      config.model.actor_feature_dim. groups: config.model.groups.
+
+  __call__(roi (B, N, R, R, C)) -> (B, N, feature_dim).
+  """
+  filters: Sequence[int]
+  feature_dim: int
+  groups: int = 8
+
+  @nn.compact
+  def __call__(self, roi):
+    b, n, r1, r2, c = roi.shape
+    x = roi.reshape(b * n, r1, r2, c)
+    for k, f in enumerate(self.filters):
+      x = nn.Conv(f, (3, 3), strides=(2, 2), kernel_dilation=(2, 2), padding="SAME",
+                  use_bias=False, name=f"conv{k}")(x)
+      x = nn.relu(nn.GroupNorm(num_groups=num_groups(self.groups, f), name=f"gn{k}")(x))
+    x = jnp.max(x, axis=(1, 2))
+    x = nn.Dense(self.feature_dim, name="out")(x)
+    return x.reshape(b, n, self.feature_dim)

@@ -1,0 +1,396 @@
+"""Training: state, optimiser, a pure jitted train step, and the loop with checkpoints.
+
+    state, metrics = train_step(state, batch, model=model, config=config)   # pure
+    final = train_and_evaluate(config, workdir)                             # the loop
+
+Loop (`train_and_evaluate`)
+---------------------------
+* Data: the SUMO dataset at `config.data.data_dir` is generated once (`ensure_dataset`) unless
+  the directory already holds scenes. Batches are `SceneDataset.batch(step)`, a pure function
+  of (seed, step), so a resumed run sees exactly the batches it would have seen.
+* Checkpoints: an orbax `CheckpointManager` in `WORKDIR/checkpoints`, saving every
+  `train.checkpoint_every` steps and at the end, keeping `train.keep_checkpoints`. When a
+  checkpoint exists the latest one is restored (against the abstract state, so optax states
+  come back as their named tuples) and the run continues from its step: a killed run resumes
+  by itself and ends with the same parameters, bitwise on CPU, as an uninterrupted one.
+* Logging: every `train.log_every` steps one JSON object per line to `WORKDIR/metrics.jsonl`
+  (step, loss, every loss term, beta, KL, gradient / parameter / update norms, steps_per_s),
+  and a tqdm progress bar on stderr.
+* Health: a non-finite loss or gradient stops the run with `NonFiniteError` naming the step
+  and the offending terms; the non-finite state is never saved, the last good checkpoint stays.
+* At the end the mean loss terms on the val split are printed and returned.
+* Compilation cache: XLA executables are cached on disk under `train.compilation_cache_dir`
+  (default `~/.cache/ilvm_jax/jax_cache`, every compilation cached: min compile time 0 s);
+  an empty string disables it. Restarts and repeated test runs then skip most compilation.
+
+Parallelism
+-----------
+Data parallel with `jax.sharding`: a 1-D `Mesh` over all devices with axis 'data'; the batch is
+sharded along its leading axis (`NamedSharding(mesh, P('data'))`), parameters and optimiser
+state are replicated, and XLA inserts the gradient all-reduce. The same code runs on one CPU,
+on `XLA_FLAGS=--xla_force_host_platform_device_count=2`, and on accelerators;
+`train.batch_size` must be divisible by the device count. Multi-host: set
+`train.distributed=True` to call `jax.distributed.initialize()` first (cluster settings from the
+environment, as `jax.distributed` documents); every process then computes the same global batch
+(it is a pure function of the step) and contributes the shards of its local devices
+(`jax.make_array_from_callback`), so single- and multi-host share one code path. Only process 0
+writes metrics.jsonl and shows the progress bar.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from ilvm_jax import losses, schedules
+from ilvm_jax.geometry import BevGrid
+
+# Downsampling of the detection feature grid relative to the input BEV grid (the backbone's
+# 4x multi-resolution output; see model/backbone.py).
+FEATURE_DOWNSAMPLE = 4
+
+
+class NonFiniteError(FloatingPointError):
+  """A NaN / inf loss or gradient; the message names the step and the terms."""
+
+
+@struct.dataclass
+class TrainState:
+  """Everything a step needs, as one pytree (donated to the jitted step).
+
+  Attributes:
+    step: () int32, number of completed optimiser steps.
+    params: the model's 'params' collection.
+    opt_state: the optax state of `make_optimizer`.
+    rng: (2,) uint32 base key; step s uses `jax.random.fold_in(rng, s)`.
+  """
+  step: jax.Array
+  params: Any
+  opt_state: Any
+  rng: jax.Array
+
+
+def make_optimizer(train_config) -> optax.GradientTransformation:
+  """Adam (no weight decay, as in the paper) after global-norm gradient clipping.
+
+  Reads train.learning_rate (constant; paper 1.25e-5 on GPUs) and train.grad_clip_norm
+  (<= 0 disables clipping; the paper is silent on clipping).
+  """
+  lr = float(train_config.learning_rate)
+  if not lr > 0:
+    raise ValueError(f"config key 'train.learning_rate' must be positive, got {lr}")
+  clip = float(train_config.grad_clip_norm)
+  parts = [optax.clip_by_global_norm(clip)] if clip > 0 else []
+  return optax.chain(*parts, optax.adam(lr))
+
+
+def feature_grid(data_config) -> BevGrid:
+  """The detection grid: the input BEV grid down-sampled by FEATURE_DOWNSAMPLE."""
+  return BevGrid(float(data_config.length_m), float(data_config.width_m),
+                 float(data_config.cell_m)).downsampled(FEATURE_DOWNSAMPLE)
+
+
+def compute_loss(params, batch, key, *, model, config, beta):
+  """(loss, terms) of the model on a batch, latents sampled with `key`."""
+  from ilvm_jax.model.detection import detection_targets
+  outputs = model.apply({"params": params}, batch, rngs={"latent": key})
+  cls_t, box_t, pos = detection_targets(batch.actors, feature_grid(config.data))
+  return losses.ilvm_loss_from_config(outputs, cls_t, box_t, pos, beta=beta,
+                                      train_config=config.train)
+
+
+def train_step(state: TrainState, batch, *, model, config):
+  """One optimiser step (pure; jit it with `make_train_step`).
+
+  Args:
+    state: TrainState.
+    batch: a batched `Scene` (jax arrays, leading axis B).
+    model: the flax module; config: the full ConfigDict.
+  Returns:
+    (new_state, metrics): metrics are scalars: 'loss' and every loss term, 'beta', 'kl',
+    'grad_norm' (before clipping), 'param_norm' (after the update), 'update_norm', and
+    'finite' (1.0 when the loss and gradient are finite).
+  """
+  beta = schedules.make_beta_schedule(config.train)(state.step)
+  key = jax.random.fold_in(state.rng, state.step)
+  grad_fn = jax.value_and_grad(
+      functools.partial(compute_loss, model=model, config=config, beta=beta), has_aux=True)
+  (loss, terms), grads = grad_fn(state.params, batch, key)
+  tx = make_optimizer(config.train)
+  updates, opt_state = tx.update(grads, state.opt_state, state.params)
+  params = optax.apply_updates(state.params, updates)
+  grad_norm = optax.tree.norm(grads)
+  metrics = dict(terms)
+  metrics.update(grad_norm=grad_norm, param_norm=optax.tree.norm(params),
+                 update_norm=optax.tree.norm(updates),
+                 finite=(jnp.isfinite(loss) & jnp.isfinite(grad_norm)).astype(jnp.float32))
+  new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
+  return new_state, metrics
+
+
+def make_train_step(model, config):
+  """`train_step` jitted with the state donated: `(state, batch) -> (state, metrics)`."""
+  return jax.jit(functools.partial(train_step, model=model, config=config), donate_argnums=0)
+
+
+def make_eval_step(model, config):
+  """Jitted `(params, batch, key, beta) -> terms` (posterior latents, no gradient)."""
+  def eval_step(params, batch, key, beta):
+    return compute_loss(params, batch, key, model=model, config=config, beta=beta)[1]
+  return jax.jit(eval_step)
+
+
+def nonfinite_terms(metrics: dict) -> list[str]:
+  """Names of the metrics that are NaN / inf (loss terms first, then gradient norms)."""
+  order = ["loss", "det", "det_cls", "det_reg", "forecast", "huber", "kl", "grad_norm",
+           "update_norm", "param_norm"]
+  names = [k for k in order if k in metrics] + sorted(k for k in metrics if k not in order)
+  return [k for k in names if k != "finite" and not np.all(np.isfinite(np.asarray(metrics[k])))]
+
+
+def check_finite(metrics: dict, step: int) -> None:
+  """Raises NonFiniteError naming the step and the non-finite terms."""
+  bad = nonfinite_terms(metrics)
+  if bad:
+    raise NonFiniteError(
+        f"non-finite value at step {step}: {', '.join(bad)} "
+        f"(values: {', '.join(f'{k}={float(np.asarray(metrics[k]))}' for k in bad)}); "
+        "stopping, the last good checkpoint is kept")
+
+
+# ------------------------------------------------------------------------------ sharding
+
+
+def make_mesh() -> Mesh:
+  """1-D mesh over all (global) devices, axis 'data'."""
+  return Mesh(np.array(jax.devices()), ("data",))
+
+
+def check_batch_size(batch_size: int, num_devices: int) -> None:
+  if batch_size % num_devices:
+    raise ValueError(f"config key 'train.batch_size' ({batch_size}) must be divisible by the "
+                     f"number of devices ({num_devices})")
+
+
+def shard_batch(batch, mesh: Mesh):
+  """Host (numpy) global batch -> global jax arrays sharded along axis 0 on 'data'."""
+  sharding = NamedSharding(mesh, P("data"))
+
+  def put(x):
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+  return jax.tree.map(put, batch)
+
+
+def replicate(tree, mesh: Mesh):
+  return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+# ------------------------------------------------------------------------------ setup
+
+
+def setup_compilation_cache(cache_dir: str) -> str | None:
+  """Turns on the persistent XLA compilation cache at `cache_dir` ("" or None: off)."""
+  if not cache_dir:
+    return None
+  path = os.path.abspath(os.path.expanduser(cache_dir))
+  os.makedirs(path, exist_ok=True)
+  jax.config.update("jax_compilation_cache_dir", path)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+  return path
+
+
+def _has_scenes(data_dir: str) -> bool:
+  return os.path.isdir(data_dir) and any(
+      f.endswith(".npz") for _, _, fs in os.walk(data_dir) for f in fs)
+
+
+def prepare_data(config) -> str:
+  """The dataset directory: used as is when it holds scenes, else generated once."""
+  d = config.data.data_dir
+  if _has_scenes(d):
+    return d
+  from ilvm_jax.data.generate import ensure_dataset
+  return ensure_dataset(config.data)
+
+
+def build_model(config):
+  from ilvm_jax.model.ilvm import ILVM
+  return ILVM(config.model, config.data)
+
+
+def init_state(model, config, example_batch) -> TrainState:
+  """Fresh TrainState from config.seed (params from an example batch)."""
+  key = jax.random.PRNGKey(int(config.seed))
+  k_params, k_latent, k_train = jax.random.split(key, 3)
+  variables = jax.jit(model.init)({"params": k_params, "latent": k_latent}, example_batch)
+  params = variables["params"]
+  opt_state = make_optimizer(config.train).init(params)
+  return TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=opt_state,
+                    rng=k_train)
+
+
+def checkpoint_manager(workdir: str, train_config):
+  import orbax.checkpoint as ocp
+  options = ocp.CheckpointManagerOptions(max_to_keep=int(train_config.keep_checkpoints),
+                                         create=True)
+  return ocp.CheckpointManager(os.path.abspath(os.path.join(workdir, "checkpoints")),
+                               options=options)
+
+
+def restore_or_init(mngr, state: TrainState) -> TrainState:
+  """The latest checkpoint restored into `state`'s structure / shardings, or `state`."""
+  import orbax.checkpoint as ocp
+  step = mngr.latest_step()
+  if step is None:
+    return state
+  abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
+  return mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+
+
+def load_params(workdir: str, config, step: int | None = None):
+  """Parameters of a checkpoint in WORKDIR/checkpoints (latest when `step` is None)."""
+  import orbax.checkpoint as ocp
+  mngr = checkpoint_manager(workdir, config.train)
+  step = mngr.latest_step() if step is None else step
+  if step is None:
+    raise FileNotFoundError(f"no checkpoint under {os.path.join(workdir, 'checkpoints')}")
+  restored = mngr.restore(step, args=ocp.args.StandardRestore())
+  mngr.close()
+  return restored["params"]
+
+
+def validate_train_config(config) -> None:
+  t = config.train
+  for key in ("batch_size", "num_steps", "log_every", "checkpoint_every", "keep_checkpoints"):
+    v = t[key]
+    if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+      raise ValueError(f"config key 'train.{key}' must be a positive int, got {v!r}")
+
+
+# ------------------------------------------------------------------------------ loop
+
+
+def _scalars(metrics: dict) -> dict:
+  return {k: float(np.asarray(v)) for k, v in jax.device_get(metrics).items()}
+
+
+def evaluate_split(model, config, params, data_dir: str, split: str, mesh: Mesh,
+                   beta: float) -> dict:
+  """Mean loss terms over the batches of a split (posterior latents, fixed key).
+
+  Every batch has weight 1 (each is `train.batch_size` scenes); at most train.val_batches
+  batches (-1: all). Returns {} when the split is empty.
+  """
+  from ilvm_jax.data import loader
+  paths = loader.scenes_for_split(data_dir, split, config.data)
+  if not paths:
+    return {}
+  bs = int(config.train.batch_size)
+  ds = loader.SceneDataset(paths, config.data, bs, int(config.seed), shuffle=False)
+  n = max(1, -(-len(paths) // bs))
+  limit = int(config.train.get("val_batches", -1))
+  if limit >= 0:
+    n = min(n, limit)
+  eval_step = make_eval_step(model, config)
+  key = jax.random.PRNGKey(int(config.seed) + 1)
+  sums: dict[str, float] = {}
+  for i in range(n):
+    terms = _scalars(eval_step(params, shard_batch(ds.batch(i), mesh),
+                               jax.random.fold_in(key, i), jnp.float32(beta)))
+    for k, v in terms.items():
+      sums[k] = sums.get(k, 0.0) + v
+  return {k: v / n for k, v in sums.items()}
+
+
+def train_and_evaluate(config, workdir: str) -> dict:
+  """Trains `config` in `workdir` (resuming from its checkpoints) and validates.
+
+  Returns:
+    {'step': final step, 'train': last logged train metrics, 'val': mean val loss terms}.
+  """
+  from tqdm import tqdm
+
+  from ilvm_jax.data import loader
+
+  if config.train.get("distributed", False):
+    jax.distributed.initialize()
+  validate_train_config(config)
+  setup_compilation_cache(config.train.get("compilation_cache_dir", ""))
+  mesh = make_mesh()
+  check_batch_size(int(config.train.batch_size), mesh.size)
+  is_main = jax.process_index() == 0
+  os.makedirs(workdir, exist_ok=True)
+
+  data_dir = prepare_data(config)
+  train_paths = loader.scenes_for_split(data_dir, "train", config.data)
+  if not train_paths:
+    raise ValueError(f"no training scenes in {data_dir} (config key 'data.data_dir')")
+  ds = loader.SceneDataset(train_paths, config.data, int(config.train.batch_size),
+                           int(config.seed), shuffle=True)
+
+  model = build_model(config)
+  first = shard_batch(ds.batch(0), mesh)
+  state = replicate(init_state(model, config, first), mesh)
+  mngr = checkpoint_manager(workdir, config.train)
+  state = restore_or_init(mngr, state)
+  start = int(jax.device_get(state.step))
+  num_steps = int(config.train.num_steps)
+  step_fn = make_train_step(model, config)
+  log_every = int(config.train.log_every)
+  ckpt_every = int(config.train.checkpoint_every)
+  metrics_path = os.path.join(workdir, "metrics.jsonl")
+
+  last: dict = {}
+  bar = tqdm(total=num_steps, initial=start, desc="train", unit="step", disable=not is_main,
+             file=sys.stderr, dynamic_ncols=True)
+  t_log, s_log = time.perf_counter(), start
+  try:
+    for step in range(start, num_steps):
+      batch = first if step == 0 else shard_batch(ds.batch(step), mesh)
+      state, metrics = step_fn(state, batch)
+      done = step + 1
+      if float(jax.device_get(metrics["finite"])) != 1.0:
+        check_finite(jax.device_get(metrics), done)
+      bar.update(1)
+      if done % log_every == 0 or done == num_steps:
+        now = time.perf_counter()
+        last = _scalars(metrics)
+        last.pop("finite", None)
+        record = {"step": done, **last, "steps_per_s": (done - s_log) / max(now - t_log, 1e-9)}
+        t_log, s_log = now, done
+        bar.set_postfix(loss=f"{last['loss']:.4g}")
+        if is_main:
+          with open(metrics_path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+      if done % ckpt_every == 0 or done == num_steps:
+        mngr.save(done, args=_save_args(state))
+  finally:
+    bar.close()
+    mngr.wait_until_finished()
+    mngr.close()
+
+  final_step = int(jax.device_get(state.step))
+  beta = float(schedules.make_beta_schedule(config.train)(final_step))
+  val = evaluate_split(model, config, state.params, data_dir, "val", mesh, beta)
+  if is_main:
+    summary = ", ".join(f"{k}={v:.4g}" for k, v in val.items()
+                        if not k.startswith("num_")) or "(empty val split)"
+    print(f"validation at step {final_step}: {summary}", flush=True)
+  return {"step": final_step, "train": last, "val": val}
+
+
+def _save_args(state):
+  import orbax.checkpoint as ocp
+  return ocp.args.StandardSave(state)

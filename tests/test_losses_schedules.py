@@ -1,0 +1,206 @@
+"""Losses and schedules on hand-computed small cases."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import default as default_config
+from ilvm_jax import losses, schedules
+
+
+# ----------------------------------------------------------------------------- Huber / BCE
+def test_smooth_l1_values():
+  x = jnp.array([0.0, 0.5, -0.5, 1.0, 2.0, -3.0])
+  np.testing.assert_allclose(losses.smooth_l1(x, 1.0), [0, 0.125, 0.125, 0.5, 1.5, 2.5], rtol=1e-6)
+  # delta = 2: quadratic up to 2, then 2 * (|x| - 1).
+  np.testing.assert_allclose(losses.smooth_l1(jnp.array([1.0, 3.0]), 2.0), [0.5, 4.0], rtol=1e-6)
+
+
+def test_sigmoid_bce_matches_formula():
+  z = jnp.array([-30.0, -2.0, 0.0, 1.5, 40.0])
+  y = jnp.array([0.0, 1.0, 1.0, 0.0, 1.0])
+  p = 1 / (1 + np.exp(-np.asarray(z, np.float64)))
+  ref = -(y * np.log(np.clip(p, 1e-300, 1)) + (1 - y) * np.log(np.clip(1 - p, 1e-300, 1)))
+  np.testing.assert_allclose(losses.sigmoid_bce(z, y), ref, rtol=1e-5, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- KL
+def test_kl_equal_gaussians_is_zero():
+  mu = jax.random.normal(jax.random.PRNGKey(0), (3, 5))
+  sigma = jnp.exp(jax.random.normal(jax.random.PRNGKey(1), (3, 5)))
+  np.testing.assert_allclose(losses.gaussian_kl(mu, sigma, mu, sigma), 0.0, atol=1e-5)
+
+
+def test_kl_known_value():
+  # 1-D: KL(N(1, 2^2) || N(0, 1)) = log(1/2) + (4 + 1) / 2 - 1/2 = 2 - log 2.
+  kl = losses.gaussian_kl(jnp.array([1.0]), jnp.array([2.0]), jnp.array([0.0]), jnp.array([1.0]))
+  np.testing.assert_allclose(kl, 2 - math.log(2), rtol=1e-6)
+  # Summed over dims: two copies of the same dimension give twice the value.
+  kl2 = losses.gaussian_kl(jnp.array([1.0, 1.0]), jnp.array([2.0, 2.0]), jnp.zeros(2), jnp.ones(2))
+  np.testing.assert_allclose(kl2, 2 * (2 - math.log(2)), rtol=1e-6)
+
+
+# ----------------------------------------------------------------------------- forecasting
+def _fc_inputs(b=2, n=3, t=4, d=2):
+  traj = jnp.zeros((b, n, t, 2))
+  target = jnp.zeros((b, n, t, 2))
+  target_valid = jnp.ones((b, n, t), bool)
+  actor_valid = jnp.ones((b, n), bool)
+  g = jnp.zeros((b, n, d)), jnp.ones((b, n, d))
+  return traj, target, target_valid, actor_valid, g[0], g[1], g[0], g[1]
+
+
+def test_forecast_huber_hand_computed():
+  traj, target, tv, av, pm, ps, qm, qs = _fc_inputs(b=1, n=2, t=2)
+  # Actor 0: errors (0.5, 0) and (2, 0) -> 0.125 + 1.5; actor 1 invalid with garbage.
+  traj = traj.at[0, 0, 0, 0].set(0.5).at[0, 0, 1, 0].set(2.0)
+  traj = traj.at[0, 1].set(1e6)
+  av = av.at[0, 1].set(False)
+  loss, terms = losses.forecast_loss(traj, target, tv, av, pm, ps, qm, qs, beta=0.1,
+                                     huber_delta=1.0)
+  np.testing.assert_allclose(terms["huber"], 1.625, rtol=1e-6)  # one valid actor
+  np.testing.assert_allclose(terms["kl"], 0.0, atol=1e-7)
+  assert float(terms["num_actors"]) == 1
+  # Invalid waypoint excluded; mean over the (two) valid actors.
+  av = av.at[0, 1].set(True)
+  traj = traj.at[0, 1].set(0.0)
+  tv = tv.at[0, 0, 1].set(False)
+  _, terms = losses.forecast_loss(traj, target, tv, av, pm, ps, qm, qs, beta=0.1, huber_delta=1.0)
+  np.testing.assert_allclose(terms["huber"], 0.125 / 2, rtol=1e-6)
+
+
+def test_forecast_kl_weighted_by_beta_and_masked():
+  traj, target, tv, av, pm, ps, qm, qs = _fc_inputs(b=1, n=2, t=2, d=1)
+  qm = qm.at[0, 0, 0].set(1.0)
+  qs = qs.at[0, 0, 0].set(2.0)
+  # Padded actor with a zero sigma and NaN mean must not matter.
+  qs = qs.at[0, 1, 0].set(0.0)
+  qm = qm.at[0, 1, 0].set(jnp.nan)
+  av = av.at[0, 1].set(False)
+  loss, terms = losses.forecast_loss(traj, target, tv, av, pm, ps, qm, qs, beta=0.5,
+                                     huber_delta=1.0)
+  np.testing.assert_allclose(terms["kl"], 2 - math.log(2), rtol=1e-6)
+  np.testing.assert_allclose(loss, 0.5 * (2 - math.log(2)), rtol=1e-6)
+
+
+def test_padding_never_reaches_gradients_and_zero_actors_is_finite():
+  traj, target, tv, av, pm, ps, qm, qs = _fc_inputs(b=1, n=2, t=2)
+  target = target.at[0, 1].set(jnp.nan)
+  ps = ps.at[0, 1].set(0.0)
+
+  def f(traj, qs, av):
+    return losses.forecast_loss(traj, target, tv, av, pm, ps, qm, qs, beta=1.0, huber_delta=1.0)[0]
+
+  av1 = av.at[0, 1].set(False)
+  l, (g_traj, g_qs) = jax.value_and_grad(f, argnums=(0, 1))(traj, qs, av1)
+  assert np.isfinite(l)
+  assert np.all(np.isfinite(g_traj)) and np.all(np.isfinite(g_qs))
+  assert np.all(np.asarray(g_traj[0, 1]) == 0)
+  l0, (g0, _) = jax.value_and_grad(f, argnums=(0, 1))(traj, qs, jnp.zeros_like(av))
+  assert float(l0) == 0.0 and np.all(np.asarray(g0) == 0)
+
+
+# ----------------------------------------------------------------------------- detection
+def _det_case(positives, m=40, seed=0):
+  rng = np.random.default_rng(seed)
+  logits = jnp.asarray(rng.normal(size=(1, m, 1)), jnp.float32)
+  box = jnp.asarray(rng.normal(size=(1, m, 1, 6)), jnp.float32)
+  pos = np.zeros((1, m, 1), bool)
+  pos[0, positives, 0] = True
+  return logits, box, jnp.asarray(pos, jnp.float32), jnp.zeros((1, m, 1, 6)), jnp.asarray(pos)
+
+
+def test_hard_negative_count_and_hardest_selected():
+  logits, box, cls_t, box_t, pos = _det_case([3, 7])
+  score = jnp.asarray(np.random.default_rng(1).normal(size=(1, 40)))
+  neg = ~pos.reshape(1, -1)
+  sel = losses.hard_negative_mask(score, neg, jnp.array([6]))
+  assert int(sel.sum()) == 6 and not bool((sel & ~neg).any())
+  s = np.array(score[0])
+  s[~np.asarray(neg[0])] = -np.inf
+  np.testing.assert_array_equal(np.sort(np.argsort(-s)[:6]), np.flatnonzero(np.asarray(sel[0])))
+
+  _, terms = losses.detection_loss(logits, box, cls_t, box_t, pos, alpha=0.1, neg_ratio=3,
+                                   min_negatives=2)
+  assert float(terms["num_positives"]) == 2 and float(terms["num_negatives"]) == 6
+  # No positives -> the minimum count; more than available -> all negatives.
+  logits, box, cls_t, box_t, pos = _det_case([])
+  _, terms = losses.detection_loss(logits, box, cls_t, box_t, pos, alpha=0.1, min_negatives=5)
+  assert float(terms["num_negatives"]) == 5
+  _, terms = losses.detection_loss(logits, box, cls_t, box_t, pos, alpha=0.1, min_negatives=500)
+  assert float(terms["num_negatives"]) == 40
+
+
+def test_detection_loss_hand_computed():
+  # 4 cells: one positive (logit 0), negatives with logits -2, 1, 3; 1:1 ratio -> picks logit 3.
+  logits = jnp.array([0.0, -2.0, 1.0, 3.0]).reshape(1, 4, 1)
+  pos = jnp.array([True, False, False, False]).reshape(1, 4, 1)
+  box = jnp.zeros((1, 4, 1, 6)).at[0, 0, 0, 0].set(2.0).at[0, 1, 0, :].set(100.0)
+  box_t = jnp.zeros((1, 4, 1, 6))
+  loss, terms = losses.detection_loss(logits, box, pos.astype(jnp.float32), box_t, pos,
+                                      alpha=0.1, neg_ratio=1, min_negatives=0)
+  cls = (math.log(2) + math.log1p(math.exp(3.0))) / 2
+  np.testing.assert_allclose(terms["det_cls"], cls, rtol=1e-6)
+  np.testing.assert_allclose(terms["det_reg"], 1.5, rtol=1e-6)  # only the positive's params
+  np.testing.assert_allclose(loss, cls + 0.1 * 1.5, rtol=1e-6)
+
+
+def test_total_loss_combination_and_jit():
+  b, fx, fy, n, t, d = 2, 6, 5, 3, 4, 2
+  k = jax.random.split(jax.random.PRNGKey(0), 6)
+  outputs = {
+      "det_logits": jax.random.normal(k[0], (b, fx, fy)),
+      "det_box_params": jax.random.normal(k[1], (b, fx, fy, 6)),
+      "traj": jax.random.normal(k[2], (b, n, t, 2)),
+      "target": jax.random.normal(k[3], (b, n, t, 2)),
+      "target_valid": jnp.ones((b, n, t), bool),
+      "actor_valid": jnp.array([[True, True, False], [False, False, False]]),
+      "prior_mu": jnp.zeros((b, n, d)), "prior_sigma": jnp.ones((b, n, d)),
+      "post_mu": jax.random.normal(k[4], (b, n, d)), "post_sigma": jnp.ones((b, n, d)) * 0.5,
+  }
+  pos = jax.random.uniform(k[5], (b, fx, fy)) > 0.8
+  args = (outputs, pos.astype(jnp.float32), jnp.zeros((b, fx, fy, 6)), pos)
+  cfg = default_config.get_config().train
+  loss, terms = losses.ilvm_loss_from_config(*args, beta=0.05, train_config=cfg)
+  np.testing.assert_allclose(terms["forecast"], terms["huber"] + 0.05 * terms["kl"], rtol=1e-6)
+  np.testing.assert_allclose(terms["det"], terms["det_cls"] + cfg.alpha * terms["det_reg"], rtol=1e-6)
+  np.testing.assert_allclose(loss, terms["det"] + cfg.lam * terms["forecast"], rtol=1e-6)
+  jl, _ = jax.jit(lambda *a: losses.ilvm_loss_from_config(*a, beta=0.05, train_config=cfg))(*args)
+  np.testing.assert_allclose(jl, loss, rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------- schedules
+def test_cyclic_beta_boundaries():
+  f = lambda s: float(schedules.cyclic_beta(s, beta_max=0.05, cycle_steps=10_000,
+                                            warmup_steps=40_000))
+  assert f(0) == 0.0
+  np.testing.assert_allclose(f(2_500), 0.025, rtol=1e-6)
+  np.testing.assert_allclose(f(5_000), 0.05, rtol=1e-6)
+  np.testing.assert_allclose(f(9_999), 0.05, rtol=1e-6)
+  assert f(10_000) == 0.0 and f(30_000) == 0.0  # start of cycles 2 and 4
+  np.testing.assert_allclose(f(39_999), 0.05, rtol=1e-6)
+  np.testing.assert_allclose(f(40_000), 0.05, rtol=1e-6)  # warm-up over: constant
+  np.testing.assert_allclose(f(50_000), 0.05, rtol=1e-6)
+  np.testing.assert_allclose(f(1_000_000), 0.05, rtol=1e-6)
+  # Monotone within a cycle, vectorised over steps, jittable.
+  steps = jnp.arange(0, 10_000, 100)
+  b = jax.jit(lambda s: schedules.cyclic_beta(s, beta_max=1.0, cycle_steps=10_000,
+                                              warmup_steps=40_000, ramp_fraction=0.25))(steps)
+  assert b.shape == steps.shape and np.all(np.diff(np.asarray(b)) >= 0)
+  np.testing.assert_allclose(b[25], 1.0)  # step 2500 = end of a 25% ramp
+  np.testing.assert_allclose(b[10], 0.4, rtol=1e-6)
+
+
+def test_beta_schedule_from_config():
+  t = default_config.get_config().train
+  t.beta, t.beta_cycle_steps, t.beta_warmup_steps = 0.2, 4, 8
+  sched = schedules.make_beta_schedule(t)
+  np.testing.assert_allclose([float(sched(s)) for s in range(10)],
+                             [0, 0.1, 0.2, 0.2, 0, 0.1, 0.2, 0.2, 0.2, 0.2], rtol=1e-6)
+  t.beta_warmup_steps = 0
+  assert float(schedules.make_beta_schedule(t)(0)) == pytest.approx(0.2)
+  t.beta_warmup_steps, t.beta_cycle_steps = 8, 0
+  with pytest.raises(ValueError, match="train.beta_cycle_steps"):
+    schedules.make_beta_schedule(t)

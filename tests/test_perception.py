@@ -1,0 +1,376 @@
+"""Tests of the perception half: backbone, detection (coding, targets, IoU, NMS), RoI Align."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import shapely.geometry
+from hypothesis import given, settings, strategies as st
+
+from configs import paper as paper_config
+from configs import test as test_config
+from ilvm_jax.geometry import BevGrid, box_corners
+from ilvm_jax.model import backbone as bb
+from ilvm_jax.model import detection as det
+from ilvm_jax.model import roi
+from ilvm_jax.types import Actors
+
+CFG = test_config.get_config()
+
+
+def _grid(cfg=CFG):
+  return BevGrid(cfg.data.length_m, cfg.data.width_m, cfg.data.cell_m)
+
+
+def _lidar_channels(cfg):
+  return cfg.data.lidar.num_sweeps * int(round(cfg.data.height_m / cfg.data.height_bin_m))
+
+
+# ------------------------------------------------------------------------------- backbone
+
+
+def test_backbone_output_shape_test_config():
+  grid = _grid()
+  nx, ny = grid.shape
+  key = jax.random.key(0)
+  lidar = (jax.random.uniform(key, (2, nx, ny, _lidar_channels(CFG))) > 0.9).astype(jnp.float32)
+  hd = jax.random.uniform(jax.random.key(1), (2, nx, ny, 13))
+  model = bb.Backbone(CFG.model)
+  params = model.init(key, lidar, hd)
+  out = jax.jit(model.apply)(params, lidar, hd)
+  assert out.shape == (2,) + bb.feature_grid(grid).shape + (CFG.model.header_filters,)
+  assert bool(jnp.all(jnp.isfinite(out)))
+  # Examples in a batch are independent (GroupNorm normalises per example).
+  out0 = model.apply(params, lidar[:1], hd[:1])
+  np.testing.assert_allclose(out0[0], out[0], atol=1e-4)
+
+
+def test_backbone_pads_grids_not_divisible_by_8_and_rejects_bad_grids():
+  model = bb.Backbone(CFG.model)
+  x, m = jnp.zeros((1, 36, 20, 3)), jnp.zeros((1, 36, 20, 2))   # 36, 20: multiples of 4, not 8
+  out, _ = jax.eval_shape(lambda: (lambda p: (model.apply(p, x, m), p))(
+      model.init(jax.random.key(0), x, m)))
+  assert out.shape == (1, 9, 5, CFG.model.header_filters)
+  with pytest.raises(ValueError, match="data.cell_m"):
+    model.init(jax.random.key(0), jnp.zeros((1, 34, 20, 3)), jnp.zeros((1, 34, 20, 2)))
+
+
+def test_paper_config_builds():
+  cfg = paper_config.get_config()
+  grid = _grid(cfg)
+  nx, ny = grid.shape
+  assert (nx, ny) == (720, 400)
+  model = bb.Backbone(cfg.model)
+  lidar = jax.ShapeDtypeStruct((1, nx, ny, _lidar_channels(cfg)), jnp.float32)
+  hd = jax.ShapeDtypeStruct((1, nx, ny, 13), jnp.float32)
+  params = jax.eval_shape(model.init, jax.random.key(0), lidar, hd)
+  out = jax.eval_shape(model.apply, params, lidar, hd)
+  assert out.shape == (1, 180, 100, 256)
+  assert sum(p.size for p in jax.tree.leaves(params)) > 5_000_000
+
+
+def test_num_groups_divides():
+  for g, c in ((8, 96), (32, 250), (4, 6), (8, 3), (32, 13)):
+    k = bb.num_groups(g, c)
+    assert 1 <= k <= min(g, c) and c % k == 0
+
+
+# ------------------------------------------------------------------------------- box coding
+
+
+@settings(max_examples=40, deadline=None)
+@given(x=st.floats(-70, 70), y=st.floats(-38, 38), yaw=st.floats(-3.1, 3.1),
+       length=st.floats(0.5, 20.0), width=st.floats(0.5, 4.0))
+def test_decode_inverts_encode(x, y, yaw, length, width):
+  grid = bb.feature_grid(_grid())
+  centres = jnp.asarray(grid.cell_centres())
+  fx, fy = grid.shape
+  xy = jnp.broadcast_to(jnp.array([x, y], jnp.float32), (1, fx, fy, 2))
+  full = lambda v: jnp.full((1, fx, fy), v, jnp.float32)
+  params = det.encode_boxes(xy, full(yaw), full(length), full(width), centres,
+                            cell_m=grid.cell_m)
+  dxy, dyaw, dl, dw = det.decode_boxes(params, grid)
+  np.testing.assert_allclose(dxy, xy, atol=1e-4)
+  np.testing.assert_allclose(np.asarray(dl), length, rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(dw), width, rtol=1e-5)
+  err = (np.asarray(dyaw) - yaw + np.pi) % (2 * np.pi) - np.pi
+  np.testing.assert_allclose(err, 0.0, atol=1e-5)
+
+
+# ------------------------------------------------------------------------------ rotated IoU
+
+
+def _shapely_iou(a, b):
+  pa = shapely.geometry.Polygon(np.asarray(box_corners(a[:2], a[4], a[2], a[3]), np.float64))
+  pb = shapely.geometry.Polygon(np.asarray(box_corners(b[:2], b[4], b[2], b[3]), np.float64))
+  inter = pa.intersection(pb).area
+  return inter / (pa.area + pb.area - inter)
+
+
+def _random_boxes(rng, n, spread):
+  return np.stack([rng.uniform(-spread, spread, n), rng.uniform(-spread, spread, n),
+                   rng.uniform(0.5, 8.0, n), rng.uniform(0.5, 4.0, n),
+                   rng.uniform(-np.pi, np.pi, n)], -1)
+
+
+_iou = jax.jit(det.rotated_iou)
+
+
+def test_rotated_iou_matches_shapely_on_random_boxes():
+  rng = np.random.default_rng(0)
+  a = _random_boxes(rng, 40, 4.0)
+  b = _random_boxes(rng, 30, 4.0)
+  b[:5] = a[:5] + np.array([0.3, -0.2, 0.0, 0.0, 0.4])  # plenty of heavy overlaps
+  b[5:8] = a[5:8] * np.array([1, 1, 1, 1, 0]) + np.array([0, 0, 0, 0, math.pi / 2])
+  got = np.asarray(_iou(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)))
+  want = np.array([[_shapely_iou(p, q) for q in b] for p in a])
+  assert (want > 0.05).sum() > 30  # the test exercises real overlaps
+  np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(0, 1), min_size=10, max_size=10))
+def test_rotated_iou_matches_shapely_hypothesis(u):
+  a = np.array([u[0] * 60 - 30, u[1] * 60 - 30, 0.5 + 6 * u[2], 0.5 + 3 * u[3],
+                (u[4] - 0.5) * 2 * np.pi])
+  b = np.array([a[0] + (u[5] - 0.5) * 6, a[1] + (u[6] - 0.5) * 6, 0.5 + 6 * u[7],
+                0.5 + 3 * u[8], (u[9] - 0.5) * 2 * np.pi])
+  got = float(_iou(jnp.asarray(a[None], jnp.float32), jnp.asarray(b[None], jnp.float32))[0, 0])
+  assert abs(got - _shapely_iou(a, b)) < 1e-5
+
+
+def test_rotated_iou_symmetric_identity_and_far():
+  rng = np.random.default_rng(1)
+  a = jnp.asarray(_random_boxes(rng, 25, 3.0), jnp.float32)
+  m = np.asarray(_iou(a, a))
+  np.testing.assert_allclose(m, m.T, atol=1e-6)
+  np.testing.assert_allclose(np.diag(m), 1.0, atol=1e-5)
+  far = a.at[:, 0].add(100.0)
+  np.testing.assert_array_equal(np.asarray(_iou(a, far)), 0.0)
+  # Axis-aligned boxes with a known overlap: two 4x2 boxes shifted by 2 m along x -> 1/3.
+  p = jnp.array([[0.0, 0.0, 4.0, 2.0, 0.0]])
+  q = jnp.array([[2.0, 0.0, 4.0, 2.0, 0.0]])
+  np.testing.assert_allclose(np.asarray(_iou(p, q)), [[1 / 3]], atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------- NMS
+
+
+def test_nms_keeps_higher_of_overlapping_and_both_distant():
+  boxes = jnp.array([[0.0, 0.0, 4.5, 2.0, 0.0],      # overlaps box 1, lower score
+                     [0.3, 0.1, 4.5, 2.0, 0.1],
+                     [30.0, 10.0, 4.5, 2.0, 1.0],    # far away
+                     [-30.0, 0.0, 4.5, 2.0, 0.0]])   # far, but invalid
+  scores = jnp.array([0.6, 0.9, 0.5, 0.99])
+  valid = jnp.array([True, True, True, False])
+  idx, ok = jax.jit(lambda b, s, v: det.nms(b, s, 0.1, 3, valid=v, top_k=4))(boxes, scores, valid)
+  assert list(np.asarray(ok)) == [True, True, False]
+  assert list(np.asarray(idx)[:2]) == [1, 2]
+  # Without the overlap partner both are kept, in score order.
+  idx, ok = det.nms(boxes[jnp.array([0, 2])], scores[jnp.array([0, 2])], 0.1, 2)
+  assert list(np.asarray(idx)) == [0, 1] and bool(ok.all())
+
+
+def test_nms_top_k_preselection():
+  boxes = jnp.stack([jnp.arange(10.0) * 10, jnp.zeros(10), jnp.full(10, 4.0), jnp.full(10, 2.0),
+                     jnp.zeros(10)], -1)
+  scores = jnp.arange(10.0)
+  idx, ok = det.nms(boxes, scores, 0.1, 5, top_k=3)
+  assert list(np.asarray(idx)[np.asarray(ok)]) == [9, 8, 7]
+
+
+# -------------------------------------------------------------------------------- targets
+
+
+def _actors(xy, yaw, length, width, valid):
+  b, n = valid.shape
+  z = np.zeros((b, n), np.float32)
+  return Actors(
+      xy_m=np.asarray(xy, np.float32), yaw_rad=np.asarray(yaw, np.float32),
+      length_m=np.asarray(length, np.float32), width_m=np.asarray(width, np.float32),
+      speed_mps=z, class_id=np.zeros((b, n), np.int32), track_id=np.zeros((b, n), np.int32),
+      valid=np.asarray(valid, bool),
+      past_xy_m=np.zeros((b, n, 2, 2), np.float32), past_yaw_rad=np.zeros((b, n, 2), np.float32),
+      past_valid=np.ones((b, n, 2), bool), future_xy_m=np.zeros((b, n, 3, 2), np.float32),
+      future_yaw_rad=np.zeros((b, n, 3), np.float32), future_valid=np.ones((b, n, 3), bool))
+
+
+def test_detection_targets_positive_cells_inside_boxes():
+  grid = bb.feature_grid(_grid())   # 4 m cells in the test config
+  xy = [[[0.3, 0.7], [20.0, -10.0], [-40.0, 15.0], [np.nan, np.nan]],
+        [[5.0, 5.0], [5.0, 5.0], [0.0, 0.0], [0.0, 0.0]]]
+  yaw = [[0.4, 1.2, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]]
+  length = [[16.0, 2.0, 12.0, 4.0], [4.0, 4.0, 4.0, 4.0]]   # actor 1: smaller than a cell
+  width = [[6.0, 1.0, 3.0, 2.0], [2.0, 2.0, 2.0, 2.0]]
+  valid = np.array([[True, True, True, False], [False, False, False, False]])
+  actors = _actors(xy, yaw, length, width, valid)
+  cls, box, pos = jax.jit(det.detection_targets, static_argnums=1)(actors, grid)
+  cls2, _, _ = det.detection_targets(actors, grid)
+  np.testing.assert_array_equal(np.asarray(cls), np.asarray(cls2))
+  fx, fy = grid.shape
+  assert cls.shape == (2, fx, fy) and box.shape == (2, fx, fy, 6) and pos.dtype == jnp.bool_
+  pos, box = np.asarray(pos), np.asarray(box)
+  assert not pos[1].any()                                    # no valid actors, no positives
+  np.testing.assert_array_equal(np.asarray(cls), pos.astype(np.float32))
+  assert np.isfinite(box).all()
+  centres = grid.cell_centres()
+  dxy, dyaw, dl, dw = (np.asarray(a) for a in det.decode_boxes(jnp.asarray(box), grid))
+  counts = np.zeros(3, int)
+  for i, j in zip(*np.nonzero(pos[0])):
+    # The decoded target is one of the valid actors, and the cell is inside it or holds its
+    # centre.
+    k = int(np.argmin(np.sum((np.asarray(xy[0][:3]) - dxy[0, i, j]) ** 2, -1)))
+    np.testing.assert_allclose(dxy[0, i, j], xy[0][k], atol=1e-4)
+    np.testing.assert_allclose([dl[0, i, j], dw[0, i, j]], [length[0][k], width[0][k]], rtol=1e-5)
+    c, s = np.cos(yaw[0][k]), np.sin(yaw[0][k])
+    d = centres[i, j] - np.asarray(xy[0][k])
+    lx, ly = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+    in_box = abs(lx) <= length[0][k] / 2 + 1e-4 and abs(ly) <= width[0][k] / 2 + 1e-4
+    holds_centre = np.all(np.abs(d) <= grid.cell_m / 2 + 1e-4)
+    assert in_box or holds_centre
+    counts[k] += 1
+  assert (counts >= 1).all()            # even the 2 x 1 m actor on 4 m cells
+  assert counts[0] >= 4                 # the 16 x 6 m one covers several cells
+  # Every cell centre inside a valid box is positive.
+  for k in range(3):
+    c, s = np.cos(yaw[0][k]), np.sin(yaw[0][k])
+    d = centres - np.asarray(xy[0][k])
+    lx, ly = c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
+    inside = (np.abs(lx) < length[0][k] / 2 - 1e-3) & (np.abs(ly) < width[0][k] / 2 - 1e-3)
+    assert pos[0][inside].all()
+
+
+def test_detect_recovers_encoded_boxes():
+  grid = bb.feature_grid(_grid())
+  fx, fy = grid.shape
+  centres = jnp.asarray(grid.cell_centres())
+  true_xy = np.array([[10.2, 3.1], [-20.5, -8.0], [40.0, 20.0]], np.float32)
+  true_yaw = np.array([0.3, -2.0, 1.5], np.float32)
+  cells = np.floor(np.asarray(grid.xy_to_ij(true_xy))).astype(int)
+  params = jnp.zeros((1, fx, fy, 6)).at[..., 4].set(1.0)
+  logits = jnp.full((1, fx, fy), -8.0)
+  for k, (i, j) in enumerate(cells):
+    p = det.encode_boxes(jnp.asarray(true_xy[k]), jnp.asarray(true_yaw[k]), jnp.asarray(4.5),
+                         jnp.asarray(2.0), centres[i, j], cell_m=grid.cell_m)
+    params = params.at[0, i, j].set(p)
+    logits = logits.at[0, i, j].set(3.0 - k)
+  # A duplicate of box 0 next to it with a lower score: removed by NMS.
+  i, j = cells[0]
+  p = det.encode_boxes(jnp.asarray(true_xy[0] + [0.5, 0.0]), jnp.asarray(0.3), jnp.asarray(4.5),
+                       jnp.asarray(2.0), centres[i + 1, j], cell_m=grid.cell_m)
+  params = params.at[0, i + 1, j].set(p)
+  logits = logits.at[0, i + 1, j].set(0.5)
+  fn = jax.jit(lambda lg, bp: det.detect(lg, bp, grid, max_detections=5, nms_iou=0.1,
+                                         score_threshold=0.1, top_k=16))
+  out = fn(logits, params)
+  assert out["xy_m"].shape == (1, 5, 2) and out["valid"].shape == (1, 5)
+  assert list(np.asarray(out["valid"][0])) == [True, True, True, False, False]
+  np.testing.assert_allclose(np.asarray(out["xy_m"][0, :3]), true_xy, atol=1e-4)
+  np.testing.assert_allclose(np.asarray(out["yaw_rad"][0, :3]), true_yaw, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(out["score"][0, :3]),
+                             jax.nn.sigmoid(jnp.array([3.0, 2.0, 1.0])), rtol=1e-6)
+
+
+def test_recall_threshold():
+  scores = np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4])
+  tp = np.array([True, False, True, True, False, True])
+  assert det.recall_threshold(scores, tp, 5, 0.6) == 0.6     # 3 of 5 at >= 0.6
+  assert det.recall_threshold(scores, tp, 5, 0.2) == 0.9
+  assert det.recall_threshold(scores, tp, 5, 0.9) == 0.4     # unreachable: keep everything
+  assert det.recall_threshold(scores, tp, 0, 0.9) == float("inf")
+  # Ties are not split: both 0.7 detections come in together.
+  assert det.recall_threshold([0.9, 0.7, 0.7], [False, True, False], 1, 1.0) == 0.7
+
+
+# ----------------------------------------------------------------------------- RoI Align
+
+
+FGRID = BevGrid(144.0, 80.0, 4.0)   # (36, 20) feature cells
+
+
+def _coord_features():
+  c = jnp.asarray(FGRID.cell_centres())                       # (fx, fy, 2): x, y coordinates
+  return jnp.concatenate([c, jnp.ones(c.shape[:-1] + (1,))], -1)[None]   # (1, fx, fy, 3)
+
+
+def test_roi_constant_map_gives_constant_features_inside():
+  feats = jnp.full((1,) + FGRID.shape + (2,), 3.5)
+  xy = jnp.array([[[0.0, 0.0], [20.0, 5.0]]])
+  yaw = jnp.array([[0.7, -2.0]])
+  out = roi.rotated_roi_align(feats, FGRID, xy, yaw, behind_m=10, ahead_m=20, side_m=10, size=8)
+  assert out.shape == (1, 2, 8, 8, 2)
+  np.testing.assert_allclose(np.asarray(out), 3.5, rtol=1e-6)
+
+
+@pytest.mark.parametrize("yaw", [0.0, math.pi / 2])
+def test_roi_samples_coordinate_pattern_in_actor_frame(yaw):
+  x0, y0 = 6.0, -4.0
+  out = roi.rotated_roi_align(_coord_features(), FGRID, jnp.array([[[x0, y0]]]),
+                              jnp.array([[yaw]]), behind_m=10, ahead_m=30, side_m=10, size=4)
+  out = np.asarray(out[0, 0])                                 # (R, R, 3)
+  u = -10 + (np.arange(4) + 0.5) * 10.0                       # along the heading
+  v = -10 + (np.arange(4) + 0.5) * 5.0                        # across, right to left
+  if yaw == 0.0:   # rows run along +x, columns along +y
+    want_x = x0 + u[:, None] + 0 * v[None]
+    want_y = y0 + 0 * u[:, None] + v[None]
+  else:            # heading +y: rows run along +y, columns (towards the left) along -x
+    want_x = x0 - v[None] + 0 * u[:, None]
+    want_y = y0 + u[:, None] + 0 * v[None]
+  np.testing.assert_allclose(out[..., 0], want_x, atol=1e-4)
+  np.testing.assert_allclose(out[..., 1], want_y, atol=1e-4)
+
+
+def test_roi_zero_outside_map_and_padding():
+  feats = jnp.ones((1,) + FGRID.shape + (1,))
+  xy = jnp.array([[[500.0, 0.0], [np.nan, np.nan], [0.0, 0.0]]])
+  yaw = jnp.array([[0.0, np.nan, 0.0]])
+  valid = jnp.array([[True, False, True]])
+  out = np.asarray(roi.rotated_roi_align(feats, FGRID, xy, yaw, valid=valid, size=8))
+  assert np.isfinite(out).all()
+  np.testing.assert_array_equal(out[0, :2], 0.0)
+  # Default region (10 m behind, 70 ahead, 40 each side) at the ego runs off the map ahead.
+  assert out[0, 2].max() == 1.0 and out[0, 2].min() == 0.0
+
+
+def test_roi_gradients_custom_vjp_equal_autodiff_and_jit():
+  key = jax.random.key(3)
+  feats = jax.random.normal(key, (2,) + FGRID.shape + (5,))
+  xy = jax.random.uniform(jax.random.key(4), (2, 3, 2), minval=-30, maxval=30)
+  yaw = jax.random.uniform(jax.random.key(5), (2, 3), minval=-3, maxval=3)
+  valid = jnp.array([[True, True, False], [True, False, True]])
+  w = jax.random.normal(jax.random.key(6), (2, 3, 8, 8, 5))
+
+  def loss(fn):
+    return lambda f: jnp.sum(w * fn(f, FGRID, xy, yaw, valid=valid, size=8) ** 2)
+
+  g_custom = jax.grad(loss(roi.rotated_roi_align))(feats)
+  g_ref = jax.grad(loss(roi.rotated_roi_align_reference))(feats)
+  g_jit = jax.jit(jax.grad(loss(roi.rotated_roi_align)))(feats)
+  assert float(jnp.abs(g_custom).sum()) > 0                # gradients reach the feature map
+  assert float(jnp.abs(g_custom).max()) > 0 and not np.all(np.asarray(g_custom) != 0)
+  np.testing.assert_allclose(np.asarray(g_custom), np.asarray(g_ref), rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(g_jit), np.asarray(g_ref), rtol=1e-5, atol=1e-5)
+  f_jit = jax.jit(lambda f: roi.rotated_roi_align(f, FGRID, xy, yaw, valid=valid, size=8))(feats)
+  f_eager = roi.rotated_roi_align(feats, FGRID, xy, yaw, valid=valid, size=8)
+  np.testing.assert_allclose(np.asarray(f_jit), np.asarray(f_eager), atol=1e-5)
+  # Positions are constants for the custom VJP.
+  gxy = jax.grad(lambda p: jnp.sum(roi.rotated_roi_align(feats, FGRID, p, yaw, size=8)))(xy)
+  np.testing.assert_array_equal(np.asarray(gxy), 0.0)
+
+
+def test_actor_cnn_shape():
+  m = CFG.model
+  x = jnp.ones((2, 3, m.roi_size, m.roi_size, CFG.model.header_filters))
+  cnn = roi.ActorCNN(tuple(m.actor_cnn_filters), m.actor_feature_dim, m.groups)
+  params = cnn.init(jax.random.key(0), x)
+  out = cnn.apply(params, x)
+  assert out.shape == (2, 3, m.actor_feature_dim) and bool(jnp.all(jnp.isfinite(out)))
+
+
+def test_detection_head_shapes():
+  head = det.DetectionHead(CFG.model.det_hidden, CFG.model.groups)
+  x = jnp.ones((2, 9, 5, 16))
+  params = head.init(jax.random.key(0), x)
+  logits, box = head.apply(params, x)
+  assert logits.shape == (2, 9, 5) and box.shape == (2, 9, 5, 6)
