@@ -4,7 +4,8 @@ The paper's data are real cities; SUMO networks have no buildings, so we add the
 choice) to give the LiDAR realistic occluders and returns beside the road:
 
 1. the right-of-way (every lane of every kind, crossings, walking areas and junction
-   shapes; `hdmap.road_geometries`) is unioned and grown by `setback_m`;
+   shapes; `hdmap.road_geometries`) is unioned, closed morphologically by `close_m` (fills
+   medians) and grown by `setback_m`;
 2. its complement inside the network's bounding box (grown by `margin_m`) splits into block
    polygons;
 3. each block is covered recursively: when its minimum rotated rectangle fits inside it and
@@ -103,7 +104,8 @@ def _cover(poly, rng, out, depth, p):
 def buildings_from_net(net, rng, *, setback_m: float = 3.0, margin_m: float = 0.0,
                        max_side_m: float = 40.0, min_side_m: float = 5.0,
                        min_area_m2: float = 40.0, gap_m: tuple[float, float] = (2.0, 6.0),
-                       height_m: tuple[float, float] = (4.0, 30.0)) -> np.ndarray:
+                       height_m: tuple[float, float] = (4.0, 30.0),
+                       close_m: float = 4.0) -> np.ndarray:
   """Building boxes filling the blocks between the roads of a SUMO network.
 
   Args:
@@ -115,6 +117,7 @@ def buildings_from_net(net, rng, *, setback_m: float = 3.0, margin_m: float = 0.
     min_side_m, min_area_m2: smaller pieces are left empty.
     gap_m: (low, high) alley width between subdivided buildings.
     height_m: (low, high) uniform building height.
+    close_m: gaps in the right-of-way narrower than 2 (setback_m + close_m) stay empty.
   Returns:
     (K, 7) float32 boxes [x_m, y_m, yaw_rad, length_m, width_m, z_bottom_m (= 0), height_m]
     in world (net) coordinates; yaw in [-pi/2, pi/2) along the long side.
@@ -129,7 +132,9 @@ def buildings_from_net(net, rng, *, setback_m: float = 3.0, margin_m: float = 0.
   road = shapely.union_all(hdmap.road_geometries(net))
   if road.is_empty:
     return np.zeros((0, 7), np.float32)
-  clear = road.buffer(setback_m, quad_segs=4)
+  # Closing (grow by setback + close, shrink by close) also fills lane-free medians that
+  # SUMO leaves between opposite directions where turn lanes open.
+  clear = road.buffer(setback_m + close_m, quad_segs=4).buffer(-close_m, quad_segs=4)
   (x0, y0), (x1, y1) = net.getBBoxXY()
   area = shapely.box(x0 - margin_m, y0 - margin_m, x1 + margin_m, y1 + margin_m)
   blocks = _parts(area.difference(clear))

@@ -19,7 +19,9 @@ lights" without saying how), 16 in all:
  0 drivable         vehicle lanes (normal and internal) + junction shapes of every node, minus
                     walking areas (sidewalk corners inside junction shapes).
  1 road             the full right-of-way: every lane of every kind (vehicle, bike, bus,
-                    sidewalk, crossing, walking area) + junction shapes.
+                    sidewalk, crossing, walking area) + junction shapes (lane polygons, not
+                    edge outlines: lane-free medians SUMO leaves where turn lanes open are
+                    not road).
  2 intersection     junction shapes of nodes with >= 3 road arms (edge directions more than
                     20 deg apart) or a traffic light; plain splits / bends are not intersections.
  3 lane_straight    vehicle lanes that are not dedicated turn lanes (shared / through lanes).

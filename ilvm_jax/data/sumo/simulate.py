@@ -11,8 +11,14 @@ SUMO settings (beyond the net, routes and `--seed`):
   hundreds of metres in a track).
 
 Recording: the simulation runs `warmup_s` unrecorded, then records `S = round(duration_s /
-step_s)` states at t = warmup_s, warmup_s + step_s, ... Vehicle positions, angles and
+step_s)` states at t = warmup_s + step_s, warmup_s + 2 step_s, ... Front-bumper positions and
 speeds come from libsumo variable subscriptions (one per vehicle, made at insertion).
+
+Pose: SUMO gives the front bumper and an angle (deg clockwise from north) that jumps by up to
+~40 deg when a vehicle leaves a junction. The heading is instead taken as the direction from
+the rear bumper, placed on the front bumper's own past path one vehicle length (of arc
+length) behind, to the front; the box centre is L/2 behind the front along that heading
+(`ilvm_jax.geometry.sumo_to_centre`), see `body_pose`. On straight lanes this is SUMO's pose.
 
 Traffic-light codes (`tls_state`), per controlled incoming (non-internal) lane: a lane
 controls several links (one per turn); its code is the most permissive of its links':
@@ -223,15 +229,10 @@ def simulate(net_file: str, route_file: str, *, step_s: float = 0.1, warmup_s: f
     _, length, _, _, angle0 = static[vid]
     path = np.asarray(fronts[vid], np.float64)          # (n, 2), last = last recorded step
     c, y = body_pose(path, angle0, length)
-    ks = np.arange(first[vid], first[vid] + path.shape[0])
-    keep = ks < num_steps
-    idx = np.nonzero(keep)[0][-(int(keep.sum())):]      # rows of path that were recorded
-    rows = np.arange(path.shape[0])[keep] if False else None
-    del idx, rows
-    # The path spans insertion .. last step; its tail of recorded steps ends at the last step.
-    n_rec = sum(1 for frame in speeds if vid in frame)
-    kk = np.array([k for k in range(first[vid], num_steps) if vid in speeds[k]])
-    assert kk.shape[0] == n_rec
+    # A vehicle is in the network from insertion to arrival without gaps (no teleports), so
+    # its recorded steps are first[vid] ... and they are the last rows of its path.
+    n_rec = sum(1 for frame in speeds[first[vid]:] if vid in frame)
+    kk = first[vid] + np.arange(n_rec)
     xy[kk, i] = c[-n_rec:]
     yaw[kk, i] = y[-n_rec:]
     speed[kk, i] = [speeds[k][vid] for k in kk]

@@ -2,7 +2,7 @@
 
 `generate_routes` draws trips with SUMO's `randomTrips.py` (one trip every
 `insertion_period_s`, fringe edges weighted x5, trips >= 200 m, checked for connectivity by
-duarouter via `--validate`) and writes one self-contained route file: the fleet's vTypes, a
+duarouter via `--validate`, as a passenger car) and writes one self-contained route file: the fleet's vTypes, a
 vTypeDistribution `fleet` and the trips, all of type `fleet`. SUMO draws each vehicle's
 concrete vType from the distribution at insertion (seeded by the simulation's `--seed`) and
 routes it then, with that vType's vehicle class, so buses may use bus lanes and cars avoid
@@ -118,8 +118,12 @@ def generate_routes(net_file: str, seed: int, out_dir: str, *, duration_s: float
   fleet_file, trips_file = base + ".fleet.add.xml", base + ".trips.xml"
   tmp_routes = base + ".validate.rou.xml"
   route_file = base + ".rou.xml"
+  # Validation routes every trip as a passenger car: cars are the most restricted members of
+  # the fleet (bus lanes admit buses only; vans / trucks may use every car lane), so a trip
+  # valid for a car is valid for whichever vType SUMO draws at insertion.
   with open(fleet_file, "w", encoding="utf-8") as f:
-    f.write(f"<additional>\n{fleet_xml()}\n</additional>\n")
+    f.write(f'<additional>\n    <vType id="{FLEET_DISTRIBUTION_ID}" vClass="passenger"/>\n'
+            '</additional>\n')
   cmd = [sys.executable, os.path.join(sumo_home(), "tools", "randomTrips.py"),
          "--net-file", os.path.abspath(net_file), "--additional-files", fleet_file,
          "--output-trip-file", trips_file, "--route-file", tmp_routes,

@@ -1,0 +1,201 @@
+"""The assembled ILVM (Casas et al. 2020): perception -> actor features -> latent model.
+
+    lidar, map --Backbone--> BEV features (B, nx/4, ny/4, F) --DetectionHead--> detections
+    features, boxes --rotated RoI Align + ActorCNN--> x (B, N, actor_feature_dim)
+    x, boxes --Prior--> p(Z|X);  x, Y_gt, boxes --Encoder--> q(Z|X,Y)   (training only)
+    x, Z, boxes --Decoder (deterministic)--> Y (B, N, T, 2) waypoints in each actor's frame
+
+Training (`ILVM.__call__`) pools actor features at the GROUND-TRUTH boxes and decodes one
+posterior latent per scene drawn with the 'latent' rng stream; inference pools them at
+detected boxes (`ILVM.actor_features` with detection poses) and draws S scene samples from
+the prior with `sample_scenes`, which starts from the actor features, so perception runs
+once however large S is (Alg. 2).
+
+`model_config` / `data_config` are `config.model` / `config.data` (a ConfigDict is frozen to
+a FrozenConfigDict on construction, so the module compares and hashes by value and can be a
+static jit argument across re-creations).
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from ilvm_jax.geometry import BevGrid
+from ilvm_jax.model import backbone as backbone_lib
+from ilvm_jax.model.detection import DetectionHead
+from ilvm_jax.model.latent import Decoder, Encoder, Prior, ego_to_actor, sample_diag_gaussian
+from ilvm_jax.model.roi import ActorCNN, rotated_roi_align
+
+
+def bev_grid(data_config) -> BevGrid:
+  """The input BEV grid of `config.data` (length_m, width_m, cell_m)."""
+  return BevGrid(float(data_config.length_m), float(data_config.width_m),
+                 float(data_config.cell_m))
+
+
+class ILVM(nn.Module):
+  """Joint perception and scene-consistent forecasting.
+
+  Attributes:
+    model_config: `config.model` (backbone, detection, RoI, actor CNN, SIM / latent sizes).
+    data_config: `config.data` (BEV grid: length_m, width_m, cell_m; num_future).
+  """
+  model_config: Any
+  data_config: Any
+
+  def __post_init__(self):
+    # Freeze the configs (ConfigDict -> FrozenConfigDict) so that the module hashes and
+    # compares by value: it is a static argument of `sample_scenes`.
+    for name in ("model_config", "data_config"):
+      value = getattr(self, name)
+      if isinstance(value, ml_collections.ConfigDict):
+        object.__setattr__(self, name, ml_collections.FrozenConfigDict(value))
+    super().__post_init__()
+
+  def setup(self):
+    m = self.model_config
+    self.backbone = backbone_lib.Backbone(m)
+    self.det_head = DetectionHead(int(m.det_hidden), int(m.groups))
+    self.actor_cnn = ActorCNN(tuple(m.actor_cnn_filters), int(m.actor_feature_dim),
+                              int(m.groups))
+    self.prior_net = Prior(m)
+    self.encoder = Encoder(m)
+    self.decoder = Decoder(m, int(self.data_config.num_future))
+
+  def feature_grid(self) -> BevGrid:
+    """The grid of the backbone features / detection outputs."""
+    return backbone_lib.feature_grid(bev_grid(self.data_config))
+
+  def actor_features(self, lidar, map, xy_m, yaw_rad, valid):  # noqa: A002
+    """Perception: backbone, detection head, and actor features pooled at given boxes.
+
+    Args:
+      lidar: (B, nx, ny, C_lidar), map: (B, nx, ny, C_map) BEV rasters.
+      xy_m: (B, N, 2), yaw_rad: (B, N) boxes to pool at (ground truth in training,
+        detections at inference), ego frame. valid: (B, N) bool.
+    Returns:
+      x (B, N, actor_feature_dim) (0 for padded actors), and
+      (det_logits (B, fx, fy), det_box_params (B, fx, fy, 6)).
+    """
+    m = self.model_config
+    feats = self.backbone(jnp.asarray(lidar, jnp.float32), jnp.asarray(map, jnp.float32))
+    det = self.det_head(feats)
+    roi = rotated_roi_align(feats, self.feature_grid(), xy_m, yaw_rad, valid=valid,
+                            behind_m=float(m.roi_behind_m), ahead_m=float(m.roi_ahead_m),
+                            side_m=float(m.roi_side_m), size=int(m.roi_size))
+    x = self.actor_cnn(roi)
+    return jnp.where(valid[..., None], x, 0.0), det
+
+  def prior(self, x, xy_m, yaw_rad, valid):
+    """p(Z|X): x (..., N, D), poses, valid -> (mu, sigma) (..., N, latent_dim)."""
+    return self.prior_net(x, xy_m, yaw_rad, valid)
+
+  def encode(self, x, future_m, future_valid, xy_m, yaw_rad, valid):
+    """q(Z|X,Y): ground-truth future (..., N, T, 2) in the actor frame -> (mu, sigma)."""
+    return self.encoder(x, future_m, future_valid, xy_m, yaw_rad, valid)
+
+  def decode(self, x, z, xy_m, yaw_rad, valid):
+    """Deterministic decoder: (x, z) -> (..., N, T, 2) waypoints in each actor's frame."""
+    return self.decoder(x, z, xy_m, yaw_rad, valid)
+
+  def forecast(self, x, xy_m, yaw_rad, valid):
+    """The decoded prior mean (z = mu): (..., N, T, 2). Touches exactly the parameters
+    `sample_scenes` needs, so `model.init(rng, x, xy, yaw, valid, method=ILVM.forecast)`
+    initialises a forecasting-only parameter set (used by the sampling benchmark)."""
+    mu, _ = self.prior(x, xy_m, yaw_rad, valid)
+    return self.decode(x, mu, xy_m, yaw_rad, valid)
+
+  def __call__(self, scene):
+    """Training forward pass on a batched, padded `ilvm_jax.types.Scene`.
+
+    Needs the 'latent' rng stream (`rngs={'latent': key}`) for the posterior sample.
+
+    Returns:
+      dict with det_logits (B, fx, fy), det_box_params (B, fx, fy, 6),
+      traj (B, N, T, 2) decoded from a posterior sample, actor frame, metres;
+      target (B, N, T, 2) ground-truth future in the actor frame (0 where invalid);
+      target_valid (B, N, T) bool (future_valid and actor valid);
+      prior_mu, prior_sigma, post_mu, post_sigma (B, N, latent_dim);
+      actor_valid (B, N) bool.
+    """
+    a = scene.actors
+    valid = jnp.asarray(a.valid, bool)
+    # Padding may hold anything: sanitise poses before any arithmetic.
+    xy = jnp.where(valid[..., None], jnp.asarray(a.xy_m, jnp.float32), 0.0)
+    yaw = jnp.where(valid, jnp.asarray(a.yaw_rad, jnp.float32), 0.0)
+    x, (logits, box) = self.actor_features(scene.lidar, scene.map, xy, yaw, valid)
+    target_valid = jnp.asarray(a.future_valid, bool) & valid[..., None]
+    fut = jnp.where(target_valid[..., None], jnp.asarray(a.future_xy_m, jnp.float32), 0.0)
+    target = jnp.where(target_valid[..., None], ego_to_actor(fut, xy, yaw), 0.0)
+    prior_mu, prior_sigma = self.prior(x, xy, yaw, valid)
+    post_mu, post_sigma = self.encode(x, target, target_valid, xy, yaw, valid)
+    z = sample_diag_gaussian(self.make_rng("latent"), post_mu, post_sigma)
+    traj = self.decode(x, z, xy, yaw, valid)
+    return {"det_logits": logits, "det_box_params": box, "traj": traj, "target": target,
+            "target_valid": target_valid, "prior_mu": prior_mu, "prior_sigma": prior_sigma,
+            "post_mu": post_mu, "post_sigma": post_sigma, "actor_valid": valid}
+
+
+def build_model(config) -> ILVM:
+  """ILVM from a full config (`config.model`, `config.data`)."""
+  return ILVM(config.model, config.data)
+
+
+def sample_keys(rng, num_samples: int):
+  """The per-sample keys `sample_scenes` uses: sample s decodes z_s drawn with keys[s]."""
+  return jax.random.split(rng, num_samples)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "num_samples", "chunk"))
+def sample_scenes(model: ILVM, params, x, xy_m, yaw_rad, valid, rng, num_samples: int,
+                  chunk: int = 250):
+  """S scene samples from the prior, decoded in parallel (Alg. 2), from ACTOR FEATURES.
+
+  Perception (backbone, detection, RoI features) is not part of this function: run
+  `ILVM.actor_features` once and sample as many scenes as needed from its `x`.
+
+  The prior runs once; sample s draws Z^s = mu + sigma * eps with `sample_keys(rng, S)[s]`
+  (so chunked, vmapped and looped sampling are bitwise comparable) and decodes it. S is
+  processed in `ceil(S / chunk)` sequential chunks (`lax.map`) of `chunk` samples each
+  (`vmap`): peak memory scales with `chunk`, not S, because the decoder's (chunk, ..., N, N,
+  hidden) edge tensors are reused across chunks. The last chunk is padded with repeats
+  of the last key and the padding dropped. Terms that do not depend on Z (the pose part of
+  the edge MLP, W_x x in H0) are computed once by construction (see latent.py / sim.py).
+
+  Args:
+    model: the ILVM module (static). params: its variables ({'params': ...}), at least
+      the prior and decoder.
+    x: (..., N, D) actor features; xy_m (..., N, 2), yaw_rad (..., N) boxes (ego frame);
+      valid (..., N) bool.
+    rng: a PRNG key. num_samples: S (static). chunk: samples per chunk (static).
+  Returns:
+    (S, ..., N, T, 2) waypoints in each actor's frame, metres (0 for padded actors).
+  """
+  if num_samples < 1 or chunk < 1:
+    raise ValueError(f"sample_scenes: num_samples={num_samples} and chunk={chunk} must be "
+                     ">= 1 (config key 'model.sample_chunk')")
+  mu, sigma = model.apply(params, x, xy_m, yaw_rad, valid, method=ILVM.prior)
+  keys = sample_keys(rng, num_samples)
+  chunk = min(chunk, num_samples)
+  n_chunks = -(-num_samples // chunk)
+  pad = n_chunks * chunk - num_samples
+  if pad:
+    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)])
+  keys = keys.reshape((n_chunks, chunk) + keys.shape[1:])
+
+  def decode_one(key):
+    z = sample_diag_gaussian(key, mu, sigma)
+    return model.apply(params, x, z, xy_m, yaw_rad, valid, method=ILVM.decode)
+
+  decode_chunk = jax.vmap(decode_one)
+  if n_chunks == 1:
+    y = decode_chunk(keys[0])[None]
+  else:
+    y = jax.lax.map(decode_chunk, keys)
+  y = y.reshape((n_chunks * chunk,) + y.shape[2:])
+  return y[:num_samples]
