@@ -49,7 +49,7 @@ def get_config() -> ml_collections.ConfigDict:
   d.sim.step_s = 0.1
   d.sim.warmup_s = 60.0
   d.sim.duration_s = 160.0
-  d.sim.insertion_period_s = 0.4   # randomTrips --period (smaller = denser traffic)
+  d.sim.insertion_period_s = 0.3   # randomTrips --period; 0.3 s: ~17-30 others in 144 x 80 m
   d.sim.scene_stride_s = 2.0
 
   # ---------------------------------------------------------------- model

@@ -55,11 +55,6 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from ilvm_jax import losses, schedules
 from ilvm_jax.geometry import BevGrid
 
-# Downsampling of the detection feature grid relative to the input BEV grid (the backbone's
-# 4x multi-resolution output; see model/backbone.py).
-FEATURE_DOWNSAMPLE = 4
-
-
 class NonFiniteError(FloatingPointError):
   """A NaN / inf loss or gradient; the message names the step and the terms."""
 
@@ -84,20 +79,31 @@ def make_optimizer(train_config) -> optax.GradientTransformation:
   """Adam (no weight decay, as in the paper) after global-norm gradient clipping.
 
   Reads train.learning_rate (constant; paper 1.25e-5 on GPUs) and train.grad_clip_norm
-  (<= 0 disables clipping; the paper is silent on clipping).
+  (<= 0 disables clipping; the paper is silent on clipping). The learning rate lives in the
+  optimiser state (`optax.inject_hyperparams`), so runs that differ only in it share one
+  compiled step; `set_learning_rate` puts the config's value into a restored state.
   """
   lr = float(train_config.learning_rate)
   if not lr > 0:
     raise ValueError(f"config key 'train.learning_rate' must be positive, got {lr}")
   clip = float(train_config.grad_clip_norm)
-  parts = [optax.clip_by_global_norm(clip)] if clip > 0 else []
-  return optax.chain(*parts, optax.adam(lr))
+  return optax.chain(optax.clip_by_global_norm(clip) if clip > 0 else optax.identity(),
+                     optax.inject_hyperparams(optax.adam)(learning_rate=lr))
+
+
+def set_learning_rate(opt_state, learning_rate: float):
+  """`make_optimizer`'s state with its learning rate replaced (e.g. after a restore)."""
+  clip_state, adam_state = opt_state
+  hp = dict(adam_state.hyperparams)
+  hp["learning_rate"] = jnp.asarray(learning_rate, hp["learning_rate"].dtype)
+  return (clip_state, adam_state._replace(hyperparams=hp))
 
 
 def feature_grid(data_config) -> BevGrid:
-  """The detection grid: the input BEV grid down-sampled by FEATURE_DOWNSAMPLE."""
-  return BevGrid(float(data_config.length_m), float(data_config.width_m),
-                 float(data_config.cell_m)).downsampled(FEATURE_DOWNSAMPLE)
+  """The detection grid: the backbone's output grid for the input BEV grid of `data_config`."""
+  from ilvm_jax.model import backbone
+  return backbone.feature_grid(BevGrid(float(data_config.length_m),
+                                       float(data_config.width_m), float(data_config.cell_m)))
 
 
 def compute_loss(params, batch, key, *, model, config, beta):
@@ -345,6 +351,8 @@ def train_and_evaluate(config, workdir: str) -> dict:
   state = replicate(init_state(model, config, first), mesh)
   mngr = checkpoint_manager(workdir, config.train)
   state = restore_or_init(mngr, state)
+  state = replicate(state.replace(opt_state=set_learning_rate(
+      state.opt_state, float(config.train.learning_rate))), mesh)
   start = int(jax.device_get(state.step))
   num_steps = int(config.train.num_steps)
   step_fn = make_train_step(model, config)

@@ -173,7 +173,7 @@ def test_crop_yaw0_is_translation(grid_raster):
   w = r.world_static()
   nu, nv = r.shape
   for k, m in ((40, 30), (nu - 50, nv - 20), (-10, 5)):  # inside, over the edge, before it
-    out = r.crop(_aligned_ego(r, grid, k, m), 0.0, grid)
+    out = r.crop(_aligned_ego(r, grid, k, m), 0.0, grid, on_value=1)
     assert out.shape == (nx, ny, hdmap.NUM_MAP_CHANNELS) and out.dtype == np.uint8
     want = np.zeros((nx, ny, hdmap.NUM_STATIC_CHANNELS), np.uint8)
     i0, j0 = max(0, -k), max(0, -m)
@@ -181,6 +181,8 @@ def test_crop_yaw0_is_translation(grid_raster):
     want[i0:i1, j0:j1] = w[k + i0:k + i1, m + j0:m + j1]
     np.testing.assert_array_equal(out[..., :hdmap.NUM_STATIC_CHANNELS], want)
     assert not out[..., hdmap.NUM_STATIC_CHANNELS:].any()  # no lights given
+    # The default is the store's uint8 quantisation of {0, 1}: {0, 255}.
+    np.testing.assert_array_equal(r.crop(_aligned_ego(r, grid, k, m), 0.0, grid), 255 * out)
   assert want.sum() > 0
   # Far away: zeros.
   assert not r.crop((5000.0, -3000.0), 0.3, grid).any()
@@ -192,8 +194,8 @@ def test_crop_yaw90_rotates(grid_raster):
   n = grid.shape[0]
   # Ego on a world cell corner: cell centres land on world cell centres at 0 and 90 deg.
   ego = r.origin_xy + np.floor((np.array([6.4, 50.0]) - r.origin_xy) / CELL) * CELL
-  c0 = r.crop(ego, 0.0, grid)
-  c90 = r.crop(ego, math.pi / 2, grid)
+  c0 = r.crop(ego, 0.0, grid, on_value=1)
+  c90 = r.crop(ego, math.pi / 2, grid, on_value=1)
   # Heading +y: ego-frame (x, y) is world (-y, x), so cell (i, j) reads (n - 1 - j, i).
   np.testing.assert_array_equal(c90, np.rot90(c0, -1, axes=(0, 1)))
   # Known asymmetric feature: heading north on A0A1 (x = 6.4), the bike lane (x = 10.1) is
@@ -218,7 +220,7 @@ def test_traffic_light_channels(nets, grid_raster):
     return (np.array([p.x, p.y]) - ego) / CELL + np.array(grid.shape) / 2
 
   ego = np.array([120.0, 120.0])
-  out = r.crop(ego, 0.0, grid, {lane_a: "g"})
+  out = r.crop(ego, 0.0, grid, {lane_a: "g"}, on_value=1)
   ia, ib = mid(lane_a).astype(int), mid(lane_b).astype(int)
   red, yellow, green = (hdmap.CH[c] for c in hdmap.TL_CHANNELS)
   assert out[ia[0], ia[1], green] == 1 and out[ia[0], ia[1], red] == 0
@@ -229,7 +231,7 @@ def test_traffic_light_channels(nets, grid_raster):
   assert shapely.distance(poly_a, shapely.points(xy)).max() <= CELL * 0.75
   # Codes aligned with tl_lane_ids, and SUMO signal strings per junction.
   codes = np.full(len(r.tl_lane_ids), hdmap.TL_RED)
-  out = r.crop(ego, 0.0, grid, codes)
+  out = r.crop(ego, 0.0, grid, codes, on_value=1)
   assert out[ia[0], ia[1], red] == 1 and out[ib[0], ib[1], red] == 1
   tls = net.getTrafficLights()[0]
   n_links = max(link for _, _, link in tls.getConnections()) + 1
@@ -237,6 +239,10 @@ def test_traffic_light_channels(nets, grid_raster):
   ctrl = {l.getID() for l, _, _ in tls.getConnections()}
   for lid, code in zip(r.tl_lane_ids, states):
     assert code == (hdmap.TL_YELLOW if lid in ctrl else hdmap.TL_OFF), lid
+  walk = next(l.getID() for l, _, _ in tls.getConnections()
+              if l.getEdge().getFunction() == "walkingarea")
+  np.testing.assert_array_equal(r.crop(ego, 0.0, grid, {walk: "g", lane_a: "r"}),
+                                r.crop(ego, 0.0, grid, {lane_a: 1}))
   with pytest.raises(ValidationError, match="not controlled"):
     r.crop(ego, 0.0, grid, {"no_such_lane": "g"})
   with pytest.raises(ValidationError, match="tls_state"):

@@ -23,6 +23,13 @@ def _grid(cfg=CFG):
   return BevGrid(cfg.data.length_m, cfg.data.width_m, cfg.data.cell_m)
 
 
+def _init(module, *args):
+  """Jitted init. The partitionable threefry (jax's default) compiles very slowly on this
+  XLA CPU build (seconds per random-array shape), so tests initialise with the classic one."""
+  with jax.threefry_partitionable(False):
+    return jax.jit(module.init)(jax.random.key(0), *args)
+
+
 def _lidar_channels(cfg):
   return cfg.data.lidar.num_sweeps * int(round(cfg.data.height_m / cfg.data.height_bin_m))
 
@@ -33,27 +40,29 @@ def _lidar_channels(cfg):
 def test_backbone_output_shape_test_config():
   grid = _grid()
   nx, ny = grid.shape
-  key = jax.random.key(0)
-  lidar = (jax.random.uniform(key, (2, nx, ny, _lidar_channels(CFG))) > 0.9).astype(jnp.float32)
-  hd = jax.random.uniform(jax.random.key(1), (2, nx, ny, 13))
+  rng = np.random.default_rng(0)
+  lidar = jnp.asarray(rng.uniform(size=(2, nx, ny, _lidar_channels(CFG))) > 0.9, jnp.float32)
+  hd = jnp.asarray(rng.uniform(size=(2, nx, ny, 13)), jnp.float32)
   model = bb.Backbone(CFG.model)
-  params = model.init(key, lidar, hd)
-  out = jax.jit(model.apply)(params, lidar, hd)
+  params = _init(model, lidar[:, :8, :8], hd[:, :8, :8])   # params do not depend on nx, ny
+  apply = jax.jit(model.apply)
+  out = apply(params, lidar, hd)
   assert out.shape == (2,) + bb.feature_grid(grid).shape + (CFG.model.header_filters,)
   assert bool(jnp.all(jnp.isfinite(out)))
   # Examples in a batch are independent (GroupNorm normalises per example).
-  out0 = model.apply(params, lidar[:1], hd[:1])
+  out0 = apply(params, lidar[:1], hd[:1])
   np.testing.assert_allclose(out0[0], out[0], atol=1e-4)
 
 
 def test_backbone_pads_grids_not_divisible_by_8_and_rejects_bad_grids():
   model = bb.Backbone(CFG.model)
   x, m = jnp.zeros((1, 36, 20, 3)), jnp.zeros((1, 36, 20, 2))   # 36, 20: multiples of 4, not 8
-  out, _ = jax.eval_shape(lambda: (lambda p: (model.apply(p, x, m), p))(
-      model.init(jax.random.key(0), x, m)))
+  params = jax.eval_shape(model.init, jax.random.key(0), x, m)
+  out = jax.eval_shape(model.apply, params, x, m)
   assert out.shape == (1, 9, 5, CFG.model.header_filters)
   with pytest.raises(ValueError, match="data.cell_m"):
-    model.init(jax.random.key(0), jnp.zeros((1, 34, 20, 3)), jnp.zeros((1, 34, 20, 2)))
+    jax.eval_shape(model.init, jax.random.key(0), jnp.zeros((1, 34, 20, 3)),
+                   jnp.zeros((1, 34, 20, 2)))
 
 
 def test_paper_config_builds():
@@ -152,6 +161,11 @@ def test_rotated_iou_symmetric_identity_and_far():
   p = jnp.array([[0.0, 0.0, 4.0, 2.0, 0.0]])
   q = jnp.array([[2.0, 0.0, 4.0, 2.0, 0.0]])
   np.testing.assert_allclose(np.asarray(_iou(p, q)), [[1 / 3]], atol=1e-6)
+  # Far from the origin (float32 accuracy), identical and edge-touching boxes.
+  bus = jnp.array([[60.0, -35.0, 12.0, 2.5, 0.7]])
+  np.testing.assert_allclose(np.asarray(_iou(bus, bus)), [[1.0]], atol=1e-5)
+  touch = jnp.array([[4.0, 0.0, 4.0, 2.0, 0.0]])
+  np.testing.assert_allclose(np.asarray(_iou(p, touch)), [[0.0]], atol=1e-6)
 
 
 # ---------------------------------------------------------------------------------- NMS
@@ -168,7 +182,8 @@ def test_nms_keeps_higher_of_overlapping_and_both_distant():
   assert list(np.asarray(ok)) == [True, True, False]
   assert list(np.asarray(idx)[:2]) == [1, 2]
   # Without the overlap partner both are kept, in score order.
-  idx, ok = det.nms(boxes[jnp.array([0, 2])], scores[jnp.array([0, 2])], 0.1, 2)
+  idx, ok = jax.jit(lambda b, s: det.nms(b, s, 0.1, 2))(boxes[jnp.array([0, 2])],
+                                                        scores[jnp.array([0, 2])])
   assert list(np.asarray(idx)) == [0, 1] and bool(ok.all())
 
 
@@ -176,7 +191,7 @@ def test_nms_top_k_preselection():
   boxes = jnp.stack([jnp.arange(10.0) * 10, jnp.zeros(10), jnp.full(10, 4.0), jnp.full(10, 2.0),
                      jnp.zeros(10)], -1)
   scores = jnp.arange(10.0)
-  idx, ok = det.nms(boxes, scores, 0.1, 5, top_k=3)
+  idx, ok = jax.jit(lambda b, s: det.nms(b, s, 0.1, 5, top_k=3))(boxes, scores)
   assert list(np.asarray(idx)[np.asarray(ok)]) == [9, 8, 7]
 
 
@@ -323,23 +338,23 @@ def test_roi_samples_coordinate_pattern_in_actor_frame(yaw):
 
 def test_roi_zero_outside_map_and_padding():
   feats = jnp.ones((1,) + FGRID.shape + (1,))
-  xy = jnp.array([[[500.0, 0.0], [np.nan, np.nan], [0.0, 0.0]]])
+  xy = jnp.array([[[500.0, 0.0], [np.nan, np.nan], [30.0, 0.0]]])
   yaw = jnp.array([[0.0, np.nan, 0.0]])
   valid = jnp.array([[True, False, True]])
   out = np.asarray(roi.rotated_roi_align(feats, FGRID, xy, yaw, valid=valid, size=8))
   assert np.isfinite(out).all()
   np.testing.assert_array_equal(out[0, :2], 0.0)
-  # Default region (10 m behind, 70 ahead, 40 each side) at the ego runs off the map ahead.
+  # The default region (10 m behind, 70 ahead, 40 each side) at x = 30 m runs off the map.
   assert out[0, 2].max() == 1.0 and out[0, 2].min() == 0.0
 
 
 def test_roi_gradients_custom_vjp_equal_autodiff_and_jit():
-  key = jax.random.key(3)
-  feats = jax.random.normal(key, (2,) + FGRID.shape + (5,))
-  xy = jax.random.uniform(jax.random.key(4), (2, 3, 2), minval=-30, maxval=30)
-  yaw = jax.random.uniform(jax.random.key(5), (2, 3), minval=-3, maxval=3)
+  rng = np.random.default_rng(3)
+  feats = jnp.asarray(rng.normal(size=(2,) + FGRID.shape + (5,)), jnp.float32)
+  xy = jnp.asarray(rng.uniform(-30, 30, (2, 3, 2)), jnp.float32)
+  yaw = jnp.asarray(rng.uniform(-3, 3, (2, 3)), jnp.float32)
   valid = jnp.array([[True, True, False], [True, False, True]])
-  w = jax.random.normal(jax.random.key(6), (2, 3, 8, 8, 5))
+  w = jnp.asarray(rng.normal(size=(2, 3, 8, 8, 5)), jnp.float32)
 
   def loss(fn):
     return lambda f: jnp.sum(w * fn(f, FGRID, xy, yaw, valid=valid, size=8) ** 2)
@@ -363,14 +378,14 @@ def test_actor_cnn_shape():
   m = CFG.model
   x = jnp.ones((2, 3, m.roi_size, m.roi_size, CFG.model.header_filters))
   cnn = roi.ActorCNN(tuple(m.actor_cnn_filters), m.actor_feature_dim, m.groups)
-  params = cnn.init(jax.random.key(0), x)
-  out = cnn.apply(params, x)
+  params = _init(cnn, x)
+  out = jax.jit(cnn.apply)(params, x)
   assert out.shape == (2, 3, m.actor_feature_dim) and bool(jnp.all(jnp.isfinite(out)))
 
 
 def test_detection_head_shapes():
   head = det.DetectionHead(CFG.model.det_hidden, CFG.model.groups)
   x = jnp.ones((2, 9, 5, 16))
-  params = head.init(jax.random.key(0), x)
-  logits, box = head.apply(params, x)
+  params = _init(head, x)
+  logits, box = jax.jit(head.apply)(params, x)
   assert logits.shape == (2, 9, 5) and box.shape == (2, 9, 5, 6)

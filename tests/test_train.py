@@ -94,24 +94,31 @@ def _flat(tree):
 
 
 def test_train_step_lowers_loss_on_fixed_batch(synth_dir, cache_dir):
-  config = make_config(synth_dir, cache_dir, beta_warmup_steps=0, learning_rate=3e-3)
+  config = make_config(synth_dir, cache_dir)
   train_lib.setup_compilation_cache(cache_dir)
   mesh = train_lib.make_mesh()
   batch = train_lib.shard_batch(_batch(config), mesh)
   model = train_lib.build_model(config)
   state = train_lib.replicate(train_lib.init_state(model, config, batch), mesh)
+  # The objective at a fixed latent key and beta, before and after training on the batch.
+  evaluate = train_lib.make_eval_step(model, config)
+  key, beta = jax.random.PRNGKey(7), jnp.float32(config.train.beta)
+  before = jax.device_get(evaluate(state.params, batch, key, beta))
   step = train_lib.make_train_step(model, config)
-  losses_seen = []
-  for _ in range(8):
+  betas = []
+  for _ in range(10):
     state, metrics = step(state, batch)
-    losses_seen.append(float(metrics["loss"]))
+    betas.append(float(metrics["beta"]))
+  after = jax.device_get(evaluate(state.params, batch, key, beta))
   m = jax.device_get(metrics)
-  for key in ("loss", "det", "det_cls", "det_reg", "forecast", "huber", "kl", "beta",
-              "grad_norm", "param_norm", "update_norm"):
-    assert key in m and np.isfinite(m[key]), key
-  assert int(state.step) == 8
-  assert float(m["beta"]) == pytest.approx(config.train.beta)
-  assert losses_seen[-1] < losses_seen[0], losses_seen
+  for k in ("loss", "det", "det_cls", "det_reg", "forecast", "huber", "kl", "beta",
+            "grad_norm", "param_norm", "update_norm"):
+    assert k in m and np.isfinite(m[k]), k
+  assert int(state.step) == 10
+  # test config: beta_cycle_steps=4, beta_warmup_steps=8, ramp over 2 steps.
+  np.testing.assert_allclose(betas, np.array([0, .5, 1, 1, 0, .5, 1, 1, 1, 1]) * config.train.beta,
+                             rtol=1e-6)
+  assert after["loss"] < before["loss"], (before["loss"], after["loss"])
 
 
 def test_check_finite_names_step_and_term():
@@ -154,7 +161,7 @@ def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(synth_dir, cache_di
   # An absurd learning rate blows the parameters up; the run must stop at the first
   # non-finite step, naming it, and never save the broken state.
   config = make_config(synth_dir, cache_dir, num_steps=6, checkpoint_every=1,
-                       learning_rate=1e30, grad_clip_norm=0.0)
+                       learning_rate=1e30)
   with pytest.raises(train_lib.NonFiniteError, match=r"non-finite value at step (\d+): ") as err:
     train_lib.train_and_evaluate(config, str(tmp_path))
   bad_step = int(str(err.value).split("step ")[1].split(":")[0])
@@ -210,7 +217,7 @@ import jax
 sys.path.insert(0, {repo!r})
 from tests import test_train as t
 from ilvm_jax import train_lib
-cfg = t.make_config({data!r}, {cache!r}, beta_warmup_steps=0)
+cfg = t.make_config({data!r}, {cache!r})
 print(json.dumps(t.two_step_losses(cfg)))
 """
 
@@ -239,7 +246,7 @@ def test_two_devices_match_one(synth_dir, cache_dir):
                        env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
   assert res.returncode == 0, res.stderr[-3000:]
   two = json.loads(res.stdout.strip().splitlines()[-1])
-  one = two_step_losses(make_config(synth_dir, cache_dir, beta_warmup_steps=0))
+  one = two_step_losses(make_config(synth_dir, cache_dir))
   assert two["devices"] == 2 and one["devices"] == 1
   np.testing.assert_allclose(two["losses"], one["losses"], rtol=2e-4)
   np.testing.assert_allclose(two["param_norm"], one["param_norm"], rtol=1e-5)

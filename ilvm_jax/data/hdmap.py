@@ -7,8 +7,9 @@ The whole network is rasterised ONCE in world (SUMO net) coordinates at the BEV 
 raster, and a second `int32` raster stores, per cell, the index of the traffic-light
 controlled lane covering it (-1: none). Per scene, :meth:`MapRasterizer.crop` samples those
 world rasters at the rotated BEV cell centres (nearest neighbour) and paints the traffic-light
-state at time t on the controlled lanes, giving `(nx, ny, NUM_MAP_CHANNELS)` uint8 in {0, 1}
-in the `ilvm_jax.geometry` grid convention. Cells outside the network's raster are zeros.
+state at time t on the controlled lanes, giving `(nx, ny, NUM_MAP_CHANNELS)` uint8 in
+{0, 255} (the store's quantisation of {0, 1}; `on_value=1` gives {0, 1}) in the
+`ilvm_jax.geometry` grid convention. Cells outside the network's raster are zeros.
 
 Channels (`MAP_CHANNELS`)
 -------------------------
@@ -83,9 +84,9 @@ NUM_MAP_CHANNELS = len(MAP_CHANNELS)
 CH = {name: k for k, name in enumerate(MAP_CHANNELS)}
 
 TL_OFF, TL_RED, TL_YELLOW, TL_GREEN = 0, 1, 2, 3
-# SUMO signal letters (traci getRedYellowGreenState) -> code; 'u' is red+yellow (about to
-# turn green) and 's' a stop sign: both are still red.
-_SUMO_TL = {"r": TL_RED, "R": TL_RED, "u": TL_RED, "s": TL_RED, "y": TL_YELLOW,
+# SUMO signal letters (traci getRedYellowGreenState) -> code, as in data/sumo/simulate.py:
+# 'u' is red+yellow (about to turn green): still red; 's' is SUMO's green right-turn arrow.
+_SUMO_TL = {"r": TL_RED, "R": TL_RED, "u": TL_RED, "s": TL_GREEN, "y": TL_YELLOW,
             "Y": TL_YELLOW, "g": TL_GREEN, "G": TL_GREEN, "o": TL_OFF, "O": TL_OFF}
 
 # Motor-vehicle classes of car size or larger: a lane allowing one of them is "drivable".
@@ -429,7 +430,8 @@ class MapRasterizer:
     packed_vu: (nv + 1, nu + 1) uint16, bit k = static channel k, stored TRANSPOSED (row v
       along world y, column u along world x, as PIL draws); the last row / column are a
       zero sentinel for out-of-bounds samples. Use :meth:`world_static` for (u, v) arrays.
-    tl_index_vu: (nv + 1, nu + 1) int32 index into `tl_lane_ids` (-1: no controlled lane).
+    tl_index_vu: (nv + 1, nu + 1) int16 (int32 if needed) index into `tl_lane_ids`, same
+      layout (-1: no controlled lane).
     tl_lane_ids: sorted ids of the traffic-light controlled lanes.
   """
 
@@ -478,11 +480,15 @@ class MapRasterizer:
     for i, p in enumerate(tl_polys):
       if p is not None:
         self._draw_polygon(draw, p, i + 1)
-    tl_index = np.full((nv + 1, nu + 1), -1, np.int32)
-    tl_index[:nv, :nu] = np.asarray(img, dtype=np.int32)
-    tl_index[:nv, :nu] -= 1
+    dtype = np.int16 if len(ids) < 2**15 - 1 else np.int32
+    tl_index = np.full((nv + 1, nu + 1), -1, dtype)
+    tl_index[:nv, :nu] = np.asarray(img, dtype=np.int32) - 1
+    del img
     self.tl_index_vu = tl_index
     self._tl_links = {}
+    # Controlled but not painted (pedestrian links from walking areas): states are ignored.
+    self._tl_unpainted = {c[0].getID() for t in net.getTrafficLights()
+                          for c in t.getConnections()} - set(ids)
     for t in net.getTrafficLights():
       for in_lane, _, link in t.getConnections():
         if in_lane.getID() in self._tl_pos:
@@ -550,6 +556,9 @@ class MapRasterizer:
     if isinstance(tls_state, dict):
       for lid, s in tls_state.items():
         pos = self._tl_pos.get(lid)
+        if pos is None and lid in self._tl_unpainted:
+          tl_code(s)
+          continue
         if pos is None:
           raise ValidationError(
               f"field 'tls_state': lane {lid!r} is not controlled by a traffic light in "
@@ -566,7 +575,8 @@ class MapRasterizer:
     out[:-1] = a
     return out
 
-  def crop(self, ego_xy, ego_yaw, grid: geometry.BevGrid, tls_state=None) -> np.ndarray:
+  def crop(self, ego_xy, ego_yaw, grid: geometry.BevGrid, tls_state=None, *,
+           on_value: int = 255) -> np.ndarray:
     """The map raster of one scene.
 
     Args:
@@ -574,11 +584,18 @@ class MapRasterizer:
       ego_yaw: ego heading in the world frame, rad.
       grid: the BEV grid (its cell_m should equal this rasteriser's).
       tls_state: None (all lights off), {lane id: 'r'|'y'|'g'|'o' or SUMO letter or code},
-        or (len(tl_lane_ids),) integer codes aligned with `tl_lane_ids`.
+        or (len(tl_lane_ids),) integer codes aligned with `tl_lane_ids`. Dict keys may be
+        any traffic-light controlled lane (traci getControlledLanes); pedestrian ones
+        (walking areas) are not painted. A lane no light controls is an error.
+      on_value: the uint8 value of a set cell. The default 255 is the quantised form
+        round(255 * v) of v = 1 that `ilvm_jax.data.store` expects of a uint8 map (it stores
+        uint8 maps as is and reads them back as value / 255); pass 1 for a {0, 1} raster.
     Returns:
-      (nx, ny, NUM_MAP_CHANNELS) uint8 in {0, 1}; nearest-neighbour samples of the world
-      rasters at the grid's cell centres; zeros outside the network raster.
+      (nx, ny, NUM_MAP_CHANNELS) uint8 in {0, on_value}; nearest-neighbour samples of the
+      world rasters at the grid's cell centres; zeros outside the network raster.
     """
+    if not 1 <= int(on_value) <= 255:
+      raise ValidationError(f"field 'on_value': want 1..255, got {on_value}")
     key = (grid.length_m, grid.width_m, grid.cell_m)
     axes = self._centres.get(key)
     if axes is None:
@@ -611,4 +628,6 @@ class MapRasterizer:
     bits |= _TL_BITS[code]
     out = np.unpackbits(bits.astype("<u2").view(np.uint8).reshape(bits.shape + (2,)),
                         axis=-1, bitorder="little")
+    if on_value != 1:
+      out *= np.uint8(on_value)
     return out

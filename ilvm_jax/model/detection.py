@@ -205,8 +205,13 @@ def _pair_intersection(ca, cb, eps):
   return jnp.where(count >= 3, jnp.maximum(area, 0.0), 0.0)
 
 
-def rotated_iou_aligned(boxes_a, boxes_b, eps: float = 1e-6):
-  """IoU of corresponding rotated boxes, (..., 5) x (..., 5) -> (...) (BOX_COLUMNS order)."""
+def rotated_iou_aligned(boxes_a, boxes_b, eps: float = 1e-5):
+  """IoU of corresponding rotated boxes, (..., 5) x (..., 5) -> (...) (BOX_COLUMNS order).
+
+  `eps` (m) is the tolerance of the point-in-box tests (float32 rounding on shared corners);
+  coordinates are taken relative to box a's centre so that far-away boxes keep their
+  float32 accuracy.
+  """
   boxes_a, boxes_b = jnp.broadcast_arrays(jnp.asarray(boxes_a, jnp.float32),
                                           jnp.asarray(boxes_b, jnp.float32))
   origin = boxes_a[..., :2]  # work near the origin for float32 accuracy

@@ -14,11 +14,10 @@ Recording: the simulation runs `warmup_s` unrecorded, then records `S = round(du
 step_s)` states at t = warmup_s + step_s, warmup_s + 2 step_s, ... Front-bumper positions and
 speeds come from libsumo variable subscriptions (one per vehicle, made at insertion).
 
-Pose: SUMO gives the front bumper and an angle (deg clockwise from north) that jumps by up to
-~40 deg when a vehicle leaves a junction. The heading is instead taken as the direction from
-the rear bumper, placed on the front bumper's own past path one vehicle length (of arc
-length) behind, to the front; the box centre is L/2 behind the front along that heading
-(`ilvm_jax.geometry.sumo_to_centre`), see `body_pose`. On straight lanes this is SUMO's pose.
+Pose: SUMO gives the front bumper and an angle that jumps when a vehicle leaves a junction;
+the heading is smoothed over the vehicle's own length of travel (`body_pose`) and the box
+centre is L/2 behind the front along it (`ilvm_jax.geometry.sumo_to_centre`). On straight
+lanes this is exactly SUMO's pose.
 
 Traffic-light codes (`tls_state`), per controlled incoming (non-internal) lane: a lane
 controls several links (one per turn); its code is the most permissive of its links':
@@ -170,15 +169,15 @@ def simulate(net_file: str, route_file: str, *, step_s: float = 0.1, warmup_s: f
   num_warmup = int(round(warmup_s / step_s))
   num_steps = int(round(duration_s / step_s))
   end_s = (num_warmup + num_steps + 1) * step_s
-  var_ids = (libsumo.VAR_POSITION, libsumo.VAR_SPEED)
+  var_ids = (libsumo.VAR_POSITION, libsumo.VAR_ANGLE, libsumo.VAR_SPEED, libsumo.VAR_DISTANCE)
   table = _code_table()
 
   libsumo.start(sumo_args(net_file, route_file, step_s=step_s, end_s=end_s, seed=seed))
   try:
     veh = libsumo.vehicle
     tls_ids, lane_ids, link_index = _tls_layout(libsumo.trafficlight)
-    static: dict[str, tuple] = {}   # id -> (class, length, width, height, first angle (deg))
-    fronts: dict[str, list] = {}    # id -> front bumper (x, y) at each step since insertion
+    static: dict[str, tuple] = {}   # id -> (class, length, width, height)
+    fronts: dict[str, list] = {}    # id -> (x, y, angle, odometer) per step since insertion
     speeds: list[dict] = []         # recorded steps: id -> speed
 
     def step():
@@ -191,10 +190,11 @@ def simulate(net_file: str, route_file: str, *, step_s: float = 0.1, warmup_s: f
               f"{route_file}: field 'vType' of vehicle '{vid}': vClass '{vclass}' has no "
               f"class in CLASS_OF_VCLASS {sorted(CLASS_OF_VCLASS)}")
         static[vid] = (CLASS_OF_VCLASS[vclass], veh.getLength(vid), veh.getWidth(vid),
-                       veh.getHeight(vid), veh.getAngle(vid))
+                       veh.getHeight(vid))
       results = veh.getAllSubscriptionResults()
       for vid, res in results.items():
-        fronts.setdefault(vid, []).append(res[libsumo.VAR_POSITION])
+        fronts.setdefault(vid, []).append(
+            (*res[libsumo.VAR_POSITION], res[libsumo.VAR_ANGLE], res[libsumo.VAR_DISTANCE]))
       return results
 
     for _ in range(num_warmup):
@@ -226,9 +226,9 @@ def simulate(net_file: str, route_file: str, *, step_s: float = 0.1, warmup_s: f
   speed = np.zeros((num_steps, nv), np.float32)
   present = np.zeros((num_steps, nv), bool)
   for i, vid in enumerate(vehicle_ids):
-    _, length, _, _, angle0 = static[vid]
-    path = np.asarray(fronts[vid], np.float64)          # (n, 2), last = last recorded step
-    c, y = body_pose(path, angle0, length)
+    length = static[vid][1]
+    path = np.asarray(fronts[vid], np.float64)          # (n, 4), last = last recorded step
+    c, y = body_pose(path[:, :2], path[:, 2], path[:, 3], length)
     # A vehicle is in the network from insertion to arrival without gaps (no teleports), so
     # its recorded steps are first[vid] ... and they are the last rows of its path.
     n_rec = sum(1 for frame in speeds[first[vid]:] if vid in frame)
@@ -254,37 +254,40 @@ def simulate(net_file: str, route_file: str, *, step_s: float = 0.1, warmup_s: f
       collision=collision)
 
 
-def body_pose(front_path_m: np.ndarray, first_angle_deg: float, length_m: float):
-  """Box centres and headings of a vehicle whose rear follows its front bumper's path.
+def body_pose(front_xy_m: np.ndarray, sumo_angle_deg: np.ndarray, odometer_m: np.ndarray,
+              length_m: float):
+  """Box centres and headings of a vehicle, smoothed over its own length.
 
-  SUMO's reported angle jumps by up to ~40 deg when the front bumper leaves a junction's
-  internal lane (the centre, L/2 behind the front, would jump by metres for a bus). Instead
-  the rear bumper is placed on the front bumper's own past path, `length_m` of arc length
-  behind it, the heading is the direction rear -> front, and the centre is L/2 behind the
-  front along that heading (`ilvm_jax.geometry.sumo_to_centre`). Before insertion the path is
-  extended straight back along SUMO's angle at insertion (vehicles enter along a lane). On a
-  straight lane this equals SUMO's pose exactly.
+  SUMO's angle (deg clockwise from north) is the lane direction at the front bumper (tilted
+  during lane changes); it jumps by up to ~40 deg when the front leaves a junction's internal
+  lane, which would move the centre (L/2 behind the front) by metres for a bus. The body
+  heading is instead the chord of the front's travel direction over the last `length_m`
+  metres driven: the integral of SUMO's unit heading over odometer distance s in
+  [s_now - L, s_now] (trapezoidal, before insertion: the insertion angle). This is where the
+  rear would be if it followed the front's lane path; standing still (SUMO may finish a lane
+  change at zero speed) leaves the heading unchanged. The centre is L/2 behind the front along
+  this heading (`ilvm_jax.geometry.sumo_to_centre`). On a straight lane it equals SUMO's pose.
 
   Args:
-    front_path_m: (n, 2) front bumper at consecutive steps since insertion.
-    first_angle_deg: SUMO angle (deg clockwise from north) at insertion.
+    front_xy_m: (n, 2) front bumper at consecutive steps since insertion.
+    sumo_angle_deg: (n,) SUMO angle at those steps.
+    odometer_m: (n,) distance driven (SUMO's VAR_DISTANCE).
     length_m: vehicle length.
   Returns:
-    centre (n, 2), yaw (n,) rad counter-clockwise from +x.
+    centre (n, 2), yaw (n,) rad counter-clockwise from +x, in [-pi, pi).
   """
-  yaw0 = np.pi / 2 - np.deg2rad(first_angle_deg)
-  d0 = np.array([np.cos(yaw0), np.sin(yaw0)])
-  pts = np.concatenate([front_path_m[:1] - 2.0 * length_m * d0, front_path_m], 0)
-  seg = np.linalg.norm(np.diff(pts, axis=0), axis=-1)
-  cum = np.concatenate([[0.0], np.cumsum(seg)])
-  moved = np.concatenate([[True], seg > 1e-9])         # strictly increasing arc length
-  s_rear = cum[1:] - length_m
-  rear = np.stack([np.interp(s_rear, cum[moved], pts[moved, 0]),
-                   np.interp(s_rear, cum[moved], pts[moved, 1])], -1)
-  heading = front_path_m - rear
-  yaw = np.arctan2(heading[:, 1], heading[:, 0])
-  angle_deg = 90.0 - np.rad2deg(yaw)
-  return sumo_to_centre(front_path_m, angle_deg, np.full(yaw.shape, length_m))
+  yaw_lane = np.pi / 2 - np.deg2rad(sumo_angle_deg)
+  u = np.stack([np.cos(yaw_lane), np.sin(yaw_lane)], -1)                # (n, 2)
+  odo = np.maximum.accumulate(odometer_m)
+  s = np.concatenate([[odo[0] - 2.0 * length_m], odo])                 # (n + 1,)
+  seg_u = np.concatenate([u[:1], 0.5 * (u[1:] + u[:-1])], 0)           # (n, 2)
+  seg_u /= np.maximum(np.linalg.norm(seg_u, axis=-1, keepdims=True), 1e-9)
+  cum = np.concatenate([np.zeros((1, 2)), np.cumsum(seg_u * np.diff(s)[:, None], 0)], 0)
+  s_rear = odo - length_m
+  rear = np.stack([np.interp(s_rear, s, cum[:, 0]), np.interp(s_rear, s, cum[:, 1])], -1)
+  chord = cum[1:] - rear
+  yaw = np.arctan2(chord[:, 1], chord[:, 0])
+  return sumo_to_centre(front_xy_m, 90.0 - np.rad2deg(yaw), np.full(yaw.shape, length_m))
 
 
 def simulate_network(family: str, seed: int, work_dir: str, sim_config) -> tuple[str, Tracks]:

@@ -1,0 +1,236 @@
+"""The assembled ILVM (ilvm_jax.model.ilvm): training forward pass and the scene sampler.
+
+configs/test.py sizes, with the BEV region shrunk to 32 m x 16 m (a 32 x 16 grid at its 1 m
+cells) to keep compilation fast on a loaded CPU; the model code is the same at any size.
+The random Scene is built here (no simulator).
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import paper as paper_config
+from configs import test as test_config
+from ilvm_jax.data import hdmap
+from ilvm_jax.data import lidar as lidar_lib
+from ilvm_jax.model import ilvm, latent
+from ilvm_jax.types import Actors, Ego, Scene
+
+B, N = 2, 5
+VALID = np.array([[1, 1, 1, 0, 0], [1, 0, 1, 0, 0]], bool)
+
+
+def _config():
+  c = test_config.get_config()
+  c.data.length_m, c.data.width_m = 32.0, 16.0
+  return c
+
+
+CFG = _config()
+T = CFG.data.num_future
+
+
+def make_scene(seed, valid=VALID, cfg=CFG):
+  """A random batched Scene: lidar / map rasters of the config's grid, N padded actors."""
+  r = np.random.default_rng(seed)
+  d = cfg.data
+  nx, ny = ilvm.bev_grid(d).shape
+  cl = lidar_lib.num_lidar_channels(d.lidar.num_sweeps, d.height_m, d.height_bin_m)
+  b, n = valid.shape
+  p, t = d.num_past, d.num_future
+  f = lambda *s: r.normal(size=s).astype(np.float32)
+  xy = np.stack([r.uniform(-14, 14, (b, n)), r.uniform(-7, 7, (b, n))], -1).astype(np.float32)
+  yaw = r.uniform(-np.pi, np.pi, (b, n)).astype(np.float32)
+  heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)
+  future = xy[:, :, None] + heading[:, :, None] * (np.arange(1, t + 1) * 4.0)[:, None] \
+      + f(b, n, t, 2) * 0.3
+  fv = np.ones((b, n, t), bool)
+  fv[0, 1, 6:] = False
+  actors = Actors(
+      xy_m=xy, yaw_rad=yaw, length_m=np.full((b, n), 4.5, np.float32),
+      width_m=np.full((b, n), 2.0, np.float32), speed_mps=np.full((b, n), 8.0, np.float32),
+      class_id=np.zeros((b, n), np.int32),
+      track_id=np.where(valid, np.arange(b * n).reshape(b, n), -1).astype(np.int32),
+      valid=valid, past_xy_m=f(b, n, p, 2), past_yaw_rad=f(b, n, p),
+      past_valid=np.ones((b, n, p), bool), future_xy_m=future.astype(np.float32),
+      future_yaw_rad=np.repeat(yaw[..., None], t, -1), future_valid=fv)
+  z2 = np.zeros((b, p, 2), np.float32)
+  ego = Ego(length_m=np.full(b, 4.5, np.float32), width_m=np.full(b, 2.0, np.float32),
+            speed_mps=np.zeros(b, np.float32), past_xy_m=z2, past_yaw_rad=z2[..., 0],
+            future_xy_m=np.zeros((b, t, 2), np.float32),
+            future_yaw_rad=np.zeros((b, t), np.float32), future_valid=np.ones((b, t), bool))
+  lidar = (r.random((b, nx, ny, cl)) < 0.05).astype(np.float32)
+  raster = (r.random((b, nx, ny, hdmap.NUM_MAP_CHANNELS)) < 0.3).astype(np.float32)
+  return Scene(lidar=lidar, map=raster, actors=actors, ego=ego).validate()
+
+
+MODEL = ilvm.build_model(CFG)
+SCENE = make_scene(0)
+VARS = jax.jit(MODEL.init)({"params": jax.random.PRNGKey(0),
+                            "latent": jax.random.PRNGKey(1)}, SCENE)
+
+
+def _loss(variables, scene, rng):
+  out = MODEL.apply(variables, scene, rngs={"latent": rng})
+  tv = out["target_valid"][..., None]
+  rec = jnp.sum(jnp.where(tv, (out["traj"] - out["target"]) ** 2, 0.0))
+  kl = jnp.sum(latent.kl_diag_gaussians(out["post_mu"], out["post_sigma"],
+                                        out["prior_mu"], out["prior_sigma"]))
+  det = jnp.mean(out["det_logits"] ** 2) + jnp.mean(out["det_box_params"] ** 2)
+  return rec + kl + det, out
+
+
+LOSS_GRAD = jax.jit(jax.value_and_grad(_loss, has_aux=True))
+
+
+def _finite(tree):
+  return all(np.all(np.isfinite(np.asarray(l))) for l in jax.tree.leaves(tree))
+
+
+@pytest.fixture(scope="module")
+def step0():
+  return LOSS_GRAD(VARS, SCENE, jax.random.PRNGKey(5))
+
+
+def test_training_outputs_shapes_and_finite_grads(step0):
+  (loss, out), grads = step0
+  fx, fy = MODEL.feature_grid().shape
+  d = CFG.model.latent_dim
+  want = {"det_logits": (B, fx, fy), "det_box_params": (B, fx, fy, 6), "traj": (B, N, T, 2),
+          "target": (B, N, T, 2), "target_valid": (B, N, T), "prior_mu": (B, N, d),
+          "prior_sigma": (B, N, d), "post_mu": (B, N, d), "post_sigma": (B, N, d),
+          "actor_valid": (B, N)}
+  assert {k: tuple(v.shape) for k, v in out.items()} == want
+  assert np.isfinite(float(loss)) and _finite(out) and _finite(grads)
+  # Every sub-network receives gradient (end to end).
+  for name in ("backbone", "det_head", "actor_cnn", "prior_net", "encoder", "decoder"):
+    norm = sum(float(jnp.sum(g ** 2)) for g in jax.tree.leaves(grads["params"][name]))
+    assert norm > 0, name
+
+
+def test_target_is_future_in_actor_frame_and_padding_is_zero(step0):
+  (_, out), _ = step0
+  a = SCENE.actors
+  ref = latent.ego_to_actor(jnp.asarray(a.future_xy_m), jnp.asarray(a.xy_m),
+                            jnp.asarray(a.yaw_rad))
+  tv = np.asarray(out["target_valid"])
+  np.testing.assert_array_equal(tv, a.future_valid & a.valid[..., None])
+  np.testing.assert_allclose(np.asarray(out["target"])[tv], np.asarray(ref)[tv], atol=1e-4)
+  assert np.all(np.asarray(out["target"])[~tv] == 0)
+  # Straight-line futures along the heading: the target's x grows, |y| stays small.
+  tgt = np.asarray(out["target"])
+  ahead_m = np.broadcast_to(np.arange(1, T + 1) * 4.0, tv.shape)
+  assert np.all(np.abs(tgt[..., 0] - ahead_m)[tv] < 1.5) and np.all(np.abs(tgt[..., 1])[tv] < 1.5)
+  assert np.all(np.asarray(out["traj"])[~a.valid] == 0)
+  np.testing.assert_array_equal(np.asarray(out["actor_valid"]), a.valid)
+
+
+def test_padded_actors_with_garbage_change_nothing(step0):
+  (loss, out), _ = step0
+  bad = make_scene(0)
+  pad = ~bad.actors.valid
+  for name in ("xy_m", "yaw_rad", "future_xy_m", "past_xy_m"):
+    arr = np.array(getattr(bad.actors, name))
+    arr[pad] = np.nan
+    bad = bad.replace(actors=bad.actors.replace(**{name: arr}))
+  (loss2, out2), grads2 = LOSS_GRAD(VARS, bad, jax.random.PRNGKey(5))
+  assert _finite(grads2)
+  np.testing.assert_allclose(float(loss2), float(loss), rtol=1e-5)
+  for k in ("traj", "prior_mu", "post_sigma", "target"):
+    np.testing.assert_allclose(np.asarray(out2[k]), np.asarray(out[k]), rtol=1e-5, atol=1e-5)
+
+
+def test_latent_rng_stream_drives_the_posterior_sample(step0):
+  (_, out), _ = step0
+  (_, same), _ = LOSS_GRAD(VARS, SCENE, jax.random.PRNGKey(5))
+  (_, other), _ = LOSS_GRAD(VARS, SCENE, jax.random.PRNGKey(6))
+  np.testing.assert_array_equal(np.asarray(same["traj"]), np.asarray(out["traj"]))
+  np.testing.assert_array_equal(np.asarray(other["post_mu"]), np.asarray(out["post_mu"]))
+  assert float(jnp.abs(other["traj"] - out["traj"]).max()) > 1e-5
+
+
+def test_zero_valid_actors_finite_outputs_and_grads():
+  scene = make_scene(1, valid=np.zeros((B, N), bool))
+  (loss, out), grads = LOSS_GRAD(VARS, scene, jax.random.PRNGKey(5))
+  assert np.isfinite(float(loss)) and _finite(out) and _finite(grads)
+  assert np.all(np.asarray(out["traj"]) == 0)
+
+
+# ---------------------------------------------------------------- the sampler
+_r = np.random.default_rng(3)
+X = jnp.asarray(_r.normal(size=(B, N, CFG.model.actor_feature_dim)), jnp.float32)
+XY = jnp.asarray(SCENE.actors.xy_m)
+YAW = jnp.asarray(SCENE.actors.yaw_rad)
+V = jnp.asarray(VALID)
+RNG = jax.random.PRNGKey(11)
+
+
+def test_sampler_chunked_vmapped_and_looped_agree():
+  s = 5
+  whole = ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, s, s)
+  chunked = ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, s, 2)   # 3 chunks, 1 padded
+  assert whole.shape == (s, B, N, T, 2)
+  np.testing.assert_allclose(np.asarray(chunked), np.asarray(whole), rtol=1e-5, atol=1e-4)
+  mu, sigma = MODEL.apply(VARS, X, XY, YAW, V, method=ilvm.ILVM.prior)
+  for k, key in enumerate(ilvm.sample_keys(RNG, s)):       # eager, one sample at a time
+    z = latent.sample_diag_gaussian(key, mu, sigma)
+    y = MODEL.apply(VARS, X, z, XY, YAW, V, method=ilvm.ILVM.decode)
+    np.testing.assert_allclose(np.asarray(whole[k]), np.asarray(y), rtol=1e-5, atol=1e-4)
+  # Deterministic: same inputs and key -> bitwise the same samples.
+  again = ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, s, s)
+  np.testing.assert_array_equal(np.asarray(again), np.asarray(whole))
+  # Samples differ from each other (the latent carries the stochasticity) ...
+  assert float(jnp.abs(whole[0] - whole[1])[V].max()) > 1e-5
+  # ... and padded actors are 0 in every sample.
+  assert np.all(np.asarray(whole)[:, ~VALID] == 0)
+
+
+def test_sampler_rejects_bad_sizes():
+  with pytest.raises(ValueError, match="sample_chunk"):
+    ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 4, 0)
+
+
+def test_forecasting_only_init_matches_sampler_params():
+  """`method=ILVM.forecast` creates exactly the prior and decoder parameters."""
+  v = MODEL.init(jax.random.PRNGKey(0), X, XY, YAW, V, method=ilvm.ILVM.forecast)
+  assert set(v["params"]) == {"prior_net", "decoder"}
+  shapes = jax.tree.map(jnp.shape, v["params"])
+  assert shapes == jax.tree.map(jnp.shape, {k: VARS["params"][k] for k in shapes})
+
+
+def test_paper_config_builds_paper_sized_model():
+  """configs/paper.py: 512-d actor features, 576-d decoder input, 64-d SIMs and latents.
+  Shapes only (jax.eval_shape): nothing of the full-size model is computed."""
+  c = paper_config.get_config()
+  model = ilvm.build_model(c)
+  d = c.data
+  nx, ny = ilvm.bev_grid(d).shape
+  cl = lidar_lib.num_lidar_channels(d.lidar.num_sweeps, d.height_m, d.height_bin_m)
+  n, t, p = 4, d.num_future, d.num_past
+  sd = jax.ShapeDtypeStruct
+  f32 = lambda *s: sd(s, jnp.float32)
+  actors = Actors(xy_m=f32(1, n, 2), yaw_rad=f32(1, n), length_m=f32(1, n), width_m=f32(1, n),
+                  speed_mps=f32(1, n), class_id=sd((1, n), jnp.int32),
+                  track_id=sd((1, n), jnp.int32), valid=sd((1, n), jnp.bool_),
+                  past_xy_m=f32(1, n, p, 2), past_yaw_rad=f32(1, n, p),
+                  past_valid=sd((1, n, p), jnp.bool_), future_xy_m=f32(1, n, t, 2),
+                  future_yaw_rad=f32(1, n, t), future_valid=sd((1, n, t), jnp.bool_))
+  ego = Ego(f32(1), f32(1), f32(1), f32(1, p, 2), f32(1, p), f32(1, t, 2), f32(1, t),
+            sd((1, t), jnp.bool_))
+  scene = Scene(lidar=f32(1, nx, ny, cl), map=f32(1, nx, ny, hdmap.NUM_MAP_CHANNELS),
+                actors=actors, ego=ego)
+  shapes = jax.eval_shape(model.init, {"params": jax.random.PRNGKey(0),
+                                       "latent": jax.random.PRNGKey(1)}, scene)["params"]
+  assert (nx, ny) == (720, 400)
+  dec = shapes["decoder"]
+  assert dec["h0"]["in_0"]["kernel"].shape == (512, 64)    # x_n part of the 576-d input
+  assert dec["h0"]["in_1"]["kernel"].shape == (64, 64)     # z_n part
+  assert dec["sim"]["out_1"]["kernel"].shape == (64, 2 * t)
+  assert shapes["prior_net"]["h0"]["in_0"]["kernel"].shape == (512, 64)
+  assert shapes["prior_net"]["latent"]["sim_mu"]["out_1"]["kernel"].shape == (64, 64)
+  assert shapes["encoder"]["h0"]["in_1"]["kernel"].shape == (64, 64)   # 64-d future embedding
+  count = sum(int(np.prod(s.shape)) for s in jax.tree.leaves(shapes))
+  forecast = sum(int(np.prod(s.shape)) for k in ("prior_net", "encoder", "decoder")
+                 for s in jax.tree.leaves(shapes[k]))
+  print(f"paper-sized ILVM: {count:,} parameters ({forecast:,} in prior/encoder/decoder)")
+  assert 1e6 < count < 1e8
