@@ -171,10 +171,11 @@ def test_sampler_chunked_vmapped_and_looped_agree():
   chunked = ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, s, 2)   # 3 chunks, 1 padded
   assert whole.shape == (s, B, N, T, 2)
   np.testing.assert_allclose(np.asarray(chunked), np.asarray(whole), rtol=1e-5, atol=1e-4)
-  mu, sigma = MODEL.apply(VARS, X, XY, YAW, V, method=ilvm.ILVM.prior)
-  for k, key in enumerate(ilvm.sample_keys(RNG, s)):       # eager, one sample at a time
+  mu, sigma = jax.jit(lambda: MODEL.apply(VARS, X, XY, YAW, V, method=ilvm.ILVM.prior))()
+  decode = jax.jit(lambda z: MODEL.apply(VARS, X, z, XY, YAW, V, method=ilvm.ILVM.decode))
+  for k, key in enumerate(ilvm.sample_keys(RNG, s)):       # one sample at a time
     z = latent.sample_diag_gaussian(key, mu, sigma)
-    y = MODEL.apply(VARS, X, z, XY, YAW, V, method=ilvm.ILVM.decode)
+    y = decode(z)
     np.testing.assert_allclose(np.asarray(whole[k]), np.asarray(y), rtol=1e-5, atol=1e-4)
   # Deterministic: same inputs and key -> bitwise the same samples.
   again = ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, s, s)
@@ -192,7 +193,8 @@ def test_sampler_rejects_bad_sizes():
 
 def test_forecasting_only_init_matches_sampler_params():
   """`method=ILVM.forecast` creates exactly the prior and decoder parameters."""
-  v = MODEL.init(jax.random.PRNGKey(0), X, XY, YAW, V, method=ilvm.ILVM.forecast)
+  v = jax.eval_shape(lambda: MODEL.init(jax.random.PRNGKey(0), X, XY, YAW, V,
+                                        method=ilvm.ILVM.forecast))
   assert set(v["params"]) == {"prior_net", "decoder"}
   shapes = jax.tree.map(jnp.shape, v["params"])
   assert shapes == jax.tree.map(jnp.shape, {k: VARS["params"][k] for k in shapes})
