@@ -9,8 +9,8 @@ cut from its simulation (`ilvm_jax.data.scenes`), so splits by network
 `FAMILIES[j % 3]` under `mixed` and seed `hash(seed, j)`; every random choice downstream is
 seeded from (seed, j), so the same seed gives identical arrays whatever the worker count.
 
-Resumable: a network whose scene files all exist (or whose `netNNNN.done` marker exists)
-is skipped; files are written atomically
+Resumable: a network whose scene files all exist is skipped (its `netNNNN.done` marker
+records how many collision-free windows it offered, when fewer than asked); files are written atomically
 (`store.write_scene`), so a killed run never leaves a half-written scene under its final
 name. A `manifest.json` records the generating configuration; generating into a directory
 whose manifest disagrees is refused with the differing key named.
@@ -95,9 +95,13 @@ def generate_network_scenes(task) -> int:
   from ilvm_jax.data.sumo import simulate
 
   done_marker = os.path.join(out_dir, f"net{net_index:04d}.done")
-  wanted = [i for i in range(num_for_net)
+  available = num_for_net
+  if os.path.exists(done_marker):  # the network offered only this many windows
+    with open(done_marker) as f:
+      available = min(num_for_net, int(json.load(f)["num_windows"]))
+  wanted = [i for i in range(available)
             if not os.path.exists(scene_path(out_dir, net_index, i))]
-  if not wanted or os.path.exists(done_marker):
+  if not wanted:
     return 0
   seed = network_seed(data_config.generate_seed, net_index)
   family = network_family(data_config.network, net_index)

@@ -1,0 +1,146 @@
+"""Scene-sampling latency: `python -m ilvm_jax.bench sampling [--repeats 5] [--chunks ...]`.
+
+One scene with 40 valid actors padded to 48 (and to 64 for contrast), the default model
+config (configs/default.py: SIM width 64, latent 64, 128-d actor features), random
+forecasting parameters (`ILVM.forecast` init) and random actor features: the jitted
+`ilvm_jax.model.ilvm.sample_scenes` (prior once, S latents, decoder vmapped over S in
+chunks) is timed after a warm-up call, median of `--repeats` runs, for S in {1, 15, 50,
+200, 1000} at the config's `model.sample_chunk`, then for S = 1000 over `--chunks`.
+Perception is not included (the sampler starts from actor features).
+
+Also reported, from the same process: the f32 2048^2 matmul rate (the machine's practical
+peak), XLA's FLOP count of the sampler (`cost_analysis`) and the achieved fraction of that
+peak, and the peak resident memory (ru_maxrss) after S = 1000. The last line printed is one
+JSON object.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SAMPLES = (1, 15, 50, 200, 1000)
+
+
+def _time(fn, repeats: int) -> float:
+  jax.block_until_ready(fn())  # warm-up (and compile)
+  ts = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    ts.append(time.perf_counter() - t0)
+  return statistics.median(ts)
+
+
+def matmul_gflops(repeats: int = 5, n: int = 2048) -> float:
+  a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+  b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float32)
+  f = jax.jit(jnp.dot)
+  return 2 * n ** 3 / _time(lambda: f(a, b), repeats) / 1e9
+
+
+def _rss_gib() -> float:
+  return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20  # KiB on Linux
+
+
+def _scene(num_valid: int, budget: int, feature_dim: int, seed: int = 0):
+  r = np.random.default_rng(seed)
+  x = np.zeros((budget, feature_dim), np.float32)
+  x[:num_valid] = r.normal(size=(num_valid, feature_dim))
+  xy = np.zeros((budget, 2), np.float32)
+  xy[:num_valid] = np.stack([r.uniform(-72, 72, num_valid), r.uniform(-40, 40, num_valid)], -1)
+  yaw = np.zeros(budget, np.float32)
+  yaw[:num_valid] = r.uniform(-np.pi, np.pi, num_valid)
+  valid = np.arange(budget) < num_valid
+  return jnp.asarray(x), jnp.asarray(xy), jnp.asarray(yaw), jnp.asarray(valid)
+
+
+def _flops(model, params, args, s: int, chunk: int) -> float | None:
+  from ilvm_jax.model.ilvm import sample_scenes
+  try:
+    cost = sample_scenes.lower(model, params, *args, jax.random.PRNGKey(0), s,
+                               chunk).compile().cost_analysis()
+    if isinstance(cost, (list, tuple)):
+      cost = cost[0]
+    return float(cost.get("flops", 0.0)) or None
+  except Exception:  # noqa: BLE001 (cost analysis is optional diagnostics)
+    return None
+
+
+def main(argv=None) -> None:
+  p = argparse.ArgumentParser()
+  p.add_argument("--repeats", type=int, default=5)
+  p.add_argument("--actors", type=int, default=40)
+  p.add_argument("--budgets", type=int, nargs="+", default=[48, 64])
+  p.add_argument("--chunks", type=int, nargs="+", default=[50, 100, 250, 500, 1000])
+  args = p.parse_args(argv)
+
+  from configs import default
+  from ilvm_jax.model.ilvm import ILVM, build_model, sample_scenes
+
+  cfg = default.get_config()
+  model = build_model(cfg)
+  m = cfg.model
+  default_chunk = int(m.sample_chunk)
+  peak = matmul_gflops(args.repeats)
+  print(f"devices: {jax.devices()}  matmul 2048^2 f32: {peak:.1f} GFLOP/s")
+  print(f"model: sim_hidden {m.sim_hidden}, latent {m.latent_dim}, actor features "
+        f"{m.actor_feature_dim}, T {cfg.data.num_future}; {args.actors} valid actors")
+  rows, results = [], {}
+  rss_after_s1000 = None
+  for budget in args.budgets:
+    scene = _scene(args.actors, budget, int(m.actor_feature_dim))
+    params = jax.jit(lambda: model.init(jax.random.PRNGKey(0), *scene,
+                                        method=ILVM.forecast))()
+    key = jax.random.PRNGKey(1)
+    for s in SAMPLES:
+      t = _time(lambda: sample_scenes(model, params, *scene, key, s, default_chunk),
+                args.repeats)
+      rows.append((budget, s, min(default_chunk, s), t))
+      if s == 1000 and budget == args.budgets[0]:
+        rss_after_s1000 = _rss_gib()
+    results[budget] = {s: t for (b, s, _, t) in rows if b == budget}
+    if budget == args.budgets[0]:
+      sweep = []
+      for chunk in args.chunks:
+        t = _time(lambda: sample_scenes(model, params, *scene, key, 1000, chunk), args.repeats)
+        sweep.append((chunk, t, _rss_gib()))
+      flops = _flops(model, params, scene, 1000, default_chunk)
+
+  print(f"\n{'N pad':>6} {'S':>6} {'chunk':>6} {'seconds':>10} {'samples/s':>10}")
+  for budget, s, chunk, t in rows:
+    print(f"{budget:>6} {s:>6} {chunk:>6} {t:>10.4f} {s / t:>10.0f}")
+  print(f"\nS = 1000, N pad {args.budgets[0]}: chunk sweep (peak RSS is cumulative)")
+  print(f"{'chunk':>6} {'seconds':>10} {'peak RSS GiB':>13}")
+  for chunk, t, rss in sweep:
+    print(f"{chunk:>6} {t:>10.4f} {rss:>13.2f}")
+
+  b0 = args.budgets[0]
+  t1000 = results[b0][1000]
+  best_chunk, best_t, _ = min(sweep, key=lambda r: r[1])
+  out = {"seconds_s1000": round(t1000, 4), "chunk": default_chunk,
+         "best_chunk": best_chunk, "best_seconds_s1000": round(best_t, 4),
+         "matmul_gflops": round(peak, 1), "samples_per_s": round(1000 / t1000, 1),
+         "peak_rss_gib": round(rss_after_s1000, 3), "peak_rss_gib_end": round(_rss_gib(), 3),
+         "num_valid": args.actors, "budget": b0,
+         "seconds_by_s": {str(k): round(v, 4) for k, v in results[b0].items()}}
+  for b in args.budgets[1:]:
+    out[f"seconds_s1000_pad{b}"] = round(results[b][1000], 4)
+  if flops:
+    achieved = flops / t1000 / 1e9
+    out.update({"gflop_s1000": round(flops / 1e9, 2), "achieved_gflops": round(achieved, 1),
+                "fraction_of_matmul_peak": round(achieved / peak, 3),
+                "floor_seconds_s1000": round(flops / 1e9 / peak, 4)})
+    print(f"\nXLA flops for S=1000: {flops / 1e9:.1f} GFLOP -> {achieved:.1f} GFLOP/s achieved, "
+          f"{achieved / peak:.0%} of the matmul rate; floor {flops / 1e9 / peak:.3f} s")
+  print(json.dumps(out))
+
+
+if __name__ == "__main__":
+  main()
