@@ -20,7 +20,7 @@ def get_config() -> ml_collections.ConfigDict:
   d.num_scenes = 600
   d.generate_seed = 0
   d.workers = 2
-  d.scenes_per_network = 25    # scenes cut from one simulated network
+  d.scenes_per_network = 40    # scenes cut from one simulated network (amortises the sim)
   d.val_fraction = 0.1         # fractions of *networks* (splits never share a map)
   d.test_fraction = 0.1
   d.max_actors = 64            # padding budget N (more actors than this is an error)
@@ -50,7 +50,7 @@ def get_config() -> ml_collections.ConfigDict:
   d.sim.warmup_s = 60.0
   d.sim.duration_s = 160.0
   d.sim.insertion_period_s = 0.3   # randomTrips --period; 0.3 s: ~17-30 others in 144 x 80 m
-  d.sim.scene_stride_s = 2.0
+  d.sim.scene_stride_s = 1.0     # a new (time, random ego) window every second
 
   # ---------------------------------------------------------------- model
   m = c.model = ml_collections.ConfigDict()

@@ -47,6 +47,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 import optax
 from flax import struct
@@ -144,16 +145,47 @@ def train_step(state: TrainState, batch, *, model, config):
   return new_state, metrics
 
 
+# Train-config keys the jitted step depends on (the rest only steer the loop).
+STEP_TRAIN_KEYS = ("alpha", "lam", "beta", "beta_cycle_steps", "beta_warmup_steps",
+                   "beta_ramp_fraction", "huber_delta", "hard_negative_ratio",
+                   "min_hard_negatives", "grad_clip_norm", "learning_rate")
+
+
+def step_config(config) -> ml_collections.FrozenConfigDict:
+  """The part of `config` that the step functions read, frozen (hashable, a static jit arg).
+
+  Loop-only keys (num_steps, log_every, paths, ...) are left out so that runs differing only
+  in them reuse one traced and compiled step within a process.
+  """
+  d = config.data
+  return ml_collections.FrozenConfigDict({
+      "data": {k: d[k] for k in ("length_m", "width_m", "cell_m")},
+      "train": {k: config.train[k] for k in STEP_TRAIN_KEYS if k in config.train}})
+
+
+@functools.partial(jax.jit, static_argnames=("model", "config"), donate_argnums=0)
+def _jit_train_step(state, batch, model, config):
+  return train_step(state, batch, model=model, config=config)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "config"))
+def _jit_eval_step(params, batch, key, beta, model, config):
+  return compute_loss(params, batch, key, model=model, config=config, beta=beta)[1]
+
+
+@functools.partial(jax.jit, static_argnames=("model",))
+def _jit_init(rngs, batch, model):
+  return model.init(rngs, batch)
+
+
 def make_train_step(model, config):
   """`train_step` jitted with the state donated: `(state, batch) -> (state, metrics)`."""
-  return jax.jit(functools.partial(train_step, model=model, config=config), donate_argnums=0)
+  return functools.partial(_jit_train_step, model=model, config=step_config(config))
 
 
 def make_eval_step(model, config):
   """Jitted `(params, batch, key, beta) -> terms` (posterior latents, no gradient)."""
-  def eval_step(params, batch, key, beta):
-    return compute_loss(params, batch, key, model=model, config=config, beta=beta)[1]
-  return jax.jit(eval_step)
+  return functools.partial(_jit_eval_step, model=model, config=step_config(config))
 
 
 def nonfinite_terms(metrics: dict) -> list[str]:
@@ -240,7 +272,7 @@ def init_state(model, config, example_batch) -> TrainState:
   """Fresh TrainState from config.seed (params from an example batch)."""
   key = jax.random.PRNGKey(int(config.seed))
   k_params, k_latent, k_train = jax.random.split(key, 3)
-  variables = jax.jit(model.init)({"params": k_params, "latent": k_latent}, example_batch)
+  variables = _jit_init({"params": k_params, "latent": k_latent}, example_batch, model=model)
   params = variables["params"]
   opt_state = make_optimizer(config.train).init(params)
   return TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=opt_state,
@@ -347,8 +379,10 @@ def train_and_evaluate(config, workdir: str) -> dict:
                            int(config.seed), shuffle=True)
 
   model = build_model(config)
-  first = shard_batch(ds.batch(0), mesh)
-  state = replicate(init_state(model, config, first), mesh)
+  host_first = ds.batch(0)
+  first = shard_batch(host_first, mesh)
+  # Initialised from the host batch (one device), so init compiles the same for any mesh.
+  state = replicate(init_state(model, config, host_first), mesh)
   mngr = checkpoint_manager(workdir, config.train)
   state = restore_or_init(mngr, state)
   state = replicate(state.replace(opt_state=set_learning_rate(

@@ -26,3 +26,12 @@ def tiny_dataset(tmp_path_factory, tiny_config):
   generate.generate_dataset(out, d.num_scenes, d, workers=1, progress=False)
   assert any(f.endswith(".npz") for f in os.listdir(out))
   return out
+
+
+# Compiling random-number generation under jax's default partitionable threefry takes ~5 s
+# per new shape on this CPU (measured), which dominates parameter init in tests. The
+# non-partitionable variant is equally deterministic; tests only compare runs made under
+# the same setting.
+import jax  # noqa: E402
+
+jax.config.update("jax_threefry_partitionable", False)

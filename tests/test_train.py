@@ -38,8 +38,12 @@ def synth_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-  return str(tmp_path_factory.mktemp("jax_cache"))
+def cache_dir():
+  """A persistent compilation cache kept across test sessions (entries are keyed by the
+  program, jax version and flags, so stale ones are never used): repeated runs of this file
+  skip nearly all XLA compilation. Override with ILVM_TEST_JAX_CACHE."""
+  return os.path.expanduser(os.environ.get("ILVM_TEST_JAX_CACHE",
+                                           "~/.cache/ilvm_jax/jax_cache_tests"))
 
 
 CONFIG_OVERRIDES = [  # the synthetic grid, shared by make_config and write_config_file
@@ -97,9 +101,10 @@ def test_train_step_lowers_loss_on_fixed_batch(synth_dir, cache_dir):
   config = make_config(synth_dir, cache_dir)
   train_lib.setup_compilation_cache(cache_dir)
   mesh = train_lib.make_mesh()
-  batch = train_lib.shard_batch(_batch(config), mesh)
+  host_batch = _batch(config)
+  batch = train_lib.shard_batch(host_batch, mesh)
   model = train_lib.build_model(config)
-  state = train_lib.replicate(train_lib.init_state(model, config, batch), mesh)
+  state = train_lib.replicate(train_lib.init_state(model, config, host_batch), mesh)
   # The objective at a fixed latent key and beta, before and after training on the batch.
   evaluate = train_lib.make_eval_step(model, config)
   key, beta = jax.random.PRNGKey(7), jnp.float32(config.train.beta)
@@ -175,40 +180,39 @@ def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(synth_dir, cache_di
 
 
 def test_resume_after_sigkill_is_bitwise_identical(synth_dir, cache_dir, tmp_path):
-  steps = 24
-  train = dict(num_steps=steps, log_every=4, checkpoint_every=2, keep_checkpoints=2)
+  steps = 48
+  train = dict(num_steps=steps, log_every=8, checkpoint_every=4, keep_checkpoints=2)
   ref_dir, kill_dir = tmp_path / "ref", tmp_path / "killed"
   cfg_file = write_config_file(str(tmp_path / "cfg.py"), synth_dir, cache_dir, **train)
   cmd = [sys.executable, os.path.join(REPO, "train.py"), f"--config={cfg_file}",
          f"--workdir={kill_dir}"]
-
   proc = subprocess.Popen(cmd, cwd=REPO, env=_env(), stdout=subprocess.PIPE,
                           stderr=subprocess.STDOUT)
-  first = kill_dir / "checkpoints" / "2"
+  first = kill_dir / "checkpoints" / "4"
   deadline = time.time() + 240
   while not first.exists() and proc.poll() is None and time.time() < deadline:
-    time.sleep(0.01)
+    time.sleep(0.005)
   proc.send_signal(signal.SIGKILL)
   out = proc.communicate()[0].decode()
   assert proc.returncode == -signal.SIGKILL, f"run ended before it could be killed:\n{out[-3000:]}"
   done = [int(s) for s in os.listdir(kill_dir / "checkpoints") if s.isdigit()]
-  assert done and max(done) < steps
+  assert done and max(done) < steps, done
 
-  # Restart (same command) to completion, and an uninterrupted run for reference.
-  res = subprocess.run(cmd, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=300)
-  assert res.returncode == 0, res.stderr[-3000:]
-  ref = train_lib.train_and_evaluate(make_config(synth_dir, cache_dir, **train), str(ref_dir))
-  assert ref["step"] == steps
-
+  # Restart in the killed workdir (resumes from its latest checkpoint) and an uninterrupted
+  # run for reference.
   config = make_config(synth_dir, cache_dir, **train)
+  resumed = train_lib.train_and_evaluate(config, str(kill_dir))
+  ref = train_lib.train_and_evaluate(config, str(ref_dir))
+  assert resumed["step"] == ref["step"] == steps
   a = _flat(train_lib.load_params(str(ref_dir), config, steps))
   b = _flat(train_lib.load_params(str(kill_dir), config, steps))
   assert a.keys() == b.keys()
   for k in a:
     np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+  assert resumed["train"]["loss"] == ref["train"]["loss"]
   with open(kill_dir / "metrics.jsonl") as f:
     logged = [json.loads(line)["step"] for line in f]
-  assert logged[-1] == steps and set(range(4, steps + 1, 4)) <= set(logged)
+  assert logged[-1] == steps and set(range(8, steps + 1, 8)) <= set(logged)
 
 
 TWO_DEVICE_SCRIPT = """
@@ -227,9 +231,10 @@ def two_step_losses(config):
   train_lib.setup_compilation_cache(config.train.compilation_cache_dir)
   mesh = train_lib.make_mesh()
   train_lib.check_batch_size(config.train.batch_size, mesh.size)
-  batch = train_lib.shard_batch(_batch(config), mesh)
+  host_batch = _batch(config)
+  batch = train_lib.shard_batch(host_batch, mesh)
   model = train_lib.build_model(config)
-  state = train_lib.replicate(train_lib.init_state(model, config, batch), mesh)
+  state = train_lib.replicate(train_lib.init_state(model, config, host_batch), mesh)
   step = train_lib.make_train_step(model, config)
   out = []
   for _ in range(2):

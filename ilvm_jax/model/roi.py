@@ -10,11 +10,15 @@ cells outside the map read as zeros (so points within half a cell of the border 
 zero, points further out are exactly zero).
 
 Gradients: `rotated_roi_align` has a custom VJP. The backward of a gather is a scatter-add,
-which on XLA CPU was measured at 30-40x the forward; the custom backward does ONE
-scatter-add of all four bilinear corners over flattened (batch, cell) indices, which halved
-it. Gradients flow to the features only: sampling positions (detections or ground-truth
-boxes) are treated as constants, their cotangents are zero. `rotated_roi_align_reference`
-is the same computation differentiated by plain autodiff (for tests and comparison).
+which dominates on XLA CPU; the custom backward does ONE scatter-add (`segment_sum`) of all
+four bilinear corners over flattened (batch, cell) indices instead of four, and keeps only
+the indices and weights as residuals. Measured here (2 shared CPU cores, B=4, N=64, R=16,
+C=96 on the 72 x 40 default feature grid): forward 2-3.5 ms, forward+gradient 50-52 ms with
+the custom VJP vs 64-67 ms with autodiff (a ~25% gain; sorted-index and cumsum variants of
+the scatter were slower). Gradients flow to the features only: sampling positions
+(detections or ground-truth boxes) are treated as constants (`stop_gradient`), their
+cotangents are zero. `rotated_roi_align_reference` is the same forward differentiated by
+plain autodiff (for tests and comparison).
 """
 from __future__ import annotations
 
@@ -70,11 +74,25 @@ def _bilinear_corners(points, grid: BevGrid):
   return jnp.stack(idx, -1), jnp.stack(wts, -1)
 
 
+def _flat_indices(idx, num_cells: int):
+  """(B, P, 4) per-example cell indices -> indices into the (B * F) flattened cells."""
+  return idx + (jnp.arange(idx.shape[0], dtype=idx.dtype) * num_cells)[:, None, None]
+
+
 def _gather(features_flat, idx, w):
-  """(B, F, C), (B, P, 4), (B, P, 4) -> (B, P, C): sum_k w_k * features[b, idx_k]."""
-  b, p, _ = idx.shape
-  g = jax.vmap(lambda f, i: f[i])(features_flat, idx.reshape(b, p * 4))       # (B, P*4, C)
-  return jnp.einsum("bpkc,bpk->bpc", g.reshape(b, p, 4, -1), w)
+  """(B, F, C), (B, P, 4), (B, P, 4) -> (B, P, C): sum_k w_k * features[b, idx_k].
+
+  Four separate gathers summed elementwise: XLA fuses them into one loop without
+  materialising the (B, P, 4, C) corner values (measured 6x faster on CPU than one gather of
+  all corners followed by a weighted sum). Indices are in bounds by construction.
+  """
+  b, f, c = features_flat.shape
+  flat = _flat_indices(idx, f)
+  ff = features_flat.reshape(b * f, c)
+  out = ff.at[flat[..., 0]].get(mode="promise_in_bounds") * w[..., 0, None]
+  for k in range(1, 4):
+    out = out + ff.at[flat[..., k]].get(mode="promise_in_bounds") * w[..., k, None]
+  return out
 
 
 @jax.custom_vjp
@@ -89,11 +107,9 @@ def _gather_fwd(features_flat, idx, w):
 def _gather_bwd(res, g):
   idx, w, shape = res
   b, f, c = shape
-  p = idx.shape[1]
-  flat = (idx + (jnp.arange(b, dtype=idx.dtype) * f)[:, None, None]).reshape(-1)  # (B*P*4,)
+  flat = _flat_indices(idx, f).reshape(-1)                                        # (B*P*4,)
   vals = (g[:, :, None, :] * w[..., None]).reshape(-1, c)                         # (B*P*4, C)
   d_feat = jax.ops.segment_sum(vals, flat, num_segments=b * f).reshape(b, f, c)
-  del p
   return d_feat.astype(g.dtype), None, None
 
 
