@@ -75,7 +75,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.future_embed_dim = 64      # paper: 64
   m.nms_iou = 0.1
   m.max_detections = 64
-  m.sample_chunk = 250         # S is decoded in chunks of this many samples
+  m.sample_chunk = 25          # S is decoded in chunks of this many samples (CPU: 8-50 best, bench sampling)
 
   # ---------------------------------------------------------------- train
   t = c.train = ml_collections.ConfigDict()
@@ -107,4 +107,12 @@ def get_config() -> ml_collections.ConfigDict:
   e.num_samples = 15
   e.recall_point = 0.9
   e.collision_iou = 1e-3
+  e.max_scenes = -1            # -1: every scene of the split
+  e.use_gt_boxes = False       # oracle: forecast from ground-truth boxes (all actors TP)
+  e.score_threshold = -1.0     # >= 0: use it instead of calibrating at recall_point
+  e.calibration_split = "val"  # split of data.data_dir where the recall point is calibrated
+  e.num_figures = 3            # scenes drawn (two most distinct samples, fan)
+  e.fan_samples = 50           # samples in the fan figure (paper: 50)
+  e.scr_chunk = 100            # scene samples per SCR chunk (memory bound for S = 1000)
+  e.collision_exact = "numpy"  # exact IoU stage of SCR: numpy (fast) | shapely (reference)
   return c

@@ -9,9 +9,11 @@ chunks) is timed after a warm-up call, median of `--repeats` runs, for S in {1, 
 Perception is not included (the sampler starts from actor features).
 
 Also reported, from the same process: the f32 2048^2 matmul rate (the machine's practical
-peak), XLA's FLOP count of the sampler (`cost_analysis`) and the achieved fraction of that
-peak, and the peak resident memory (ru_maxrss) after S = 1000. The last line printed is one
-JSON object.
+peak: fastest of 10 runs, measured at the start and at the end, the larger one is used),
+XLA's FLOP count of the sampler (`cost_analysis`) and the achieved fraction of that peak
+(for the median and for the fastest S = 1000 run), and the peak resident memory
+(ru_maxrss) after S = 1000 at the default chunk, before the chunk sweep (whose chunk = 1000
+run raises it; `peak_rss_gib_end`). The last line printed is one JSON object.
 """
 from __future__ import annotations
 
@@ -28,21 +30,27 @@ import numpy as np
 SAMPLES = (1, 15, 50, 200, 1000)
 
 
-def _time(fn, repeats: int) -> float:
+def _times(fn, repeats: int) -> list[float]:
   jax.block_until_ready(fn())  # warm-up (and compile)
   ts = []
   for _ in range(repeats):
     t0 = time.perf_counter()
     jax.block_until_ready(fn())
     ts.append(time.perf_counter() - t0)
-  return statistics.median(ts)
+  return ts
 
 
-def matmul_gflops(repeats: int = 5, n: int = 2048) -> float:
+def _time(fn, repeats: int) -> float:
+  """Median wall time of `repeats` calls after one warm-up call."""
+  return statistics.median(_times(fn, repeats))
+
+
+def matmul_gflops(repeats: int = 10, n: int = 2048) -> float:
+  """f32 n x n matmul rate, GFLOP/s, from the FASTEST of `repeats` runs (a peak)."""
   a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
   b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float32)
   f = jax.jit(jnp.dot)
-  return 2 * n ** 3 / _time(lambda: f(a, b), repeats) / 1e9
+  return 2 * n ** 3 / min(_times(lambda: f(a, b), repeats)) / 1e9
 
 
 def _rss_gib() -> float:
@@ -61,14 +69,16 @@ def _scene(num_valid: int, budget: int, feature_dim: int, seed: int = 0):
   return jnp.asarray(x), jnp.asarray(xy), jnp.asarray(yaw), jnp.asarray(valid)
 
 
-def _flops(model, params, args, s: int, chunk: int) -> float | None:
+def _flops_per_sample(model, params, args, chunk: int) -> float | None:
+  """XLA's FLOP estimate per sample, from a single-chunk program (S = chunk): XLA counts
+  a while loop's body once, so the chunked S = 1000 program cannot be asked directly."""
   from ilvm_jax.model.ilvm import sample_scenes
   try:
-    cost = sample_scenes.lower(model, params, *args, jax.random.PRNGKey(0), s,
+    cost = sample_scenes.lower(model, params, *args, jax.random.PRNGKey(0), chunk,
                                chunk).compile().cost_analysis()
     if isinstance(cost, (list, tuple)):
       cost = cost[0]
-    return float(cost.get("flops", 0.0)) or None
+    return float(cost.get("flops", 0.0)) / chunk or None
   except Exception:  # noqa: BLE001 (cost analysis is optional diagnostics)
     return None
 
@@ -78,7 +88,7 @@ def main(argv=None) -> None:
   p.add_argument("--repeats", type=int, default=5)
   p.add_argument("--actors", type=int, default=40)
   p.add_argument("--budgets", type=int, nargs="+", default=[48, 64])
-  p.add_argument("--chunks", type=int, nargs="+", default=[50, 100, 250, 500, 1000])
+  p.add_argument("--chunks", type=int, nargs="+", default=[10, 25, 50, 100, 250, 1000])
   args = p.parse_args(argv)
 
   from configs import default
@@ -88,7 +98,7 @@ def main(argv=None) -> None:
   model = build_model(cfg)
   m = cfg.model
   default_chunk = int(m.sample_chunk)
-  peak = matmul_gflops(args.repeats)
+  peak = matmul_gflops()
   print(f"devices: {jax.devices()}  matmul 2048^2 f32: {peak:.1f} GFLOP/s")
   print(f"model: sim_hidden {m.sim_hidden}, latent {m.latent_dim}, actor features "
         f"{m.actor_feature_dim}, T {cfg.data.num_future}; {args.actors} valid actors")
@@ -111,7 +121,9 @@ def main(argv=None) -> None:
       for chunk in args.chunks:
         t = _time(lambda: sample_scenes(model, params, *scene, key, 1000, chunk), args.repeats)
         sweep.append((chunk, t, _rss_gib()))
-      flops = _flops(model, params, scene, 1000, default_chunk)
+      flops_per_sample = _flops_per_sample(model, params, scene, default_chunk)
+      t_min_s1000 = min(_times(lambda: sample_scenes(model, params, *scene, key, 1000,
+                                                      default_chunk), args.repeats))
 
   print(f"\n{'N pad':>6} {'S':>6} {'chunk':>6} {'seconds':>10} {'samples/s':>10}")
   for budget, s, chunk, t in rows:
@@ -121,24 +133,32 @@ def main(argv=None) -> None:
   for chunk, t, rss in sweep:
     print(f"{chunk:>6} {t:>10.4f} {rss:>13.2f}")
 
+  peak_end = matmul_gflops()
+  print(f"\nmatmul 2048^2 f32 again at the end: {peak_end:.1f} GFLOP/s (the machine is shared)")
+  peak_start, peak = peak, max(peak, peak_end)
   b0 = args.budgets[0]
   t1000 = results[b0][1000]
   best_chunk, best_t, _ = min(sweep, key=lambda r: r[1])
-  out = {"seconds_s1000": round(t1000, 4), "chunk": default_chunk,
+  out = {"seconds_s1000": round(t1000, 4), "seconds_s1000_min": round(t_min_s1000, 4),
+         "chunk": default_chunk,
          "best_chunk": best_chunk, "best_seconds_s1000": round(best_t, 4),
-         "matmul_gflops": round(peak, 1), "samples_per_s": round(1000 / t1000, 1),
+         "matmul_gflops": round(peak, 1), "matmul_gflops_start": round(peak_start, 1),
+         "matmul_gflops_end": round(peak_end, 1), "samples_per_s": round(1000 / t1000, 1),
          "peak_rss_gib": round(rss_after_s1000, 3), "peak_rss_gib_end": round(_rss_gib(), 3),
          "num_valid": args.actors, "budget": b0,
          "seconds_by_s": {str(k): round(v, 4) for k, v in results[b0].items()}}
   for b in args.budgets[1:]:
     out[f"seconds_s1000_pad{b}"] = round(results[b][1000], 4)
-  if flops:
+  if flops_per_sample:
+    flops = flops_per_sample * 1000
     achieved = flops / t1000 / 1e9
     out.update({"gflop_s1000": round(flops / 1e9, 2), "achieved_gflops": round(achieved, 1),
                 "fraction_of_matmul_peak": round(achieved / peak, 3),
+                "fraction_of_matmul_peak_min": round(flops / t_min_s1000 / 1e9 / peak, 3),
                 "floor_seconds_s1000": round(flops / 1e9 / peak, 4)})
     print(f"\nXLA flops for S=1000: {flops / 1e9:.1f} GFLOP -> {achieved:.1f} GFLOP/s achieved, "
-          f"{achieved / peak:.0%} of the matmul rate; floor {flops / 1e9 / peak:.3f} s")
+          f"{achieved / peak:.0%} of the matmul peak (fastest run: "
+          f"{flops / t_min_s1000 / 1e9 / peak:.0%}); floor {flops / 1e9 / peak:.3f} s")
   print(json.dumps(out))
 
 

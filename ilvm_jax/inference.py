@@ -1,0 +1,143 @@
+"""Inference: LiDAR + map -> detections -> actor features at the DETECTED boxes -> prior ->
+S scene latents -> decoded trajectories in the ego frame (paper Sec. 3, Alg. 2).
+
+    det, feats = perceive(model, params, lidar, map, score_threshold=0.0)
+    x = pool_actor_features(model, params, feats, det["xy_m"], det["yaw_rad"], det["valid"])
+    traj = sample_ego_trajectories(model, params, x, det["xy_m"], det["yaw_rad"],
+                                   det["valid"], rng, num_samples, chunk)   # (S, B, D, T, 2)
+
+or, in one call, `forecast_detections(model, params, lidar, map, xy_m, yaw_rad, valid, rng,
+num_samples, chunk)`.
+
+The backbone runs once per scene however large S is: `perceive` returns the feature map,
+RoI features are pooled from it, and only the prior / decoder see the S latent samples
+(chunked vmap, `ilvm_jax.model.ilvm.sample_scenes`, peak memory set by `chunk`).
+
+Score threshold and NMS: greedy NMS keeps a box iff no kept box of higher score overlaps
+it, so the detections kept at a threshold `thr` are exactly the prefix (scores sorted in
+decreasing order) with score >= thr of the detections kept at any lower threshold.
+`perceive(..., score_threshold=0.0)` therefore gives every detection needed for the PR
+curve, and `apply_score_threshold` the detections at the recall operating point, without
+running the network twice (up to `model.max_detections`, a cap applied in both cases).
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ilvm_jax.model import detection as det_lib
+from ilvm_jax.model.ilvm import ILVM, sample_scenes
+from ilvm_jax.model.latent import actor_to_ego
+from ilvm_jax.model.roi import rotated_roi_align
+
+
+def _backbone_and_head(module: ILVM, lidar, map):  # noqa: A002
+  feats = module.backbone(jnp.asarray(lidar, jnp.float32), jnp.asarray(map, jnp.float32))
+  logits, box = module.det_head(feats)
+  return feats, logits, box
+
+
+def _pool(module: ILVM, feats, xy_m, yaw_rad, valid):
+  m = module.model_config
+  roi = rotated_roi_align(feats, module.feature_grid(), xy_m, yaw_rad, valid=valid,
+                          behind_m=float(m.roi_behind_m), ahead_m=float(m.roi_ahead_m),
+                          side_m=float(m.roi_side_m), size=int(m.roi_size))
+  x = module.actor_cnn(roi)
+  return jnp.where(valid[..., None], x, 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("model",))
+def perceive(model: ILVM, params, lidar, map, score_threshold=0.0):  # noqa: A002
+  """Backbone, detection head, box decoding, score threshold and rotated NMS.
+
+  Args:
+    model: the ILVM module (static). params: {'params': ...}.
+    lidar: (B, nx, ny, C_lidar), map: (B, nx, ny, C_map) BEV rasters.
+    score_threshold: keep detections with sigmoid score >= this (a traced scalar, so
+      changing it does not recompile).
+  Returns:
+    det: dict of xy_m (B, D, 2), yaw_rad (B, D), length_m, width_m, score (B, D), valid
+      (B, D) bool, D = model.max_detections, sorted by decreasing score (NMS at
+      model.nms_iou);
+    feats: (B, fx, fy, F) backbone features (input of `pool_actor_features`).
+  """
+  m = model.model_config
+  feats, logits, box = model.apply(params, lidar, map, method=_backbone_and_head)
+  det = det_lib.detect(logits, box, model.feature_grid(), max_detections=int(m.max_detections),
+                       nms_iou=float(m.nms_iou), score_threshold=score_threshold)
+  return det, feats
+
+
+@functools.partial(jax.jit, static_argnames=("model",))
+def pool_actor_features(model: ILVM, params, feats, xy_m, yaw_rad, valid):
+  """Rotated RoI Align + actor CNN at given boxes: (B, N, actor_feature_dim), 0 if invalid.
+
+  Args:
+    feats: (B, fx, fy, F) from `perceive`. xy_m (B, N, 2), yaw_rad (B, N): boxes (ego
+      frame), e.g. detections; valid (B, N) bool.
+  """
+  valid = jnp.asarray(valid, bool)
+  xy = jnp.where(valid[..., None], jnp.asarray(xy_m, jnp.float32), 0.0)
+  yaw = jnp.where(valid, jnp.asarray(yaw_rad, jnp.float32), 0.0)
+  return model.apply(params, feats, xy, yaw, valid, method=_pool)
+
+
+def sample_ego_trajectories(model: ILVM, params, x, xy_m, yaw_rad, valid, rng,
+                            num_samples: int, chunk: int):
+  """S scene samples from the prior, mapped from each actor's frame to the ego frame.
+
+  Args:
+    x: (B, N, D_feat) actor features; xy_m (B, N, 2), yaw_rad (B, N) the boxes the
+      features were pooled at (ego frame); valid (B, N) bool.
+    rng: PRNG key; num_samples S, chunk: as `ilvm_jax.model.ilvm.sample_scenes`.
+  Returns:
+    (S, B, N, T, 2) waypoints in the ego frame, metres (the box centre for padded actors).
+  """
+  valid = jnp.asarray(valid, bool)
+  xy = jnp.where(valid[..., None], jnp.asarray(xy_m, jnp.float32), 0.0)
+  yaw = jnp.where(valid, jnp.asarray(yaw_rad, jnp.float32), 0.0)
+  traj = sample_scenes(model, params, x, xy, yaw, valid, rng, int(num_samples), int(chunk))
+  return actor_to_ego(traj, xy, yaw)
+
+
+def forecast_detections(model: ILVM, params, lidar, map, xy_m, yaw_rad, valid, rng,  # noqa: A002
+                        num_samples: int, chunk: int):
+  """Forecasts from boxes (detections, or ground truth for an oracle): features pooled at
+  the given boxes, S scene samples, ego frame.
+
+  Args:
+    lidar, map: (B, nx, ny, C) rasters; xy_m (B, D, 2), yaw_rad (B, D), valid (B, D): the
+      boxes (ego frame). rng, num_samples, chunk: as `sample_ego_trajectories`.
+  Returns:
+    (S, B, D, T, 2) ego-frame waypoints, metres.
+  """
+  _, feats = perceive(model, params, lidar, map)
+  x = pool_actor_features(model, params, feats, xy_m, yaw_rad, valid)
+  return sample_ego_trajectories(model, params, x, xy_m, yaw_rad, valid, rng, num_samples,
+                                 chunk)
+
+
+def apply_score_threshold(det: dict, threshold: float) -> dict:
+  """Host-side: detections with score >= `threshold` (the rest marked invalid).
+
+  Args:
+    det: dict from `perceive` (numpy or jax arrays), any leading shape.
+  Returns:
+    numpy dict of the same arrays with `valid &= score >= threshold`.
+  """
+  out = {k: np.asarray(v) for k, v in det.items()}
+  out["valid"] = out["valid"] & (out["score"] >= threshold)
+  return out
+
+
+def metric_boxes(xy_m, yaw_rad, length_m, width_m):
+  """(..., 2), (...) x 3 -> (..., 5) numpy boxes in the METRICS column order
+  [x_m, y_m, yaw_rad, length_m, width_m] (`ilvm_jax.metrics.collision`), which differs from
+  the detector's `pack_boxes` order (x, y, length, width, yaw)."""
+  xy = np.asarray(xy_m, np.float64)
+  return np.concatenate([xy, np.asarray(yaw_rad, np.float64)[..., None],
+                         np.asarray(length_m, np.float64)[..., None],
+                         np.asarray(width_m, np.float64)[..., None]], -1)

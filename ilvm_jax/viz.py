@@ -1,0 +1,194 @@
+"""Evaluation figures (matplotlib, Agg backend, PNG files).
+
+* `scene_samples_K.png`: the two most distinct scene samples of a scene (paper supp.: the
+  pair of samples with the largest mean pairwise Euclidean distance), side by side: the
+  map's drivable area (grey), the latest LiDAR sweep (dots), ground-truth boxes (black
+  outlines) and futures (dashed), forecast boxes (green: true positive, orange: false
+  positive) and their trajectories.
+* `fan_K.png`: `eval.fan_samples` (50) samples per actor, waypoints coloured by time with a
+  rainbow colour map from red (0 s) to pink (5 s) (paper Fig. 4: `gist_rainbow`).
+* `pr_curves.png`: detection precision-recall at IoU 0.5 and 0.7, with the operating point.
+* `hit_rate.png`: cumulative hit rate over eps 0-5 m at 1 s, 3 s and 5 s for every row.
+* `along_cross.png`: mean absolute along-track / cross-track error per horizon.
+
+Axes: ego x (forward) to the right, ego y (left) up, metres; rasters (nx, ny) are shown
+transposed with origin 'lower' (see `ilvm_jax.geometry`).
+"""
+from __future__ import annotations
+
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Polygon  # noqa: E402
+
+from ilvm_jax import geometry  # noqa: E402
+
+ROW_STYLES = {"ilvm": ("tab:blue", "-"), "ground_truth": ("k", ":"),
+              "constant_velocity": ("tab:red", "--")}
+
+
+def _extent(data_config):
+  hl, hw = float(data_config.length_m) / 2, float(data_config.width_m) / 2
+  return (-hl, hl, -hw, hw)
+
+
+def _background(ax, scene: dict, data_config):
+  from ilvm_jax.data.hdmap import CH
+  ext = _extent(data_config)
+  m = scene["map"]
+  drivable = m[..., CH["drivable"]] if m.shape[-1] > CH["drivable"] else m.max(-1)
+  ax.imshow(drivable.T, origin="lower", extent=ext, cmap="Greys", vmin=0, vmax=3,
+            interpolation="nearest")
+  lidar = scene["lidar"]
+  sweeps = int(data_config.lidar.num_sweeps)
+  bins = max(1, lidar.shape[-1] // max(1, sweeps))
+  occ = lidar[..., -bins:].max(-1) > 0
+  i, j = np.nonzero(occ)
+  cell = float(data_config.cell_m)
+  ax.scatter(ext[0] + (i + 0.5) * cell, ext[2] + (j + 0.5) * cell, s=0.3, c="tab:gray",
+             alpha=0.6, linewidths=0)
+  ax.set_xlim(ext[0], ext[1])
+  ax.set_ylim(ext[2], ext[3])
+  ax.set_aspect("equal")
+  ax.set_xlabel("ego x (m)")
+  ax.set_ylabel("ego y (m)")
+
+
+def _boxes(ax, boxes, valid, colour, lw=1.0, fill=False, colours=None):
+  """boxes (N, 5) [x, y, yaw, length, width]."""
+  for n in np.nonzero(valid)[0]:
+    b = boxes[n]
+    c = geometry.box_corners(b[:2], b[2], b[3], b[4])
+    col = colour if colours is None else colours[n]
+    ax.add_patch(Polygon(c, closed=True, fill=fill, edgecolor=col, facecolor=col, lw=lw,
+                         alpha=0.9))
+
+
+def _gt(ax, scene):
+  _boxes(ax, scene["gt_boxes"], scene["gt_valid"], "k", lw=0.6)
+  for n in np.nonzero(scene["gt_valid"])[0]:
+    fv = scene["gt_future_valid"][n]
+    if fv.any():
+      f = scene["gt_future"][n][fv]
+      ax.plot(f[:, 0], f[:, 1], "k--", lw=0.6)
+
+
+def scene_samples_figure(path: str, scene: dict, data_config) -> str:
+  """Two most distinct samples (scene['pair'] into scene['fan']) side by side."""
+  fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+  colours = np.where(scene["tp"], "tab:green", "tab:orange")
+  for ax, s in zip(axes, scene["pair"]):
+    _background(ax, scene, data_config)
+    _gt(ax, scene)
+    _boxes(ax, scene["boxes"], scene["valid"], None, lw=1.0, colours=colours)
+    traj = scene["fan"][s]
+    for n in np.nonzero(scene["valid"])[0]:
+      t = np.concatenate([scene["boxes"][n, None, :2], traj[n]], 0)
+      ax.plot(t[:, 0], t[:, 1], "-", color=colours[n], lw=1.2)
+    ax.set_title(f"scene sample {s}")
+  fig.suptitle(os.path.basename(scene["path"]) + ": the two most distinct samples of "
+               f"{scene['fan'].shape[0]}", fontsize=9)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+  return path
+
+
+def fan_figure(path: str, scene: dict, data_config) -> str:
+  """All fan samples, waypoints coloured by time (red 0 s -> pink 5 s)."""
+  fig, ax = plt.subplots(figsize=(7.5, 4.5))
+  _background(ax, scene, data_config)
+  _gt(ax, scene)
+  fan = scene["fan"][:, scene["valid"]]              # (S, n, T, 2)
+  num_t = fan.shape[2]
+  horizon = num_t * float(data_config.future_dt_s)
+  times = np.broadcast_to(float(data_config.future_dt_s) * np.arange(1, num_t + 1),
+                          fan.shape[:3])
+  sc = ax.scatter(fan[..., 0].ravel(), fan[..., 1].ravel(), c=times.ravel(), s=2,
+                  cmap="gist_rainbow", vmin=0.0, vmax=horizon, alpha=0.35, linewidths=0)
+  _boxes(ax, scene["boxes"], scene["valid"], "tab:blue", lw=1.0)
+  fig.colorbar(sc, ax=ax, label="time (s)", fraction=0.03)
+  ax.set_title(f"{fan.shape[0]} samples per actor: {os.path.basename(scene['path'])}",
+               fontsize=9)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+  return path
+
+
+def pr_figure(path: str, ap05: dict, ap07: dict, threshold) -> str:
+  fig, ax = plt.subplots(figsize=(4.5, 4))
+  for res, name, col in ((ap05, "IoU 0.5", "tab:blue"), (ap07, "IoU 0.7", "tab:red")):
+    if len(res["recall"]):
+      ax.plot(res["recall"], res["precision"], color=col, label=f"{name}: AP {res['ap']:.3f}")
+      if threshold is not None:
+        k = np.nonzero(res["thresholds"] >= threshold)[0]
+        if k.size:
+          ax.plot(res["recall"][k[-1]], res["precision"][k[-1]], "o", color=col)
+  ax.set_xlim(0, 1)
+  ax.set_ylim(0, 1.02)
+  ax.set_xlabel("recall")
+  ax.set_ylabel("precision")
+  ax.set_title("detection PR (dot: operating point)", fontsize=9)
+  ax.legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+  return path
+
+
+def hit_rate_figure(path: str, rows: dict, horizons_s=(1.0, 3.0, 5.0)) -> str:
+  hr = rows["ilvm"]["hit_rate"]
+  hs = np.asarray(hr["horizons_s"])
+  picks = [int(np.argmin(np.abs(hs - h))) for h in horizons_s if h <= hs[-1] + 1e-9]
+  picks = sorted(set(picks)) or [len(hs) - 1]
+  fig, axes = plt.subplots(1, len(picks), figsize=(4 * len(picks), 3.6), squeeze=False)
+  for ax, k in zip(axes[0], picks):
+    for name, row in rows.items():
+      col, ls = ROW_STYLES.get(name, ("tab:gray", "-"))
+      rate = np.asarray(row["hit_rate"]["rate"])[:, k]
+      ax.plot(row["hit_rate"]["thresholds_m"], rate, ls, color=col, label=name)
+    ax.set_title(f"t = {hs[k]:g} s", fontsize=9)
+    ax.set_xlabel("L2 threshold (m)")
+    ax.set_ylim(0, 1.02)
+  axes[0][0].set_ylabel("cumulative hit rate")
+  axes[0][0].legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+  return path
+
+
+def along_cross_figure(path: str, rows: dict) -> str:
+  fig, ax = plt.subplots(figsize=(5, 3.6))
+  hs = np.asarray(rows["ilvm"]["hit_rate"]["horizons_s"])
+  for name in ("ilvm", "constant_velocity"):
+    col, _ = ROW_STYLES[name]
+    ax.plot(hs, rows[name]["along_per_step"], "-", color=col, label=f"{name} along")
+    ax.plot(hs, rows[name]["cross_per_step"], "--", color=col, label=f"{name} cross")
+  ax.set_xlabel("horizon (s)")
+  ax.set_ylabel("mean |error| (m)")
+  ax.legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+  return path
+
+
+def write_figures(out_dir: str, fig_scenes: list, ap05: dict, ap07: dict, result: dict,
+                  config) -> list[str]:
+  """Every figure of the module docstring into `out_dir`; returns the file names."""
+  d = config.data
+  files = []
+  for k, scene in enumerate(fig_scenes):
+    files.append(scene_samples_figure(os.path.join(out_dir, f"scene_samples_{k}.png"), scene, d))
+    files.append(fan_figure(os.path.join(out_dir, f"fan_{k}.png"), scene, d))
+  files.append(pr_figure(os.path.join(out_dir, "pr_curves.png"), ap05, ap07,
+                         result.get("score_threshold")))
+  files.append(hit_rate_figure(os.path.join(out_dir, "hit_rate.png"), result["rows"]))
+  files.append(along_cross_figure(os.path.join(out_dir, "along_cross.png"), result["rows"]))
+  return [os.path.basename(f) for f in files]
