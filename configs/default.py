@@ -75,7 +75,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.future_embed_dim = 64      # paper: 64
   m.nms_iou = 0.1
   m.max_detections = 64
-  m.sample_chunk = 25          # S is decoded in chunks of this many samples (CPU: 8-50 best, bench sampling)
+  m.sample_chunk = 0           # S decoded in chunks of this many samples; 0: auto (ilvm.auto_chunk)
 
   # ---------------------------------------------------------------- train
   t = c.train = ml_collections.ConfigDict()

@@ -44,6 +44,8 @@ Choices where the paper is silent
   (`eval.collision_exact`, "numpy" by default; "shapely" for the polygon reference) and
   samples are processed in chunks of `eval.scr_chunk`, so S = 1000 x N = 64 stays in memory.
   Nothing is subsampled.
+* Without any true-positive actor (e.g. an undertrained detector) the forecasting metrics are
+  undefined and written as null (the table prints n/a); the hit rate is then all misses.
 * Figures use the first `eval.fan_samples` (50) samples of each figure scene (drawn
   separately when S is smaller); the two most distinct samples are the pair with the
   largest mean Euclidean distance over the forecast actors and waypoints, among them.
@@ -186,7 +188,12 @@ def calibrate_threshold(model, params, config, progress: bool = True) -> dict:
   from ilvm_jax.data import loader
   e = config.eval
   split = e.get("calibration_split", "val")
-  paths = loader.scenes_for_split(config.data.data_dir, split, config.data)
+  try:
+    paths = loader.scenes_for_split(config.data.data_dir, split, config.data)
+  except ValidationError as err:
+    raise ValidationError(f"recall-point calibration on split {split!r} of data.data_dir "
+                          f"(config key 'eval.calibration_split'; or set "
+                          f"'eval.score_threshold' >= 0): {err}") from None
   ds = loader.SceneDataset(paths, config.data, 1, int(config.seed), shuffle=False)
   records = []
   for i in tqdm(range(len(ds)), desc=f"calibrate ({split})", unit="scene",
@@ -358,6 +365,12 @@ def reduce_rows(per_scene: list[dict], config) -> dict:
         horizons_s=(float(d.future_dt_s) * np.arange(1, num_t + 1)).tolist(),
         rate=hit_rate.tolist())  # (K thresholds, T horizons)
     row["num_actors"] = int(red.get("num_actors", 0))
+    # Undefined without true positives: null, not a misleading 0 m / 0 %.
+    undefined = [k for k in red if not k.startswith("num_")] if not row["num_actors"] else []
+    if not samples:
+      undefined += [f"scr_{horizon_s:g}s", "scr_percent_by_horizon"]
+    for k in undefined:
+      row[k] = None
     out[name] = row
   return out
 
@@ -391,8 +404,8 @@ def validate_eval_config(config) -> None:
     raise ValueError(f"config key 'eval.recall_point' must be in (0, 1], got {e.recall_point}")
   if e.split not in ("train", "val", "test", "all"):
     raise ValueError(f"config key 'eval.split' {e.split!r}, want train | val | test | all")
-  if int(config.model.sample_chunk) < 1:
-    raise ValueError("config key 'model.sample_chunk' must be >= 1")
+  if int(config.model.sample_chunk) < 0:
+    raise ValueError("config key 'model.sample_chunk' must be >= 1, or 0 for auto")
 
 
 def format_table(result: dict) -> str:
@@ -403,7 +416,8 @@ def format_table(result: dict) -> str:
   lines = [head, "-" * len(head)]
   for name in ROW_NAMES:
     r = result["rows"][name]
-    lines.append(f"{name:<18}" + "".join(f"{r[c]:>12.3f}" for c in cols))
+    lines.append(f"{name:<18}" + "".join(f"{r[c]:>12.3f}" if r[c] is not None
+                                         else f"{'n/a':>12}" for c in cols))
   lines.append(
       f"mode={result['mode']} scenes={result['num_scenes']} samples={result['num_samples']} "
       f"tp_actors={result['num_tp_actors']} fp={result['num_fp']} fn={result['num_fn']} "
@@ -428,8 +442,7 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
   from ilvm_jax.model.ilvm import build_model
 
   validate_eval_config(config)
-  setup = config.train.get("compilation_cache_dir", "")
-  train_lib.setup_compilation_cache(setup)
+  train_lib.setup_compilation_cache(config.train.get("compilation_cache_dir", ""))
   e = config.eval
   if not os.path.isdir(checkpoint_dir(workdir)):
     raise FileNotFoundError(f"no checkpoint under {checkpoint_dir(workdir)} (train first: "

@@ -92,7 +92,7 @@ def sample_ego_trajectories(model: ILVM, params, x, xy_m, yaw_rad, valid, rng,
   Args:
     x: (B, N, D_feat) actor features; xy_m (B, N, 2), yaw_rad (B, N) the boxes the
       features were pooled at (ego frame); valid (B, N) bool.
-    rng: PRNG key; num_samples S, chunk: as `ilvm_jax.model.ilvm.sample_scenes`.
+    rng: PRNG key; num_samples S, chunk: as `ilvm_jax.model.ilvm.sample_scenes` (0: auto).
   Returns:
     (S, B, N, T, 2) waypoints in the ego frame, metres (the box centre for padded actors).
   """

@@ -168,11 +168,15 @@ def along_cross_figure(path: str, rows: dict) -> str:
   hs = np.asarray(rows["ilvm"]["hit_rate"]["horizons_s"])
   for name in ("ilvm", "constant_velocity"):
     col, _ = ROW_STYLES[name]
+    if rows[name]["along_per_step"] is None:  # no true positive: undefined
+      ax.text(0.5, 0.5, "no true-positive actors", transform=ax.transAxes, ha="center")
+      continue
     ax.plot(hs, rows[name]["along_per_step"], "-", color=col, label=f"{name} along")
     ax.plot(hs, rows[name]["cross_per_step"], "--", color=col, label=f"{name} cross")
   ax.set_xlabel("horizon (s)")
   ax.set_ylabel("mean |error| (m)")
-  ax.legend(fontsize=8)
+  if ax.get_legend_handles_labels()[0]:
+    ax.legend(fontsize=8)
   fig.tight_layout()
   fig.savefig(path, dpi=110)
   plt.close(fig)

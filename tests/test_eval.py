@@ -148,6 +148,10 @@ def test_chunked_collisions_equal_scene_collision_rate():
 def _check_rows(m, num_samples):
   for name in eval_lib.ROW_NAMES:
     r = m["rows"][name]
+    if m["num_tp_actors"] == 0:  # undefined without true positives: null, not 0
+      assert r["min_sade"] is None and r["scr_5s"] is None and r["num_actors"] == 0
+      assert np.all(np.asarray(r["hit_rate"]["rate"]) == 0)
+      continue
     assert 0.0 <= r["scr_5s"] <= 100.0
     assert r["min_sade"] <= r["mean_sade"] + 1e-6 and r["min_sfde"] <= r["mean_sfde"] + 1e-6
     assert r["min_ade"] <= r["min_sade"] + 1e-6

@@ -186,9 +186,12 @@ def test_sampler_chunked_vmapped_and_looped_agree():
   assert np.all(np.asarray(whole)[:, ~VALID] == 0)
 
 
-def test_sampler_rejects_bad_sizes():
+def test_sampler_rejects_bad_sizes_and_auto_chunks():
   with pytest.raises(ValueError, match="sample_chunk"):
-    ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 4, 0)
+    ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 4, -1)
+  with pytest.raises(ValueError, match="num_samples"):
+    ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 0, 2)
+  assert ilvm.auto_chunk(48) == 14 and ilvm.auto_chunk(64) == 8 and ilvm.auto_chunk(500) == 1
 
 
 def test_forecasting_only_init_matches_sampler_params():

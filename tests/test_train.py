@@ -85,6 +85,8 @@ def _env(**extra):
   env = dict(os.environ)
   env["PYTHONPATH"] = REPO + os.pathsep + env.get("PYTHONPATH", "")
   env.setdefault("JAX_PLATFORMS", "cpu")
+  # Same random-number implementation as this process (tests/conftest.py may change it).
+  env["JAX_THREEFRY_PARTITIONABLE"] = "1" if jax.config.jax_threefry_partitionable else "0"
   env.update(extra)
   return env
 
@@ -181,7 +183,7 @@ def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(synth_dir, cache_di
 
 def test_resume_after_sigkill_is_bitwise_identical(synth_dir, cache_dir, tmp_path):
   steps = 48
-  train = dict(num_steps=steps, log_every=8, checkpoint_every=4, keep_checkpoints=20)
+  train = dict(num_steps=steps, log_every=8, checkpoint_every=4, keep_checkpoints=2)
   ref_dir, kill_dir = tmp_path / "ref", tmp_path / "killed"
   cfg_file = write_config_file(str(tmp_path / "cfg.py"), synth_dir, cache_dir, **train)
   cmd = [sys.executable, os.path.join(REPO, "train.py"), f"--config={cfg_file}",
@@ -204,10 +206,6 @@ def test_resume_after_sigkill_is_bitwise_identical(synth_dir, cache_dir, tmp_pat
   resumed = train_lib.train_and_evaluate(config, str(kill_dir))
   ref = train_lib.train_and_evaluate(config, str(ref_dir))
   assert resumed["step"] == ref["step"] == steps
-  for s_ in range(4, steps + 1, 4):
-    a = _flat(train_lib.load_params(str(ref_dir), config, s_))
-    b = _flat(train_lib.load_params(str(kill_dir), config, s_))
-    print("DBG", s_, max(float(np.abs(a[k] - b[k]).max()) for k in a), done)
   a = _flat(train_lib.load_params(str(ref_dir), config, steps))
   b = _flat(train_lib.load_params(str(kill_dir), config, steps))
   assert a.keys() == b.keys()

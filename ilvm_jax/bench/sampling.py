@@ -5,7 +5,7 @@ config (configs/default.py: SIM width 64, latent 64, 128-d actor features), rand
 forecasting parameters (`ILVM.forecast` init) and random actor features: the jitted
 `ilvm_jax.model.ilvm.sample_scenes` (prior once, S latents, decoder vmapped over S in
 chunks) is timed after a warm-up call, median of `--repeats` runs, for S in {1, 15, 50,
-200, 1000} at the config's `model.sample_chunk`, then for S = 1000 over `--chunks`.
+200, 1000} at the config's `model.sample_chunk` (0: `auto_chunk(N)`), then for S = 1000 over `--chunks`.
 Perception is not included (the sampler starts from actor features).
 
 Also reported, from the same process: the f32 2048^2 matmul rate (the machine's practical
@@ -88,16 +88,16 @@ def main(argv=None) -> None:
   p.add_argument("--repeats", type=int, default=5)
   p.add_argument("--actors", type=int, default=40)
   p.add_argument("--budgets", type=int, nargs="+", default=[48, 64])
-  p.add_argument("--chunks", type=int, nargs="+", default=[10, 25, 50, 100, 250, 1000])
+  p.add_argument("--chunks", type=int, nargs="+", default=[8, 14, 25, 50, 100, 250, 1000])
   args = p.parse_args(argv)
 
   from configs import default
-  from ilvm_jax.model.ilvm import ILVM, build_model, sample_scenes
+  from ilvm_jax.model.ilvm import ILVM, auto_chunk, build_model, sample_scenes
 
   cfg = default.get_config()
   model = build_model(cfg)
   m = cfg.model
-  default_chunk = int(m.sample_chunk)
+  config_chunk = int(m.sample_chunk)  # 0: auto_chunk(N)
   peak = matmul_gflops()
   print(f"devices: {jax.devices()}  matmul 2048^2 f32: {peak:.1f} GFLOP/s")
   print(f"model: sim_hidden {m.sim_hidden}, latent {m.latent_dim}, actor features "
@@ -109,6 +109,9 @@ def main(argv=None) -> None:
     params = jax.jit(lambda: model.init(jax.random.PRNGKey(0), *scene,
                                         method=ILVM.forecast))()
     key = jax.random.PRNGKey(1)
+    default_chunk = config_chunk or auto_chunk(budget)
+    if budget == args.budgets[0]:
+      chunk0 = default_chunk
     for s in SAMPLES:
       t = _time(lambda: sample_scenes(model, params, *scene, key, s, default_chunk),
                 args.repeats)
@@ -140,7 +143,7 @@ def main(argv=None) -> None:
   t1000 = results[b0][1000]
   best_chunk, best_t, _ = min(sweep, key=lambda r: r[1])
   out = {"seconds_s1000": round(t1000, 4), "seconds_s1000_min": round(t_min_s1000, 4),
-         "chunk": default_chunk,
+         "chunk": chunk0, "chunk_config": config_chunk,
          "best_chunk": best_chunk, "best_seconds_s1000": round(best_t, 4),
          "matmul_gflops": round(peak, 1), "matmul_gflops_start": round(peak_start, 1),
          "matmul_gflops_end": round(peak_end, 1), "samples_per_s": round(1000 / t1000, 1),

@@ -146,6 +146,20 @@ def build_model(config) -> ILVM:
   return ILVM(config.model, config.data)
 
 
+EDGE_BUDGET = 32768  # edges (samples x N x N) per decoding chunk, see `auto_chunk`
+
+
+def auto_chunk(num_actors: int, edge_budget: int = EDGE_BUDGET) -> int:
+  """Samples per chunk so that a chunk holds about `edge_budget` edges (S x N x N).
+
+  Measured on the 2-core CPU (python -m ilvm_jax.bench sampling, S = 1000): at N = 48,
+  chunks of 8-50 samples (18k-115k edges) were equally fast, 100+ slower; at N = 64, 8
+  samples (33k edges) took about half the time of 25 (102k edges): the (chunk, N, N, 64)
+  f32 edge tensors should stay near the per-core cache size (~8 MiB at 32k edges).
+  """
+  return max(1, int(edge_budget) // max(1, int(num_actors)) ** 2)
+
+
 def sample_keys(rng, num_samples: int):
   """The per-sample keys `sample_scenes` uses: sample s decodes z_s drawn with keys[s]."""
   return jax.random.split(rng, num_samples)
@@ -153,7 +167,7 @@ def sample_keys(rng, num_samples: int):
 
 @functools.partial(jax.jit, static_argnames=("model", "num_samples", "chunk"))
 def sample_scenes(model: ILVM, params, x, xy_m, yaw_rad, valid, rng, num_samples: int,
-                  chunk: int = 250):
+                  chunk: int | None = None):
   """S scene samples from the prior, decoded in parallel (Alg. 2), from ACTOR FEATURES.
 
   Perception (backbone, detection, RoI features) is not part of this function: run
@@ -172,13 +186,16 @@ def sample_scenes(model: ILVM, params, x, xy_m, yaw_rad, valid, rng, num_samples
       the prior and decoder.
     x: (..., N, D) actor features; xy_m (..., N, 2), yaw_rad (..., N) boxes (ego frame);
       valid (..., N) bool.
-    rng: a PRNG key. num_samples: S (static). chunk: samples per chunk (static).
+    rng: a PRNG key. num_samples: S (static). chunk: samples per chunk (static); None or
+      0 (config `model.sample_chunk = 0`): `auto_chunk(N)`.
   Returns:
     (S, ..., N, T, 2) waypoints in each actor's frame, metres (0 for padded actors).
   """
+  if not chunk:
+    chunk = auto_chunk(valid.shape[-1])
   if num_samples < 1 or chunk < 1:
-    raise ValueError(f"sample_scenes: num_samples={num_samples} and chunk={chunk} must be "
-                     ">= 1 (config key 'model.sample_chunk')")
+    raise ValueError(f"sample_scenes: num_samples={num_samples} must be >= 1 and chunk={chunk} "
+                     ">= 1 or 0 for auto (config key 'model.sample_chunk')")
   mu, sigma = model.apply(params, x, xy_m, yaw_rad, valid, method=ILVM.prior)
   keys = sample_keys(rng, num_samples)
   chunk = min(chunk, num_samples)
