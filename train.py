@@ -12,7 +12,7 @@ the key.
 import re
 import sys
 
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 config_flags.DEFINE_config_file("config", "configs/default.py",
@@ -38,6 +38,8 @@ def parse_flags(argv):
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  if not FLAGS["verbosity"].present:  # orbax logs every checkpoint at INFO: default WARNING
+    logging.set_verbosity(logging.WARNING)
   from ilvm_jax import train_lib
   train_lib.train_and_evaluate(FLAGS.config, FLAGS.workdir)
 

@@ -328,12 +328,16 @@ def evaluate_split(model, config, params, data_dir: str, split: str, mesh: Mesh,
                    beta: float) -> dict:
   """Mean loss terms over the batches of a split (posterior latents, fixed key).
 
-  Every batch has weight 1 (each is `train.batch_size` scenes); at most train.val_batches
-  batches (-1: all). Returns {} when the split is empty.
+  ceil(#scenes / train.batch_size) batches of equal weight (the last one is completed with
+  scenes from the start of the split, so every scene is seen), at most train.val_batches
+  (-1: all). Returns {} when the split has no scene.
   """
   from ilvm_jax.data import loader
-  paths = loader.scenes_for_split(data_dir, split, config.data)
-  if not paths:
+  from ilvm_jax.types import ValidationError
+  try:
+    paths = loader.scenes_for_split(data_dir, split, config.data)
+  except ValidationError as err:
+    print(f"no {split} summary: {err}", file=sys.stderr)
     return {}
   bs = int(config.train.batch_size)
   ds = loader.SceneDataset(paths, config.data, bs, int(config.seed), shuffle=False)
@@ -388,6 +392,8 @@ def train_and_evaluate(config, workdir: str) -> dict:
   state = replicate(state.replace(opt_state=set_learning_rate(
       state.opt_state, float(config.train.learning_rate))), mesh)
   start = int(jax.device_get(state.step))
+  if start and is_main:
+    print(f"resumed from the checkpoint at step {start} in {mngr.directory}", file=sys.stderr)
   num_steps = int(config.train.num_steps)
   step_fn = make_train_step(model, config)
   log_every = int(config.train.log_every)

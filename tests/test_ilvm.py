@@ -192,6 +192,10 @@ def test_sampler_rejects_bad_sizes_and_auto_chunks():
   with pytest.raises(ValueError, match="num_samples"):
     ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 0, 2)
   assert ilvm.auto_chunk(48) == 14 and ilvm.auto_chunk(64) == 8 and ilvm.auto_chunk(500) == 1
+  assert ilvm.auto_chunk(64, num_scenes=4) == 2
+  auto = ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 3, 0)
+  np.testing.assert_allclose(np.asarray(auto), np.asarray(
+      ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 3, 1)), rtol=1e-5, atol=1e-4)
 
 
 def test_forecasting_only_init_matches_sampler_params():

@@ -182,8 +182,10 @@ def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(synth_dir, cache_di
 
 
 def test_resume_after_sigkill_is_bitwise_identical(synth_dir, cache_dir, tmp_path):
-  steps = 48
-  train = dict(num_steps=steps, log_every=8, checkpoint_every=4, keep_checkpoints=2)
+  # Saves take ~1 s here (orbax, loaded CPU), which leaves seconds between the first
+  # checkpoint and the end of the run to kill it in.
+  steps = 16
+  train = dict(num_steps=steps, log_every=4, checkpoint_every=4, keep_checkpoints=2)
   ref_dir, kill_dir = tmp_path / "ref", tmp_path / "killed"
   cfg_file = write_config_file(str(tmp_path / "cfg.py"), synth_dir, cache_dir, **train)
   cmd = [sys.executable, os.path.join(REPO, "train.py"), f"--config={cfg_file}",
@@ -214,7 +216,7 @@ def test_resume_after_sigkill_is_bitwise_identical(synth_dir, cache_dir, tmp_pat
   assert resumed["train"]["loss"] == ref["train"]["loss"]
   with open(kill_dir / "metrics.jsonl") as f:
     logged = [json.loads(line)["step"] for line in f]
-  assert logged[-1] == steps and set(range(8, steps + 1, 8)) <= set(logged)
+  assert logged[-1] == steps and set(range(4, steps + 1, 4)) <= set(logged)
 
 
 TWO_DEVICE_SCRIPT = """

@@ -18,6 +18,7 @@ static jit argument across re-creations).
 from __future__ import annotations
 
 import functools
+import math
 from typing import Any
 
 import flax.linen as nn
@@ -149,15 +150,16 @@ def build_model(config) -> ILVM:
 EDGE_BUDGET = 32768  # edges (samples x N x N) per decoding chunk, see `auto_chunk`
 
 
-def auto_chunk(num_actors: int, edge_budget: int = EDGE_BUDGET) -> int:
-  """Samples per chunk so that a chunk holds about `edge_budget` edges (S x N x N).
+def auto_chunk(num_actors: int, num_scenes: int = 1, edge_budget: int = EDGE_BUDGET) -> int:
+  """Samples per chunk so that a chunk holds about `edge_budget` edges
+  (samples x num_scenes x N x N; num_scenes = the product of the batch shape).
 
   Measured on the 2-core CPU (python -m ilvm_jax.bench sampling, S = 1000): at N = 48,
   chunks of 8-50 samples (18k-115k edges) were equally fast, 100+ slower; at N = 64, 8
   samples (33k edges) took about half the time of 25 (102k edges): the (chunk, N, N, 64)
   f32 edge tensors should stay near the per-core cache size (~8 MiB at 32k edges).
   """
-  return max(1, int(edge_budget) // max(1, int(num_actors)) ** 2)
+  return max(1, int(edge_budget) // (max(1, int(num_scenes)) * max(1, int(num_actors)) ** 2))
 
 
 def sample_keys(rng, num_samples: int):
@@ -187,12 +189,12 @@ def sample_scenes(model: ILVM, params, x, xy_m, yaw_rad, valid, rng, num_samples
     x: (..., N, D) actor features; xy_m (..., N, 2), yaw_rad (..., N) boxes (ego frame);
       valid (..., N) bool.
     rng: a PRNG key. num_samples: S (static). chunk: samples per chunk (static); None or
-      0 (config `model.sample_chunk = 0`): `auto_chunk(N)`.
+      0 (config `model.sample_chunk = 0`): `auto_chunk(N, batch size)`.
   Returns:
     (S, ..., N, T, 2) waypoints in each actor's frame, metres (0 for padded actors).
   """
   if not chunk:
-    chunk = auto_chunk(valid.shape[-1])
+    chunk = auto_chunk(valid.shape[-1], math.prod(valid.shape[:-1]))
   if num_samples < 1 or chunk < 1:
     raise ValueError(f"sample_scenes: num_samples={num_samples} must be >= 1 and chunk={chunk} "
                      ">= 1 or 0 for auto (config key 'model.sample_chunk')")
