@@ -20,40 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-
-def _cost_flops(compiled) -> float | None:
-  try:
-    cost = compiled.cost_analysis()
-  except Exception:  # noqa: BLE001 (backends without cost analysis)
-    return None
-  if isinstance(cost, (list, tuple)):
-    cost = cost[0] if cost else None
-  if not cost or "flops" not in cost:
-    return None
-  return float(cost["flops"])
-
-
-def _time(fn, args, iters: int):
-  """Compile time (s), median and min latency (s) of `iters` calls after one warm-up."""
-  t0 = time.perf_counter()
-  compiled = fn.lower(*args).compile()
-  compile_s = time.perf_counter() - t0
-  jax.block_until_ready(compiled(*args))  # warm-up
-  times = []
-  for _ in range(iters):
-    t0 = time.perf_counter()
-    jax.block_until_ready(compiled(*args))
-    times.append(time.perf_counter() - t0)
-  return compiled, compile_s, float(np.median(times)), float(np.min(times))
-
-
-def matmul_peak_gflops(n: int = 2048, iters: int = 10) -> float:
-  """GFLOP/s of an n x n float32 jnp.dot (best of `iters`)."""
-  rng = np.random.default_rng(0)
-  a = jnp.asarray(rng.standard_normal((n, n)), jnp.float32)
-  b = jnp.asarray(rng.standard_normal((n, n)), jnp.float32)
-  _, _, _, best = _time(jax.jit(jnp.dot), (a, b), iters)
-  return 2.0 * n ** 3 / best / 1e9
+from ilvm_jax.bench.common import cost_flops as _cost_flops
+from ilvm_jax.bench.common import matmul_peak_gflops
+from ilvm_jax.bench.common import time_compiled as _time
 
 
 def bench_config(name: str, iters: int) -> dict:

@@ -1,0 +1,57 @@
+"""Helpers shared by the benchmarks: the matmul peak, timing, XLA FLOP counts, peak memory.
+
+Benchmarks report ratios measured in ONE process (achieved FLOP/s over the matmul peak
+measured by `matmul_peak_gflops` in the same run), because this machine is noisy.
+"""
+from __future__ import annotations
+
+import resource
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def cost_flops(compiled) -> float | None:
+  """XLA's FLOP estimate of a compiled function, or None where the backend has none."""
+  try:
+    cost = compiled.cost_analysis()
+  except Exception:  # noqa: BLE001 (backends without cost analysis)
+    return None
+  if isinstance(cost, (list, tuple)):
+    cost = cost[0] if cost else None
+  if not cost or "flops" not in cost:
+    return None
+  return float(cost["flops"])
+
+
+def time_compiled(fn, args, iters: int):
+  """Compile time (s), median and min latency (s) of `iters` calls after one warm-up.
+
+  Returns (compiled, compile_s, median_s, min_s). Do not use with donated arguments.
+  """
+  t0 = time.perf_counter()
+  compiled = fn.lower(*args).compile()
+  compile_s = time.perf_counter() - t0
+  jax.block_until_ready(compiled(*args))  # warm-up
+  times = []
+  for _ in range(iters):
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    times.append(time.perf_counter() - t0)
+  return compiled, compile_s, float(np.median(times)), float(np.min(times))
+
+
+def matmul_peak_gflops(n: int = 2048, iters: int = 10) -> float:
+  """GFLOP/s of an n x n float32 jnp.dot, from the fastest of `iters` calls (a peak)."""
+  rng = np.random.default_rng(0)
+  a = jnp.asarray(rng.standard_normal((n, n)), jnp.float32)
+  b = jnp.asarray(rng.standard_normal((n, n)), jnp.float32)
+  _, _, _, best = time_compiled(jax.jit(jnp.dot), (a, b), iters)
+  return 2.0 * n ** 3 / best / 1e9
+
+
+def peak_rss_gib() -> float:
+  """Peak resident memory of this process so far, GiB (ru_maxrss is KiB on Linux)."""
+  return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
