@@ -30,7 +30,7 @@ def get_config() -> ml_collections.ConfigDict:
   # BEV region and raster (paper: 144 x 80 m, 0.2 m cells, 0.2 m height bins over 5 m).
   d.length_m = 144.0
   d.width_m = 80.0
-  d.cell_m = 0.5
+  d.cell_m = 0.8              # CPU default (paper: 0.2, configs/paper.py)
   d.height_m = 5.0
   d.height_bin_m = 1.0
   # Simulated LiDAR.
@@ -76,18 +76,29 @@ def get_config() -> ml_collections.ConfigDict:
   m.nms_iou = 0.1
   m.max_detections = 64
   m.sample_chunk = 0           # S decoded in chunks of this many samples; 0: auto (ilvm.auto_chunk)
+  # Forecasting heads on cached actor features (ilvm_jax/heads: ablations M1-M5, baselines).
+  h = m.heads = ml_collections.ConfigDict()
+  h.huber_delta = 1.0          # Huber threshold (m) of the implicit heads (as train.huber_delta)
+  h.sigma_min_m = 0.05         # lower bound of every Gaussian output sigma, metres
+  h.mlp_hidden = 128           # per-actor MLP width of MTP / MultiPath
+  h.num_modes = 6              # MTP / MultiPath trajectory modes K
+  h.mode_loss_weight = 1.0     # MTP: weight of the mode classification cross-entropy
+  h.spagnn_rounds = 1          # SpAGNN: SIM message-passing rounds
+  h.ar_neighbours = 4          # ESP / SocialLSTM: k nearest neighbours (paper M = 4)
+  h.ar_noise_m = 0.2           # white-noise std on teacher-forced ground truth (paper: 0.2 m)
+  h.ar_hidden = 64             # ESP policy MLP / SocialLSTM hidden width
 
   # ---------------------------------------------------------------- train
   t = c.train = ml_collections.ConfigDict()
   t.batch_size = 4
-  t.num_steps = 2000
+  t.num_steps = 1200           # sized so plain `python train.py` fits in ~30 min on 2 cores
   t.learning_rate = 1e-3
   t.grad_clip_norm = 5.0
   t.alpha = 0.1                # box regression weight
   t.lam = 0.5                  # forecasting weight
   t.beta = 0.05                # KL weight (peak of the cyclic schedule)
-  t.beta_cycle_steps = 500     # paper: 10k-step cycles
-  t.beta_warmup_steps = 2000   # paper: 40k steps of cyclic warmup
+  t.beta_cycle_steps = 300     # paper: 10k-step cycles
+  t.beta_warmup_steps = 1200   # paper: 40k steps of cyclic warmup
   t.huber_delta = 1.0
   t.log_every = 50
   t.checkpoint_every = 500
@@ -115,4 +126,20 @@ def get_config() -> ml_collections.ConfigDict:
   e.fan_samples = 50           # samples in the fan figure (paper: 50)
   e.scr_chunk = 100            # scene samples per SCR chunk (memory bound for S = 1000)
   e.collision_exact = "numpy"  # exact IoU stage of SCR: numpy (fast) | shapely (reference)
+
+  # ---------------------------------------------------------------- experiments
+  # python -m ilvm_jax.experiments --suite table1|ablations|beta|all --workdir W
+  x = c.experiments = ml_collections.ConfigDict()
+  x.head_steps = 1500          # each forecasting head, trained on cached actor features
+  x.head_batch_size = 16       # scenes per head step
+  x.head_learning_rate = 1e-3
+  x.head_beta_cycle_steps = 250  # cyclic beta of the heads (Fu et al.), peak train.beta
+  x.head_beta_warmup_steps = 1000
+  x.num_samples = 15           # S for the tables (paper: 15)
+  x.eval_batch_size = 8        # test scenes sampled together
+  x.log_every = 100
+  x.betas = (0.01, 0.03, 0.05, 0.5, 1.0)   # paper supplementary, "Ablation -- KL Term"
+  x.table1_heads = ("ilvm", "mtp", "spagnn", "esp", "social_lstm")
+  x.ablation_heads = ("ilvm", "m1_explicit", "m2_fixed_prior", "m3_mlp_latent",
+                      "m4_mlp_decoder", "m5_mlp_both")
   return c

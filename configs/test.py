@@ -37,6 +37,9 @@ def get_config() -> ml_collections.ConfigDict:
   m.sim_hidden = 16
   m.latent_dim = 8
   m.sample_chunk = 8
+  m.heads.mlp_hidden = 16
+  m.heads.num_modes = 3
+  m.heads.ar_hidden = 16
 
   t = c.train
   t.batch_size = 2
@@ -47,4 +50,14 @@ def get_config() -> ml_collections.ConfigDict:
   t.beta_warmup_steps = 8
 
   c.eval.num_samples = 4
+
+  x = c.experiments
+  x.head_steps = 3
+  x.head_batch_size = 2
+  x.head_beta_cycle_steps = 2
+  x.head_beta_warmup_steps = 2
+  x.num_samples = 3
+  x.eval_batch_size = 4
+  x.log_every = 2
+  x.betas = (0.05, 1.0)
   return c

@@ -1,0 +1,888 @@
+"""Experiment suites: ILVM vs baselines (Table 1), ablations M1-M5 (Table 4), the beta sweep.
+
+    python -m ilvm_jax.experiments --suite table1|ablations|beta|all --workdir W \
+        [--config configs/default.py] [--config.train.num_steps=600 ...]
+
+Protocol (the CPU version of the paper's "all baselines share the same backbone and actor
+features")
+------------------------------------------------------------------------------------------
+Every stage writes its output and a record W/stages/STAGE.json (wall time, UTC end time); a
+stage whose record exists is skipped, so a killed run resumes by re-running the command.
+
+1. data:     `ensure_dataset(config.data)` (SUMO scenes, generated once; splits by network),
+             sizes from `ilvm_jax.data.stats.dataset_stats` plus scenes / actors / networks
+             per split.
+2. e2e:      ILVM trained END TO END (`train_lib.train_and_evaluate`) into W/ilvm_e2e (orbax
+             checkpoints, resumable) and evaluated with `eval_lib.evaluate` (detection AP,
+             recall operating point, its own metrics.json under W/ilvm_e2e/eval).
+3. cache:    its parameters are frozen; actor features are pooled once per scene into
+             W/cache/{split}.npz: at the GROUND-TRUTH boxes for train / val / test (x, poses,
+             actor-frame targets and masks, sizes, pasts for the constant-velocity row), and
+             for test ALSO at the DETECTIONS thresholded at `eval.recall_point` (threshold
+             calibrated on val, `eval_lib.calibrate_threshold`), with the greedy IoU > 0.5
+             matching to ground truth (`metrics.match_detections`).
+4. heads:    every forecasting head (`ilvm_jax.heads.make_head`) is trained on the train
+             cache: Adam (`experiments.head_learning_rate`, clipped at
+             `train.grad_clip_norm`), `experiments.head_steps` steps of
+             `experiments.head_batch_size` scenes, cyclic beta (Fu et al.) with peak
+             `train.beta` (the beta sweep: each of `experiments.betas`) over
+             `experiments.head_beta_cycle_steps` / `head_beta_warmup_steps`. Parameters go to
+             W/heads/RUN.msgpack (flax.serialization), the loss log to W/heads/RUN.json.
+5. eval:     every run on the test cache with S = `experiments.num_samples` (15): SCR_5s %,
+             minSFDE, minSADE, meanSFDE, meanSADE, minADE, minFDE (`eval_lib.scene_rows` /
+             `reduce_rows`, the metric code of the full evaluation), on the detections'
+             true positives ("detections" table) and on the ground-truth boxes ("oracle
+             perception" table); plus the end-to-end ILVM (its own prior and decoder on the
+             same cached features) and the reference rows constant_velocity and
+             ground_truth. One W/eval/RUN.json per run.
+6. report:   W/results/{suite}.md (markdown tables), W/results/samples_RUN.png (one test
+             scene, the two most distinct of the S samples, detections mode) and
+             W/results/summary.json (every number and every stage's wall time).
+
+Choices where the paper is silent (or the CPU forces them)
+---------------------------------------------------------
+* Heads are trained on frozen, cached features of the end-to-end ILVM instead of each end to
+  end with its own backbone (the paper trains every model jointly). So baselines and ablations
+  see exactly the same actor features; only ILVM is also reported trained end to end.
+* All runs use the same sampling keys per test batch (common random numbers).
+* The beta sweep's run at beta == train.beta is the 'ilvm' run itself (not trained twice).
+* Reference rows are computed on the same true positives as the models (`eval_lib`).
+"""
+from __future__ import annotations
+
+import datetime
+import functools
+import json
+import math
+import os
+import sys
+import time
+import types as pytypes
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+SUITES = ("table1", "ablations", "beta", "all")
+STAGES = ("data", "e2e", "cache", "heads", "eval", "report")
+E2E_RUN = "ilvm_e2e"
+REFERENCE_ROWS = ("constant_velocity", "ground_truth")
+MODES = ("detections", "gt_boxes")
+# (markdown header, row key suffix); the SCR key is horizon dependent (`scr_key`).
+COLUMNS = (("SCR_{h} %", "scr"), ("minSFDE m", "min_sfde"), ("minSADE m", "min_sade"),
+           ("meanSFDE m", "mean_sfde"), ("meanSADE m", "mean_sade"), ("minADE m", "min_ade"),
+           ("minFDE m", "min_fde"))
+DEFAULT_TABLE1 = ("ilvm", "mtp", "spagnn", "esp", "social_lstm")
+DEFAULT_ABLATIONS = ("ilvm", "m1_explicit", "m2_fixed_prior", "m3_mlp_latent",
+                     "m4_mlp_decoder", "m5_mlp_both")
+
+
+# ------------------------------------------------------------------------------ helpers
+
+
+def _now_utc() -> str:
+  return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def _log(msg: str) -> None:
+  print(f"[experiments {_now_utc()}] {msg}", file=sys.stderr, flush=True)
+
+
+def _write_json(path: str, obj) -> None:
+  from ilvm_jax.eval_lib import _json_default
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  with open(path + ".tmp", "w") as f:
+    json.dump(obj, f, indent=1, default=_json_default)
+  os.replace(path + ".tmp", path)
+
+
+def _read_json(path: str):
+  with open(path) as f:
+    return json.load(f)
+
+
+def scr_key(data_config) -> str:
+  """The row key of the collision rate at the full horizon, e.g. 'scr_5s'."""
+  return f"scr_{int(data_config.num_future) * float(data_config.future_dt_s):g}s"
+
+
+def beta_run_name(beta: float) -> str:
+  return f"ilvm_beta{float(beta):g}"
+
+
+def suite_runs(config, suite: str) -> list[tuple[str, str, float]]:
+  """The (run name, head name, beta peak) triples a suite trains, each once.
+
+  table1: `experiments.table1_heads`; ablations: `experiments.ablation_heads`; beta: the
+  'ilvm' head at every `experiments.betas` (the one equal to train.beta is the 'ilvm' run);
+  all: the union.
+  """
+  if suite not in SUITES:
+    raise ValueError(f"--suite {suite!r}, want one of {SUITES}")
+  e, beta0 = config.experiments, float(config.train.beta)
+  runs: list[tuple[str, str, float]] = []
+  if suite in ("table1", "all"):
+    runs += [(h, h, beta0) for h in e.table1_heads]
+  if suite in ("ablations", "all"):
+    runs += [(h, h, beta0) for h in e.ablation_heads]
+  if suite in ("beta", "all"):
+    for b in e.betas:
+      runs.append(("ilvm", "ilvm", beta0) if math.isclose(float(b), beta0)
+                  else (beta_run_name(b), "ilvm", float(b)))
+  seen, out = set(), []
+  for r in runs:
+    if r[0] not in seen:
+      seen.add(r[0])
+      out.append(r)
+  return out
+
+
+def validate_experiments_config(config) -> None:
+  e = config.get("experiments")
+  if e is None:
+    raise ValueError("config has no 'experiments' section (see configs/default.py)")
+  for key in ("head_steps", "head_batch_size", "num_samples", "eval_batch_size", "log_every"):
+    v = e[key]
+    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+      raise ValueError(f"config key 'experiments.{key}' must be a positive int, got {v!r}")
+  if not float(e.head_learning_rate) > 0:
+    raise ValueError("config key 'experiments.head_learning_rate' must be positive, got "
+                     f"{e.head_learning_rate}")
+  if not all(float(b) >= 0 for b in e.betas):
+    raise ValueError(f"config key 'experiments.betas' must be >= 0, got {e.betas}")
+
+
+class _Stage:
+  """Context manager recording a stage's wall time in W/stages/NAME.json."""
+
+  def __init__(self, workdir: str, name: str, timings: dict):
+    self.path = os.path.join(workdir, "stages", f"{name}.json")
+    self.name, self.timings = name, timings
+
+  @property
+  def done(self) -> bool:
+    return os.path.exists(self.path)
+
+  def record(self) -> dict:
+    return _read_json(self.path)
+
+  def finish(self, t0: float, **info) -> dict:
+    rec = dict(stage=self.name, wall_s=time.perf_counter() - t0, finished_utc=_now_utc(), **info)
+    _write_json(self.path, rec)
+    return rec
+
+
+# ------------------------------------------------------------------------------ 1. data
+
+
+def stage_data(config, workdir: str) -> dict:
+  """Generates the dataset once; its size overall and per split."""
+  from ilvm_jax.data import generate, loader, stats, store
+  generate.ensure_dataset(config.data)
+  d = config.data.data_dir
+  s = stats.dataset_stats(d)
+  splits = {}
+  for split in loader.SPLITS:
+    paths = loader.scenes_for_split(d, split, config.data)
+    nets = sorted({int(store.read_meta(p)["network_id"]) for p in paths})
+    splits[split] = dict(num_scenes=len(paths), networks=nets)
+  return dict(data_dir=os.path.abspath(d), stats=s, splits=splits)
+
+
+# ------------------------------------------------------------------------------ 2. e2e
+
+
+def e2e_config(config):
+  """The end-to-end run's config: `config` with eval.num_samples = experiments.num_samples."""
+  c = config.copy_and_resolve_references()
+  with c.unlocked():
+    c.eval.num_samples = int(config.experiments.num_samples)
+    c.eval.use_gt_boxes = False
+  return c
+
+
+def stage_e2e(config, workdir: str) -> dict:
+  from ilvm_jax import eval_lib, train_lib
+  run_dir = os.path.join(workdir, E2E_RUN)
+  c = e2e_config(config)
+  t0 = time.perf_counter()
+  train = train_lib.train_and_evaluate(c, run_dir)
+  t_train = time.perf_counter() - t0
+  res = eval_lib.evaluate(c, run_dir, progress=False)
+  keep = ("checkpoint_step", "num_scenes", "num_samples", "num_tp_actors", "num_fp", "num_fn",
+          "num_gt", "det_ap_iou05", "det_ap_iou07", "recall_point", "score_threshold",
+          "recall_point_achieved", "mode")
+  return dict(train_step=train["step"], train_last=train["train"], val=train["val"],
+              train_wall_s=t_train, eval={k: res.get(k) for k in keep},
+              eval_rows={k: {c_: v for c_, v in r.items() if c_ != "hit_rate"}
+                         for k, r in res["rows"].items()})
+
+
+# ------------------------------------------------------------------------------ 3. cache
+
+
+def cache_path(workdir: str, split: str) -> str:
+  return os.path.join(workdir, "cache", f"{split}.npz")
+
+
+def _e2e_model_and_params(config, workdir: str):
+  from ilvm_jax import eval_lib
+  from ilvm_jax.data import loader
+  from ilvm_jax.model.ilvm import build_model
+  model = build_model(config)
+  paths = loader.scenes_for_split(config.data.data_dir, "train", config.data)
+  first = loader.SceneDataset(paths[:1], config.data, 1, 0, shuffle=False).scene(0)
+  params, step = eval_lib.restore_params(model, config, os.path.join(workdir, E2E_RUN),
+                                         jax.tree.map(lambda a: np.asarray(a)[None], first))
+  return model, {"params": params}, step
+
+
+def _gt_arrays(scene) -> dict:
+  """Per-scene ground-truth arrays of the cache (numpy, padded to max_actors)."""
+  from ilvm_jax.model.latent import ego_to_actor
+  a = scene.actors
+  valid = np.asarray(a.valid, bool)
+  xy = np.where(valid[:, None], np.asarray(a.xy_m, np.float32), 0.0)
+  yaw = np.where(valid, np.asarray(a.yaw_rad, np.float32), 0.0)
+  tv = np.asarray(a.future_valid, bool) & valid[:, None]
+  fut = np.where(tv[..., None], np.asarray(a.future_xy_m, np.float32), 0.0)
+  target = np.where(tv[..., None], np.asarray(ego_to_actor(fut, xy, yaw)), 0.0)
+  return dict(xy=xy, yaw=yaw, valid=valid, target=target.astype(np.float32), target_valid=tv,
+              length=np.asarray(a.length_m, np.float32), width=np.asarray(a.width_m, np.float32),
+              past_xy=np.asarray(a.past_xy_m, np.float32),
+              past_valid=np.asarray(a.past_valid, bool),
+              future_xy=np.asarray(a.future_xy_m, np.float32),
+              future_yaw=np.asarray(a.future_yaw_rad, np.float32), future_valid=tv)
+
+
+def build_cache(config, workdir: str, model, variables, split: str,
+                score_threshold: float | None = None) -> dict:
+  """Actor features of the frozen model for every scene of `split` (see module docstring).
+
+  Returns the arrays written to W/cache/{split}.npz (leading axis = scenes M):
+    x (M, N, F), xy (M, N, 2), yaw (M, N), valid (M, N), target (M, N, T, 2) actor frame,
+    target_valid (M, N, T), length / width (M, N), past_xy (M, N, P, 2), past_valid,
+    future_xy (M, N, T, 2) ego frame, future_yaw, future_valid, paths (M,);
+    with `score_threshold`: det_x (M, D, F), det_xy, det_yaw, det_valid, det_length,
+    det_width, det_tp, det_matched (M, D), det_num_fp, det_num_fn (M,).
+  """
+  from ilvm_jax import eval_lib, inference, metrics
+  from ilvm_jax.data import loader
+  paths = loader.scenes_for_split(config.data.data_dir, split, config.data)
+  ds = loader.SceneDataset(paths, config.data, 1, 0, shuffle=False, cache_bytes=0)
+  rows: dict[str, list] = {}
+  for i in range(len(ds)):
+    scene = ds.scene(i)
+    g = _gt_arrays(scene)
+    det_all, feats = inference.perceive(model, variables, scene.lidar[None], scene.map[None])
+    g["x"] = np.asarray(inference.pool_actor_features(
+        model, variables, feats, g["xy"][None], g["yaw"][None], g["valid"][None]))[0]
+    if score_threshold is not None:
+      det = inference.apply_score_threshold(eval_lib._unbatch(det_all), score_threshold)
+      dv = det["valid"]
+      dxy = np.where(dv[:, None], det["xy_m"], 0.0).astype(np.float32)
+      dyaw = np.where(dv, det["yaw_rad"], 0.0).astype(np.float32)
+      boxes = eval_lib._det_boxes(det)
+      gt_boxes = eval_lib._gt_boxes(scene.actors)
+      tp, matched = metrics.match_detections(boxes, det["score"], dv, gt_boxes, g["valid"],
+                                             eval_lib.MATCH_IOU)
+      g.update(
+          det_x=np.asarray(inference.pool_actor_features(
+              model, variables, feats, dxy[None], dyaw[None], dv[None]))[0],
+          det_xy=dxy, det_yaw=dyaw, det_valid=dv,
+          det_length=np.where(dv, det["length_m"], 0.0).astype(np.float32),
+          det_width=np.where(dv, det["width_m"], 0.0).astype(np.float32),
+          det_tp=tp, det_matched=matched.astype(np.int32),
+          det_num_fp=np.int32(np.sum(dv & ~tp)),
+          det_num_fn=np.int32(np.sum(g["valid"]) - np.sum(tp)))
+    for k, v in g.items():
+      rows.setdefault(k, []).append(v)
+  out = {k: np.stack(v) for k, v in rows.items()}
+  out["paths"] = np.asarray(paths)
+  return out
+
+
+def stage_cache(config, workdir: str) -> dict:
+  from ilvm_jax import eval_lib
+  model, variables, step = _e2e_model_and_params(config, workdir)
+  c = e2e_config(config)
+  if float(c.eval.get("score_threshold", -1.0)) >= 0:
+    calib = dict(score_threshold=float(c.eval.score_threshold), recall_point_achieved=None)
+  else:
+    calib = eval_lib.calibrate_threshold(model, variables, c, progress=False)
+  info = dict(checkpoint_step=step, calibration=calib, splits={})
+  for split in ("train", "val", "test"):
+    path = cache_path(workdir, split)
+    if os.path.exists(path):
+      arrays = dict(np.load(path))
+    else:
+      arrays = build_cache(config, workdir, model, variables, split,
+                           calib["score_threshold"] if split == "test" else None)
+      os.makedirs(os.path.dirname(path), exist_ok=True)
+      np.savez(path + ".tmp.npz", **arrays)
+      os.replace(path + ".tmp.npz", path)
+    s = dict(num_scenes=int(arrays["valid"].shape[0]),
+             num_actors=int(arrays["valid"].sum()),
+             num_actors_with_future=int(arrays["target_valid"].any(-1).sum()))
+    if "det_valid" in arrays:
+      s.update(num_detections=int(arrays["det_valid"].sum()),
+               num_tp=int(arrays["det_tp"].sum()), num_fp=int(arrays["det_num_fp"].sum()),
+               num_fn=int(arrays["det_num_fn"].sum()))
+    info["splits"][split] = s
+  return info
+
+
+def load_cache(workdir: str, split: str) -> dict:
+  path = cache_path(workdir, split)
+  if not os.path.exists(path):
+    raise FileNotFoundError(f"no feature cache {path} (stage 'cache' has not run)")
+  return dict(np.load(path))
+
+
+# ------------------------------------------------------------------------------ 4. heads
+
+
+def head_path(workdir: str, run: str, ext: str = "msgpack") -> str:
+  return os.path.join(workdir, "heads", f"{run}.{ext}")
+
+
+def make_head(config, head_name: str):
+  from ilvm_jax import heads
+  return heads.make_head(head_name, ml_collections.FrozenConfigDict(config.model),
+                         int(config.data.num_future))
+
+
+def _batch_of(cache: dict, idx, det: bool = False) -> dict:
+  """The head inputs of cache scenes `idx` (det: at the detections, no target)."""
+  if det:
+    return dict(x=cache["det_x"][idx], xy=cache["det_xy"][idx], yaw=cache["det_yaw"][idx],
+                valid=cache["det_valid"][idx])
+  return {k: cache[k][idx] for k in ("x", "xy", "yaw", "valid", "target", "target_valid")}
+
+
+def init_head(head, config, cache: dict):
+  """Head variables initialised from config.seed on the first train scene."""
+  b = _batch_of(cache, np.arange(1))
+  key = jax.random.PRNGKey(int(config.seed))
+  k1, k2 = jax.random.split(key)
+  return jax.jit(lambda b_, beta: head.init({"params": k1, "sample": k2}, b_["x"], b_["xy"],
+                                            b_["yaw"], b_["valid"], b_["target"],
+                                            b_["target_valid"], beta, method="loss"))(
+                                                b, jnp.float32(0.0))
+
+
+_HEAD_FNS: dict = {}
+
+
+def _head_fns(head, tx_lr: float, clip: float):
+  """Cached `_make_head_fns` (per head module, when the module is hashable)."""
+  try:
+    key = (head, tx_lr, clip)
+    hash(key)
+  except TypeError:
+    return _make_head_fns(head, tx_lr, clip)
+  if key not in _HEAD_FNS:
+    _HEAD_FNS[key] = _make_head_fns(head, tx_lr, clip)
+  return _HEAD_FNS[key]
+
+
+def _make_head_fns(head, tx_lr: float, clip: float):
+  """Jitted (train_step, sample) of a head (cached per head, so the beta sweep compiles once;
+  beta is a traced argument)."""
+  from ilvm_jax import train_lib
+  tx = train_lib.make_optimizer(ml_collections.ConfigDict(
+      dict(learning_rate=tx_lr, grad_clip_norm=clip)))
+
+  def loss_fn(params, batch, beta, key):
+    loss, m = head.apply({"params": params}, batch["x"], batch["xy"], batch["yaw"],
+                         batch["valid"], batch["target"], batch["target_valid"], beta,
+                         method="loss", rngs={"sample": key})
+    return loss, m
+
+  @functools.partial(jax.jit, donate_argnums=(0, 1))
+  def step(params, opt_state, batch, beta, key):
+    import optax
+    (loss, m), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, beta, key)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    params = optax.apply_updates(params, updates)
+    gn = optax.tree.norm(grads)
+    m = dict(m)
+    m.update(loss=loss, grad_norm=gn)
+    return params, opt_state, m
+
+  @functools.partial(jax.jit, static_argnames=("num_samples",))
+  def sample(params, x, xy, yaw, valid, key, num_samples):
+    return head.apply({"params": params}, x, xy, yaw, valid, num_samples, method="sample",
+                      rngs={"sample": key})
+
+  return tx, step, sample
+
+
+def head_fns(config, head):
+  return _head_fns(head, float(config.experiments.head_learning_rate),
+                   float(config.train.grad_clip_norm))
+
+
+def head_beta_schedule(config, beta: float) -> Callable:
+  from ilvm_jax import schedules
+  e = config.experiments
+  return lambda step: schedules.cyclic_beta(
+      step, beta_max=float(beta), cycle_steps=int(e.head_beta_cycle_steps),
+      warmup_steps=int(e.head_beta_warmup_steps),
+      ramp_fraction=float(config.train.get("beta_ramp_fraction", 0.5)))
+
+
+def train_head(config, head, cache: dict, beta: float, run: str) -> tuple[Any, dict]:
+  """Trains one head on the train cache. Returns (params, log dict).
+
+  Batches: step s takes `head_batch_size` scenes drawn without replacement with
+  `np.random.default_rng([seed, s])` (a pure function of the step). A non-finite loss or
+  gradient raises train_lib.NonFiniteError naming the run and step.
+  """
+  from ilvm_jax import train_lib
+  e = config.experiments
+  variables = init_head(head, config, cache)
+  params = variables["params"]
+  tx, step_fn, _ = head_fns(config, head)
+  opt_state = tx.init(params)
+  schedule = head_beta_schedule(config, beta)
+  m_scenes = cache["valid"].shape[0]
+  bs = min(int(e.head_batch_size), m_scenes)
+  base = jax.random.PRNGKey(int(config.seed) + 7)
+  log, t0 = [], time.perf_counter()
+  num_steps = int(e.head_steps)
+  for s in range(num_steps):
+    idx = np.sort(np.random.default_rng([int(config.seed), s]).choice(m_scenes, bs,
+                                                                     replace=False))
+    batch = _batch_of(cache, idx)
+    beta_s = schedule(s)
+    params, opt_state, m = step_fn(params, opt_state, batch, beta_s, jax.random.fold_in(base, s))
+    if (s + 1) % int(e.log_every) == 0 or s + 1 == num_steps:
+      m = {k: float(np.asarray(v)) for k, v in jax.device_get(m).items()}
+      bad = train_lib.nonfinite_terms(m)
+      if bad:
+        raise train_lib.NonFiniteError(f"head run {run!r}: non-finite {', '.join(bad)} at "
+                                       f"step {s + 1}")
+      log.append(dict(step=s + 1, beta=float(beta_s), wall_s=time.perf_counter() - t0, **m))
+  return params, dict(run=run, steps=num_steps, batch_size=bs, beta=float(beta),
+                      wall_s=time.perf_counter() - t0, log=log)
+
+
+def save_head(path: str, params) -> None:
+  from flax import serialization
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  with open(path + ".tmp", "wb") as f:
+    f.write(serialization.to_bytes(jax.device_get(params)))
+  os.replace(path + ".tmp", path)
+
+
+def load_head(path: str, template):
+  """Params of W/heads/RUN.msgpack restored into the structure of `template`."""
+  from flax import serialization
+  with open(path, "rb") as f:
+    return serialization.from_bytes(jax.device_get(template), f.read())
+
+
+def stage_heads(config, workdir: str, runs) -> dict:
+  cache = load_cache(workdir, "train")
+  info = {}
+  for run, head_name, beta in runs:
+    path = head_path(workdir, run)
+    if os.path.exists(path) and os.path.exists(head_path(workdir, run, "json")):
+      _log(f"head {run}: skipped ({path} exists)")
+      info[run] = _read_json(head_path(workdir, run, "json"))
+      continue
+    _log(f"head {run}: training {head_name} (beta peak {beta:g}, "
+         f"{config.experiments.head_steps} steps)")
+    head = make_head(config, head_name)
+    params, log = train_head(config, head, cache, beta, run)
+    log["head"] = head_name
+    save_head(path, params)
+    _write_json(head_path(workdir, run, "json"), log)
+    info[run] = log
+    _log(f"head {run}: done in {log['wall_s']:.1f} s, last loss {log['log'][-1]['loss']:.4g}")
+  return {r: dict(wall_s=v["wall_s"], final=v["log"][-1] if v["log"] else None)
+          for r, v in info.items()}
+
+
+# ------------------------------------------------------------------------------ 5. eval
+
+
+def _actors_view(cache: dict, i: int):
+  """The fields of the scene's padded ground truth `eval_lib.scene_rows` reads."""
+  return pytypes.SimpleNamespace(
+      future_valid=cache["future_valid"][i], future_xy_m=cache["future_xy"][i],
+      future_yaw_rad=cache["future_yaw"][i], past_xy_m=cache["past_xy"][i],
+      past_valid=cache["past_valid"][i], length_m=cache["length"][i], width_m=cache["width"][i])
+
+
+def mode_inputs(cache: dict, mode: str, i: int) -> dict:
+  """boxes (D, 5) metric order, tp, matched, num_fp, num_fn of scene i in `mode`."""
+  from ilvm_jax import inference
+  if mode == "detections":
+    boxes = inference.metric_boxes(cache["det_xy"][i], cache["det_yaw"][i],
+                                   cache["det_length"][i], cache["det_width"][i])
+    return dict(boxes=boxes, tp=cache["det_tp"][i], matched=cache["det_matched"][i],
+                num_fp=int(cache["det_num_fp"][i]), num_fn=int(cache["det_num_fn"][i]))
+  v = cache["valid"][i]
+  boxes = inference.metric_boxes(cache["xy"][i], cache["yaw"][i], cache["length"][i],
+                                 cache["width"][i])
+  return dict(boxes=boxes, tp=v.copy(), matched=np.where(v, np.arange(v.size), -1),
+              num_fp=0, num_fn=0)
+
+
+def sample_test(config, sampler: Callable, cache: dict, mode: str) -> np.ndarray:
+  """(M, S, N, T, 2) ego-frame samples of every test scene.
+
+  `sampler(x, xy, yaw, valid, key, S)` returns (S, B, N, T, 2) ego-frame waypoints. Scenes
+  go in batches of `experiments.eval_batch_size` (the last completed by repeats and
+  dropped); batch k uses key fold_in(PRNGKey(seed + 11), k) for every run.
+  """
+  e = config.experiments
+  num_s, bs = int(e.num_samples), int(e.eval_batch_size)
+  m_scenes = cache["valid"].shape[0]
+  base = jax.random.PRNGKey(int(config.seed) + 11)
+  out = []
+  for k, s0 in enumerate(range(0, m_scenes, bs)):
+    idx = np.arange(s0, s0 + bs) % m_scenes
+    b = _batch_of(cache, idx, det=(mode == "detections"))
+    y = np.asarray(sampler(b["x"], b["xy"], b["yaw"], b["valid"], jax.random.fold_in(base, k),
+                           num_s))
+    out.append(np.moveaxis(y, 1, 0)[: min(bs, m_scenes - s0)])
+  return np.concatenate(out, 0)
+
+
+def evaluate_samples(config, cache: dict, mode: str, samples: np.ndarray) -> dict:
+  """Rows {run: row, ground_truth: row, constant_velocity: row} of `eval_lib.reduce_rows`
+  for (M, S, N, T, 2) ego-frame samples; the run's row is under 'model'."""
+  from ilvm_jax import eval_lib
+  c = e2e_config(config)
+  per_scene = []
+  for i in range(samples.shape[0]):
+    m = mode_inputs(cache, mode, i)
+    per_scene.append(eval_lib.scene_rows(samples[i], m["boxes"], m["tp"], m["matched"],
+                                         _actors_view(cache, i), c, m["num_fp"], m["num_fn"]))
+  rows = eval_lib.reduce_rows(per_scene, c)
+  out = {"model": rows["ilvm"]}
+  out.update({k: rows[k] for k in REFERENCE_ROWS})
+  for r in out.values():
+    r.pop("hit_rate", None)
+  return out
+
+
+def e2e_sampler(config, model, variables) -> Callable:
+  from ilvm_jax import inference
+  chunk = int(config.model.sample_chunk)
+
+  def sampler(x, xy, yaw, valid, key, num_s):
+    return inference.sample_ego_trajectories(model, variables, x, xy, yaw, valid, key, num_s,
+                                             chunk)
+  return sampler
+
+
+def head_sampler(config, head, params) -> Callable:
+  from ilvm_jax.model.latent import actor_to_ego
+  _, _, sample = head_fns(config, head)
+
+  def sampler(x, xy, yaw, valid, key, num_s):
+    y = sample(params, x, xy, yaw, valid, key, num_samples=int(num_s))
+    return actor_to_ego(y, jnp.asarray(xy), jnp.asarray(yaw))
+  return sampler
+
+
+def eval_run(config, cache: dict, sampler: Callable) -> dict:
+  """{mode: rows} for both modes, plus the detection-mode samples of the figure scene."""
+  out, t0 = {}, time.perf_counter()
+  fig = None
+  for mode in MODES:
+    samples = sample_test(config, sampler, cache, mode)
+    out[mode] = evaluate_samples(config, cache, mode, samples)
+    if mode == "detections":
+      i = figure_scene_index(cache)
+      fig = dict(index=i, samples=samples[i])
+  out["wall_s"] = time.perf_counter() - t0
+  return out, fig
+
+
+def figure_scene_index(cache: dict) -> int:
+  """The test scene drawn: the one with the most true-positive detections (first on ties)."""
+  return int(np.argmax(cache["det_tp"].sum(-1)))
+
+
+def stage_eval(config, workdir: str, runs) -> dict:
+  cache = load_cache(workdir, "test")
+  train_cache = None
+  info = {}
+  todo = [(E2E_RUN, None, None)] + list(runs)
+  for run, head_name, _ in todo:
+    path = os.path.join(workdir, "eval", f"{run}.json")
+    if os.path.exists(path):
+      _log(f"eval {run}: skipped ({path} exists)")
+      info[run] = _read_json(path)["wall_s"]
+      continue
+    if run == E2E_RUN:
+      model, variables, _ = _e2e_model_and_params(config, workdir)
+      sampler = e2e_sampler(config, model, variables)
+    else:
+      if train_cache is None:
+        train_cache = load_cache(workdir, "train")
+      head = make_head(config, head_name)
+      template = init_head(head, config, train_cache)["params"]
+      params = load_head(head_path(workdir, run), template)
+      sampler = head_sampler(config, head, params)
+    res, fig = eval_run(config, cache, sampler)
+    np.savez(os.path.join(workdir, "eval", f"{run}_figure.npz"), **fig) if fig else None
+    _write_json(path, res)
+    info[run] = res["wall_s"]
+    _log(f"eval {run}: done in {res['wall_s']:.1f} s")
+  return info
+
+
+# ------------------------------------------------------------------------------ 6. report
+
+
+def _fmt(v) -> str:
+  return "n/a" if v is None else f"{v:.2f}"
+
+
+def markdown_table(config, rows: list[tuple[str, dict]]) -> str:
+  """Rows (label, reduce_rows row) -> a markdown table with the paper's columns."""
+  h = f"{int(config.data.num_future) * float(config.data.future_dt_s):g}s"
+  key_scr = scr_key(config.data)
+  head = "| model | " + " | ".join(c.format(h=h) for c, _ in COLUMNS) + " |"
+  sep = "|---|" + "---:|" * len(COLUMNS)
+  lines = [head, sep]
+  for label, r in rows:
+    vals = [r.get(key_scr if k == "scr" else k) for _, k in COLUMNS]
+    lines.append(f"| {label} | " + " | ".join(_fmt(v) for v in vals) + " |")
+  return "\n".join(lines)
+
+
+def _suite_table_runs(config, suite: str) -> list[tuple[str, str]]:
+  """(label, run) rows of one suite's table (before the reference rows)."""
+  e, beta0 = config.experiments, float(config.train.beta)
+  if suite == "table1":
+    return ([("ILVM (end to end)", E2E_RUN)] +
+            [(("ILVM (head on cached features)" if h == "ilvm" else h), h)
+             for h in e.table1_heads])
+  if suite == "ablations":
+    return ([("ILVM (end to end)", E2E_RUN)] +
+            [(("ILVM (head on cached features)" if h == "ilvm" else h), h)
+             for h in e.ablation_heads])
+  if suite == "beta":
+    return [(f"beta = {float(b):g}", "ilvm" if math.isclose(float(b), beta0)
+             else beta_run_name(b)) for b in e.betas]
+  raise ValueError(suite)
+
+
+def suite_markdown(config, suite: str, evals: dict, cache_info: dict, data_info: dict) -> str:
+  parts = []
+  titles = {"table1": "ILVM vs baselines (paper Table 1)",
+            "ablations": "Ablations M1-M5 (paper Table 4)",
+            "beta": "KL weight beta (paper supplementary, 'Ablation -- KL Term')"}
+  table_runs = _suite_table_runs(config, suite)
+  names = {"detections": "detections (true positives at the recall operating point)",
+           "gt_boxes": "ground-truth boxes (oracle perception)"}
+  first_run = table_runs[0][1]
+  for mode in MODES:
+    rows = [(label, evals[run][mode]["model"]) for label, run in table_runs if run in evals]
+    missing = [label for label, run in table_runs if run not in evals]
+    if suite != "beta" and first_run in evals:
+      ref = evals[first_run][mode]
+      rows += [("constant velocity (reference)", ref["constant_velocity"]),
+               ("ground truth (reference)", ref["ground_truth"])]
+    parts.append(f"### {titles[suite]}: {names[mode]}\n")
+    parts.append(markdown_table(config, rows))
+    if missing:
+      parts.append(f"\nNot evaluated (did not finish): {', '.join(missing)}")
+    parts.append("")
+  return "\n".join(parts)
+
+
+def write_figure(config, workdir: str, run: str, cache: dict) -> str | None:
+  """W/results/samples_RUN.png: the two most distinct samples of the figure scene."""
+  from ilvm_jax import eval_lib, viz
+  from ilvm_jax.data import loader
+  fig_path = os.path.join(workdir, "eval", f"{run}_figure.npz")
+  if not os.path.exists(fig_path):
+    return None
+  f = dict(np.load(fig_path))
+  i = int(f["index"])
+  path = str(cache["paths"][i])
+  scene = loader.SceneDataset([path], config.data, 1, 0, shuffle=False).scene(0)
+  m = mode_inputs(cache, "detections", i)
+  valid = cache["det_valid"][i]
+  fan = f["samples"]
+  sc = dict(path=f"{run}: {os.path.basename(path)}", lidar=np.asarray(scene.lidar),
+            map=np.asarray(scene.map), boxes=m["boxes"], valid=valid, tp=m["tp"],
+            gt_boxes=eval_lib._gt_boxes(scene.actors), gt_valid=np.asarray(scene.actors.valid),
+            gt_future=np.asarray(scene.actors.future_xy_m),
+            gt_future_valid=np.asarray(scene.actors.future_valid), fan=fan,
+            pair=eval_lib.most_distinct_pair(fan, valid))
+  out = os.path.join(workdir, "results", f"samples_{run}.png")
+  return viz.scene_samples_figure(out, sc, config.data)
+
+
+def stage_report(config, workdir: str, suite: str, runs, timings: dict) -> dict:
+  evals = {}
+  for run in [E2E_RUN] + [r[0] for r in runs]:
+    p = os.path.join(workdir, "eval", f"{run}.json")
+    if os.path.exists(p):
+      evals[run] = _read_json(p)
+  stages = {}
+  for name in STAGES[:-1]:
+    p = os.path.join(workdir, "stages", f"{name}.json")
+    if os.path.exists(p):
+      stages[name] = _read_json(p)
+  data_info = stages.get("data", {})
+  cache_info = stages.get("cache", {})
+  out_dir = os.path.join(workdir, "results")
+  os.makedirs(out_dir, exist_ok=True)
+  suites = ("table1", "ablations", "beta") if suite == "all" else (suite,)
+  test = load_cache(workdir, "test")
+  header = protocol_header(config, data_info, cache_info)
+  written = []
+  for s in suites:
+    md = f"# {s}\n\n{header}\n\n" + suite_markdown(config, s, evals, cache_info, data_info)
+    p = os.path.join(out_dir, f"{s}.md")
+    with open(p, "w") as fh:
+      fh.write(md)
+    written.append(p)
+  if suite == "all":
+    md = "# all suites\n\n" + header + "\n\n" + "\n".join(
+        suite_markdown(config, s, evals, cache_info, data_info) for s in suites)
+    p = os.path.join(out_dir, "all.md")
+    with open(p, "w") as fh:
+      fh.write(md)
+    written.append(p)
+  figures = [write_figure(config, workdir, run, test) for run in evals]
+  heads = {}
+  for run, _, _ in runs:
+    p = head_path(workdir, run, "json")
+    if os.path.exists(p):
+      h = _read_json(p)
+      heads[run] = dict(head=h.get("head"), beta=h["beta"], steps=h["steps"],
+                        batch_size=h["batch_size"], wall_s=h["wall_s"], final=h["log"][-1])
+  summary = dict(suite=suite, workdir=os.path.abspath(workdir), written_utc=_now_utc(),
+                 config=json.loads(config.to_json_best_effort()), stages=stages,
+                 this_invocation=timings, heads=heads,
+                 results={run: {m: ev[m] for m in MODES} for run, ev in evals.items()},
+                 eval_wall_s={run: ev["wall_s"] for run, ev in evals.items()},
+                 tables=[os.path.basename(p) for p in written],
+                 figures=[os.path.basename(p) for p in figures if p])
+  _write_json(os.path.join(out_dir, "summary.json"), summary)
+  return summary
+
+
+def protocol_header(config, data_info: dict, cache_info: dict) -> str:
+  e = config.experiments
+  lines = []
+  st = data_info.get("stats", {})
+  sp = data_info.get("splits", {})
+  if st:
+    lines.append(f"Dataset: {st['num_scenes']} scenes, {st['num_actors_total']} actors, "
+                 f"{st['num_networks']} road networks ({data_info.get('data_dir')}).")
+  cs = cache_info.get("splits", {})
+  if sp:
+    lines.append("Splits (disjoint networks): " + "; ".join(
+        f"{k} {v['num_scenes']} scenes / {cs.get(k, {}).get('num_actors', '?')} actors / "
+        f"{len(v['networks'])} networks" for k, v in sp.items()) + ".")
+  cal = cache_info.get("calibration", {})
+  t = cs.get("test", {})
+  if cal:
+    lines.append(f"Detections: score threshold {cal.get('score_threshold')} for recall "
+                 f"{config.eval.recall_point} on val (achieved "
+                 f"{cal.get('recall_point_achieved')}); test TP {t.get('num_tp')}, FP "
+                 f"{t.get('num_fp')}, FN {t.get('num_fn')}.")
+  lines.append(f"S = {e.num_samples} scene samples. Heads trained for {e.head_steps} steps "
+               f"(batch {e.head_batch_size} scenes, Adam lr {e.head_learning_rate}) on frozen "
+               f"actor features of the end-to-end ILVM (checkpoint step "
+               f"{cache_info.get('checkpoint_step')}); 'ILVM (end to end)' is that model's own "
+               "prior and decoder.")
+  return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ main
+
+
+def run_experiments(config, workdir: str, suite: str = "all") -> dict:
+  """Runs (or resumes) every stage of `suite` in `workdir`; returns summary.json's dict."""
+  from ilvm_jax import train_lib
+  validate_experiments_config(config)
+  runs = suite_runs(config, suite)
+  train_lib.setup_compilation_cache(config.train.get("compilation_cache_dir", ""))
+  os.makedirs(workdir, exist_ok=True)
+  timings: dict[str, Any] = {}
+
+  def run_stage(name, fn, always: bool = False):
+    st = _Stage(workdir, name, timings)
+    if st.done and not always:
+      _log(f"stage {name}: skipped ({st.path} exists)")
+      timings[name] = "skipped"
+      return st.record()
+    _log(f"stage {name}: running")
+    t0 = time.perf_counter()
+    info = fn()
+    rec = st.finish(t0, info=info) if name != "report" else None
+    timings[name] = time.perf_counter() - t0
+    _log(f"stage {name}: done in {timings[name]:.1f} s")
+    return rec
+
+  run_stage("data", lambda: stage_data(config, workdir))
+  run_stage("e2e", lambda: stage_e2e(config, workdir))
+  run_stage("cache", lambda: stage_cache(config, workdir))
+  # heads / eval: one record per suite content; per-run outputs make them resumable too.
+  heads_stage = _Stage(workdir, f"heads_{suite}", timings)
+  if heads_stage.done:
+    timings["heads"] = "skipped"
+    _log(f"stage heads ({suite}): skipped ({heads_stage.path} exists)")
+  else:
+    t0 = time.perf_counter()
+    heads_stage.finish(t0, info=stage_heads(config, workdir, runs))
+    timings["heads"] = time.perf_counter() - t0
+  eval_stage = _Stage(workdir, f"eval_{suite}", timings)
+  if eval_stage.done:
+    timings["eval"] = "skipped"
+    _log(f"stage eval ({suite}): skipped ({eval_stage.path} exists)")
+  else:
+    t0 = time.perf_counter()
+    eval_stage.finish(t0, info=stage_eval(config, workdir, runs))
+    timings["eval"] = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  summary = stage_report(config, workdir, suite, runs, timings)
+  timings["report"] = time.perf_counter() - t0
+  summary["this_invocation"] = timings
+  _write_json(os.path.join(workdir, "results", "summary.json"), summary)
+  for p in summary["tables"]:
+    _log(f"wrote {os.path.join(workdir, 'results', p)}")
+  return summary
+
+
+def main(argv=None) -> int:
+  from absl import app, flags
+  from ml_collections import config_flags
+  config_flags.DEFINE_config_file("config", "configs/default.py",
+                                  "Configuration file (a get_config() module).",
+                                  lock_config=True)
+  flags.DEFINE_enum("suite", "all", list(SUITES), "Which suite to run.")
+  flags.DEFINE_string("workdir", "runs/experiments", "Output directory (resumable).")
+  FLAGS = flags.FLAGS
+
+  def _main(argv_):
+    if len(argv_) > 1:
+      raise app.UsageError(f"unexpected arguments: {argv_[1:]}")
+    from absl import logging
+    if not FLAGS["verbosity"].present:
+      logging.set_verbosity(logging.WARNING)
+    s = run_experiments(FLAGS.config, FLAGS.workdir, FLAGS.suite)
+    for t in s["tables"]:
+      with open(os.path.join(FLAGS.workdir, "results", t)) as fh:
+        print(fh.read())
+  app.run(_main, argv=argv)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
