@@ -30,7 +30,7 @@ def get_config() -> ml_collections.ConfigDict:
   # BEV region and raster (paper: 144 x 80 m, 0.2 m cells, 0.2 m height bins over 5 m).
   d.length_m = 144.0
   d.width_m = 80.0
-  d.cell_m = 0.8              # CPU default (paper: 0.2, configs/paper.py)
+  d.cell_m = 0.5              # CPU default (paper: 0.2, configs/paper.py)
   d.height_m = 5.0
   d.height_bin_m = 1.0
   # Simulated LiDAR.
@@ -90,7 +90,7 @@ def get_config() -> ml_collections.ConfigDict:
 
   # ---------------------------------------------------------------- train
   t = c.train = ml_collections.ConfigDict()
-  t.batch_size = 4
+  t.batch_size = 2
   t.num_steps = 1200           # sized so plain `python train.py` fits in ~30 min on 2 cores
   t.learning_rate = 1e-3
   t.grad_clip_norm = 5.0
