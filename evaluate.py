@@ -11,30 +11,18 @@ the figures WORKDIR/eval/*.png, and prints the metrics table. A missing checkpoi
 directory without scenes and a config that does not match the checkpoint each end the run
 with one line naming the problem.
 """
-import re
 import sys
 
 from absl import app, flags, logging
 from ml_collections import config_flags
+
+from ilvm_jax import cli
 
 config_flags.DEFINE_config_file("config", "configs/default.py",
                                 "Configuration file (a get_config() module), the one trained.",
                                 lock_config=True)
 flags.DEFINE_string("workdir", "runs/default", "Training directory (holds checkpoints/).")
 FLAGS = flags.FLAGS
-
-
-def parse_flags(argv):
-  """absl parsing; an unknown `--config.` key exits with one line naming it (as train.py)."""
-  try:
-    return FLAGS(argv)
-  except (AttributeError, KeyError) as err:
-    found = re.search(r"[A-Za-z_]\w*", str(err))
-    name = found.group(0) if found else str(err)
-    keys = [a[2:].split("=")[0] for a in argv[1:] if a.startswith("--config.")]
-    hit = [k for k in keys if name in k.split(".")] or keys
-    sys.exit(f"FATAL Flags parsing error: unknown config key {', '.join(map(repr, hit))} "
-             f"({name!r} is not in the config)")
 
 
 def main(argv):
@@ -50,4 +38,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main, flags_parser=parse_flags)
+  app.run(main, flags_parser=cli.parse_flags)

@@ -9,30 +9,16 @@ same command. `--config.train.distributed=True` initialises multi-host JAX first
 config keys and values of the wrong type are refused by ml_collections' config_flags, naming
 the key.
 """
-import re
-import sys
-
 from absl import app, flags, logging
 from ml_collections import config_flags
+
+from ilvm_jax import cli
 
 config_flags.DEFINE_config_file("config", "configs/default.py",
                                 "Training configuration file (a get_config() module).",
                                 lock_config=True)
 flags.DEFINE_string("workdir", "runs/default", "Directory for checkpoints and metrics.jsonl.")
 FLAGS = flags.FLAGS
-
-
-def parse_flags(argv):
-  """absl parsing; an unknown `--config.` key exits with one line naming it."""
-  try:
-    return FLAGS(argv)
-  except (AttributeError, KeyError) as err:
-    found = re.search(r"[A-Za-z_]\w*", str(err))
-    name = found.group(0) if found else str(err)
-    keys = [a[2:].split("=")[0] for a in argv[1:] if a.startswith("--config.")]
-    hit = [k for k in keys if name in k.split(".")] or keys
-    sys.exit(f"FATAL Flags parsing error: unknown config key {', '.join(map(repr, hit))} "
-             f"({name!r} is not in the config)")
 
 
 def main(argv):
@@ -45,4 +31,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main, flags_parser=parse_flags)
+  app.run(main, flags_parser=cli.parse_flags)
