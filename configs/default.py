@@ -142,4 +142,44 @@ def get_config() -> ml_collections.ConfigDict:
   x.table1_heads = ("ilvm", "mtp", "spagnn", "esp", "social_lstm")
   x.ablation_heads = ("ilvm", "m1_explicit", "m2_fixed_prior", "m3_mlp_latent",
                       "m4_mlp_decoder", "m5_mlp_both")
+
+  # ---------------------------------------------------------------- planning
+  # Sampling-based ego planner + open-loop evaluation (paper Table 3; ilvm_jax/planning).
+  p = c.planning = ml_collections.ConfigDict()
+  p.num_samples = 50           # S forecast scene samples per scene (paper: 50)
+  p.horizon_s = 5.0            # plan length; waypoints at data.future_dt_s
+  p.fine_steps_per_waypoint = 4  # internal time step = future_dt_s / 4 = 0.125 s
+  p.collision_stride = 2       # collisions checked every 2 fine steps (0.25 s)
+  p.actor_budget = 16          # relevant actors padded to a multiple of this (few shapes)
+  # Candidate paths (ilvm_jax/planning/candidates.py): lane following on the centerline
+  # raster, +-1 lane change, turn arcs, each x every speed profile.
+  p.lane_width_m = 3.2
+  p.lane_change_s = 3.0        # duration of the lateral transition at the current speed
+  p.lane_change_min_m = 12.0   # ... but at least this long (m)
+  p.turn_radii_m = (10.0, 20.0)
+  p.turn_start_m = (0.0, 10.0, 20.0)  # straight distance before the turn arc
+  p.turn_angle_rad = 1.5708    # heading change of a turn arc (then tracking resumes)
+  p.path_step_m = 0.5          # arc-length resolution of paths
+  p.track_lookahead_m = 4.0    # pure-pursuit lookahead of the centerline tracker
+  p.track_window_m = 1.4       # lateral search half-width for centerline cells
+  p.track_smooth_m = 8.0       # moving-average window (m) smoothing the traced paths
+  p.max_curvature_1pm = 0.15   # tracker steering limit
+  p.accels_mps2 = (-3.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0)  # speed profiles
+  p.accel_ramp_s = 1.0         # current accel -> profile accel, linearly over this time
+  p.max_speed_mps = 16.0
+  p.speed_tau_s = 1.0          # soft stop / speed-limit time constant
+  # Cost weights (ilvm_jax/planning/costs.py documents every term and its unit).
+  w = p.weights = ml_collections.ConfigDict()
+  w.collision = 200.0          # x expected collision (fraction of samples, 0..1)
+  w.collision_steps = 100.0    # x mean fraction of time steps in collision (0..1)
+  w.proximity = 5.0            # x mean_s sum_n mean_t relu(margin - gap)^2 (m^2)
+  w.lat_accel = 0.5            # x mean lateral acceleration^2 ((m/s^2)^2)
+  w.jerk = 0.2                 # x mean jerk^2 ((m/s^3)^2)
+  w.progress = 1.0             # x -(distance travelled at horizon) (m)
+  w.drivable = 100.0           # x fraction of footprint points off the drivable area
+  w.red_light = 100.0          # x 1[enters an intersection from a red-light lane]
+  w.route = 2.0                # x mean relu(distance to route - route_tolerance_m) (m)
+  p.proximity_margin_m = 1.0
+  p.route_tolerance_m = 1.0
+  p.use_route = True           # route = the logged ego PATH (geometry, not timing)
   return c

@@ -60,4 +60,7 @@ def get_config() -> ml_collections.ConfigDict:
   x.eval_batch_size = 4
   x.log_every = 2
   x.betas = (0.05, 1.0)
+
+  c.planning.num_samples = 8   # tests use tiny S (the paper's 50 is the default)
+  c.planning.actor_budget = 8
   return c

@@ -180,8 +180,13 @@ class _Stage:
 def stage_data(config, workdir: str) -> dict:
   """Generates the dataset once; its size overall and per split."""
   from ilvm_jax.data import generate, loader, stats, store
-  generate.ensure_dataset(config.data)
   d = config.data.data_dir
+  num_nets = -(-int(config.data.num_scenes) // int(config.data.scenes_per_network))
+  finished = all(os.path.exists(os.path.join(d, f"net{j:04d}.done")) for j in range(num_nets))
+  if finished:  # every network simulated: no worker pool needed
+    generate.check_manifest(d, config.data, int(config.data.num_scenes))
+  else:
+    generate.ensure_dataset(config.data)
   s = stats.dataset_stats(d)
   splits = {}
   for split in loader.SPLITS:

@@ -412,7 +412,8 @@ def train_and_evaluate(config, workdir: str) -> dict:
       if float(jax.device_get(metrics["finite"])) != 1.0:
         check_finite(jax.device_get(metrics), done)
       bar.update(1)
-      if done % log_every == 0 or done == num_steps:
+      # Step 1 is logged too: the starting values of every loss term.
+      if done % log_every == 0 or done == num_steps or done == 1:
         now = time.perf_counter()
         last = _scalars(metrics)
         last.pop("finite", None)

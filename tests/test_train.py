@@ -150,7 +150,7 @@ def test_loop_writes_metrics_checkpoints_and_validation(synth_dir, cache_dir, tm
   out = train_lib.train_and_evaluate(config, str(tmp_path))
   with open(tmp_path / "metrics.jsonl") as f:
     records = [json.loads(line) for line in f]
-  assert [r["step"] for r in records] == [2, 4]
+  assert [r["step"] for r in records] == [1, 2, 4]
   for r in records:
     for key in ("loss", "det", "huber", "kl", "beta", "grad_norm", "steps_per_s"):
       assert key in r and np.isfinite(r[key]), key
@@ -161,7 +161,7 @@ def test_loop_writes_metrics_checkpoints_and_validation(synth_dir, cache_dir, tm
   again = train_lib.train_and_evaluate(config, str(tmp_path))
   assert again["step"] == 4
   with open(tmp_path / "metrics.jsonl") as f:
-    assert len(f.readlines()) == 2
+    assert len(f.readlines()) == 3
 
 
 def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(synth_dir, cache_dir, tmp_path):
