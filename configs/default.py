@@ -166,7 +166,7 @@ def get_config() -> ml_collections.ConfigDict:
   p.max_curvature_1pm = 0.15   # tracker steering limit
   p.accels_mps2 = (-3.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0)  # speed profiles
   p.accel_ramp_s = 1.0         # current accel -> profile accel, linearly over this time
-  p.max_speed_mps = 16.0
+  p.max_speed_mps = 14.0       # SUMO's urban default limit is 13.89 m/s
   p.speed_tau_s = 1.0          # soft stop / speed-limit time constant
   # Cost weights (ilvm_jax/planning/costs.py documents every term and its unit).
   w = p.weights = ml_collections.ConfigDict()
@@ -175,7 +175,7 @@ def get_config() -> ml_collections.ConfigDict:
   w.proximity = 5.0            # x mean_s sum_n mean_t relu(margin - gap)^2 (m^2)
   w.lat_accel = 0.5            # x mean lateral acceleration^2 ((m/s^2)^2)
   w.jerk = 0.2                 # x mean jerk^2 ((m/s^3)^2)
-  w.progress = 1.0             # x -(distance travelled at horizon) (m)
+  w.progress = 0.3             # x -(distance travelled at horizon) (m)
   w.drivable = 100.0           # x fraction of footprint points off the drivable area
   w.red_light = 100.0          # x 1[enters an intersection from a red-light lane]
   w.route = 2.0                # x mean relu(distance to route - route_tolerance_m) (m)

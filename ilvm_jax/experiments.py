@@ -339,11 +339,39 @@ def stage_cache(config, workdir: str) -> dict:
   return info
 
 
-def load_cache(workdir: str, split: str) -> dict:
+GT_ACTOR_KEYS = ("x", "xy", "yaw", "valid", "target", "target_valid", "length", "width",
+                 "past_xy", "past_valid", "future_xy", "future_yaw", "future_valid")
+DET_KEYS = ("det_x", "det_xy", "det_yaw", "det_valid", "det_length", "det_width", "det_tp",
+            "det_matched")
+
+
+def _keep(valid) -> int:
+  """1 + the last actor index valid in any scene (>= 1): the padding all scenes share."""
+  v = np.asarray(valid, bool).any(0)
+  return max(1, int(np.nonzero(v)[0][-1]) + 1) if v.any() else 1
+
+
+def load_cache(workdir: str, split: str, trim: bool = True) -> dict:
+  """The arrays of W/cache/{split}.npz (see `build_cache`).
+
+  trim: drop the trailing actor (and detection) slots that are padding in EVERY scene of the
+  split. Heads and metrics are invariant to padding, and the SIM's cost grows with N^2, so
+  this only saves time (real actors come first: `loader.pad_actors`; matched indices stay
+  valid since only padding is dropped).
+  """
   path = cache_path(workdir, split)
   if not os.path.exists(path):
     raise FileNotFoundError(f"no feature cache {path} (stage 'cache' has not run)")
-  return dict(np.load(path))
+  c = dict(np.load(path))
+  if trim:
+    n = _keep(c["valid"])
+    for k in GT_ACTOR_KEYS:
+      c[k] = c[k][:, :n]
+    if "det_valid" in c:
+      d = _keep(c["det_valid"])
+      for k in DET_KEYS:
+        c[k] = c[k][:, :d]
+  return c
 
 
 # ------------------------------------------------------------------------------ 4. heads

@@ -33,6 +33,7 @@ AR_STEP = 1                     # step whose noise the causality test perturbs (
 PERM = np.asarray([3, 0, 4, 2, 1])
 PAD_POS = np.asarray([1, 2, 4, 5, 6])   # old actor j -> position PAD_POS[j] of 8
 N_PAD = 8
+KEY = jax.random.PRNGKey(7)
 # Constant-noise test: (Dense path of the per-waypoint output, leading shape of its bias).
 CONST_OUT = {"spagnn": (("sims_0", "out_1"), (T,)),
              "mtp": (("traj_out", "in_0"), (CFG.heads.num_modes, T)),
@@ -90,11 +91,29 @@ def _set_output(params, path, lead_shape):
   return params
 
 
+def _init_params(head, key):
+  """Parameters with the shapes of `head.init` (traced by `jax.eval_shape`, never compiled:
+  compiling flax's initialisers costs ~15 s per head on the shared CPU), drawn with numpy:
+  kernels N(0, 1 / fan_in), biases 0. The properties tested hold for any parameters."""
+  shapes = jax.eval_shape(lambda: head.init(
+      {"params": jax.random.PRNGKey(0), "sample": key}, *_args(BATCH), BATCH["target"],
+      BATCH["target_valid"], 0.0, method="loss"))
+  r = np.random.default_rng(0)
+
+  def draw(path, leaf):
+    if jax.tree_util.keystr(path[-1:]).find("bias") >= 0 or len(leaf.shape) < 2:
+      return jnp.zeros(leaf.shape, leaf.dtype)
+    fan_in = int(np.prod(leaf.shape[:-1]))
+    return jnp.asarray(r.normal(size=leaf.shape) / np.sqrt(fan_in), leaf.dtype)
+
+  return jax.tree_util.tree_map_with_path(draw, shapes)
+
+
 @functools.lru_cache(maxsize=None)
 def _probe(name):
   """Everything the tests read about head `name`, from one compiled program (numpy dict)."""
   head = make_head(name, CFG, T)
-  key = jax.random.PRNGKey(7)
+  key = KEY
 
   def loss_fn(p, b, k, beta=0.05):
     return head.apply(p, *_args(b), b["target"], b["target_valid"], beta, method="loss",
@@ -104,10 +123,8 @@ def _probe(name):
   swn = lambda p, b, nz: head.apply(p, *_args(b), nz, method="sample_with_noise")
 
   @jax.jit
-  def run():
+  def run(params):
     out = {}
-    params = head.init({"params": jax.random.PRNGKey(0), "sample": key}, *_args(BATCH),
-                       BATCH["target"], BATCH["target_valid"], 0.0, method="loss")
     opt = optax.adam(1e-2)
     pair = _stack(BATCH, BAD)
 
@@ -132,7 +149,6 @@ def _probe(name):
     variants = (_stack(params, params, params, p_const), _stack(BATCH, BATCH, PERMUTED, BATCH),
                 _stack(noise, pert, perm, noise))
     out["y"] = jax.vmap(swn)(*variants)          # (4, S, B, N, T, 2): base, pert, perm, const
-    out["sample"] = head.apply(params, *_args(BATCH), S, method="sample", rngs={"sample": key})
 
     if name in PADDED_HEADS:
       out["y_pad"] = swn(params, PADDED, {k: _spread(v, 2, 7.0) for k, v in noise.items()})
@@ -151,7 +167,7 @@ def _probe(name):
           lambda b: head.apply(params, *_args(b), method="prior"))(_stack(BATCH, MOVED))
     return out
 
-  return jax.tree.map(np.asarray, run())
+  return jax.tree.map(np.asarray, run(_init_params(head, key)))
 
 
 VALID = np.asarray(BATCH["valid"])
@@ -190,12 +206,23 @@ def test_adam_reduces_loss(name):
 def test_sample_shape_and_padding_zero(name):
   r = _probe(name)
   y = r["y"][0]
-  assert y.shape == (S, B, N, T, 2) and r["sample"].shape == (S, B, N, T, 2)
+  assert y.shape == (S, B, N, T, 2)
   assert np.isfinite(y).all()
   np.testing.assert_array_equal(y[:, ~VALID], 0.0)
   assert np.abs(y[0][VALID] - y[1][VALID]).max() > 1e-4          # stochastic across samples
-  # 'sample' = 'sample_with_noise'('draw_noise') with the same 'sample' key.
-  np.testing.assert_allclose(r["sample"], y, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["mtp", "esp"])
+def test_sample_method(name):
+  """'sample' (jitted, num_samples static) = 'sample_with_noise'('draw_noise'), same key.
+  (HeadBase.sample is shared by every head; two heads with different noise leaves.)"""
+  head = make_head(name, CFG, T)
+  params = _init_params(head, KEY)
+  f = jax.jit(lambda p, k: head.apply(p, *_args(BATCH), S, method="sample", rngs={"sample": k}),
+              static_argnums=())
+  y = np.asarray(f(params, KEY))
+  assert y.shape == (S, B, N, T, 2)
+  np.testing.assert_allclose(y, _probe(name)["y"][0], atol=1e-5)
 
 
 @pytest.mark.parametrize("name", sorted(HEADS))

@@ -247,7 +247,15 @@ def test_bad_inputs_raise_clear_errors():
   with pytest.raises(ValidationError, match="map"):
     open_loop.plan_scene(scene.replace(map=scene.map[..., :3]), np.zeros((2, 1, T, 2)), None, CFG)
   with pytest.raises(ValidationError, match="forecast"):
-    open_loop.plan_scene(scene, np.zeros((2, 3, T, 2)), None, CFG)
+    open_loop.plan_scene(scene, np.zeros((2, 0, T, 2)), None, CFG)
+  with pytest.raises(ValidationError, match="valid"):
+    open_loop.plan_scene(scene, np.zeros((2, 3, T, 2)), np.ones(3, bool), CFG)
+  # Samples padded beyond the scene's actors are accepted; the padding is ignored.
+  fc = _static_forecast(scene)
+  padded = np.concatenate([fc.traj_m, np.zeros((1, 2, T, 2))], 1)
+  a = open_loop.plan_scene(scene, padded, None, CFG)
+  b = open_loop.plan_scene(scene, fc, None, CFG)
+  np.testing.assert_allclose(a.costs["total"], b.costs["total"], rtol=1e-6)
   with pytest.raises(ValidationError, match="planning"):
     open_loop.plan_scene(scene, np.zeros((2, 1, T, 2)), None, CFG.data)
 

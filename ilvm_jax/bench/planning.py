@@ -4,11 +4,13 @@ One hand-built scene on the default config's BEV grid (144 x 80 m at data.cell_m
 straight 3-lane road from `planning.candidates.make_road_map`, the ego at 10 m/s) with
 `--actors` valid actors (padded to the `planning.actor_budget` bucket) and S =
 planning.num_samples (50) random forecast samples (constant-velocity futures plus noise).
-Timed: the full `open_loop.plan_scene` per scene (host candidate generation + jitted costs
-over (K, S, N, T) + argmin), median of `--repeats` after a warm-up (compile) call, and the
-device cost part alone (`costs.candidate_costs` with inputs already on device). Also the
-candidate set size K, the compile time and the peak resident memory. The last line printed
-is one JSON object.
+Timed: the full `open_loop.plan_scene` per scene (host candidate generation, the exact
+relevant-actor filter `planner.relevant_actors`, jitted costs over (K, S, N_relevant
+padded, Tc) and the argmin), median of `--repeats` after a warm-up (compile) call, and the
+device cost part alone (`costs.candidate_costs` on device-resident inputs). Also the
+candidate set size K, the relevant / padded actor counts, the compile time and the peak
+resident memory. CPU timings on a shared machine are noisy: compare within one run. The
+last line printed is one JSON object.
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ from ilvm_jax.bench import common
 
 
 def bench_scene(num_actors: int, data_cfg, seed: int = 0):
-  """(scene, forecast samples (S, N, T, 2)) on a straight road (module docstring)."""
+  """(scene, grid): a synthetic scene on a straight 3-lane road (module docstring)."""
   from ilvm_jax.data.synthetic import make_synthetic_scene
   from ilvm_jax.geometry import BevGrid
   from ilvm_jax.planning.candidates import make_road_map

@@ -24,9 +24,9 @@ is a (K,) array, and the total is their weighted sum:
   drivable    the fraction of footprint points (centre and 4 corners, every fine step)
               on cells that are not 'drivable'; points outside the raster count as
               drivable (unknown).
-  red_light   1 if the ego's centre is at t on a cell with 'tl_red' (and not inside an
-              intersection) and the candidate's centre enters an 'intersection' cell
-              within the horizon, else 0. (The map is the state at t: open loop, a light
+  red_light   1 if the ego's centre is at t on a cell with 'tl_red' and the candidate's
+              centre enters an 'intersection' cell (not itself painted red) within the
+              horizon, else 0 (`open_loop.scene_maps`). (The map is the state at t: open loop, a light
               turning green later is not known.)
   route       mean over the fine steps of relu(distance to the route polyline -
               route_tolerance_m), m; 0 without a route. The paper's candidate set is built
@@ -46,19 +46,21 @@ COST_TERMS = ("collision", "collision_steps", "proximity", "lat_accel", "jerk", 
               "red_light", "route")
 
 
-def box_gaps_jnp(a_xy, a_yaw, a_len, a_wid, b_xy, b_yaw, b_len, b_wid):
+def box_gaps_jnp(a_xy, a_yaw, a_len, a_wid, b_xy, b_yaw, b_len, b_wid, a_cs=None, b_cs=None):
   """Separating-axis gaps of rotated rectangles (broadcast together), metres.
 
   Args:
     a_xy, b_xy: (..., 2) centres; a_yaw, b_yaw: (...) rad; lengths (along the heading) and
       widths (...) m.
+    a_cs, b_cs: optional precomputed (cos, sin) of the yaws (so that they are not
+      recomputed per broadcast pair inside a fused loop).
   Returns:
     (...) the largest separation over the 4 box axes: > 0 where the boxes are apart (a
     lower bound of their Euclidean distance), <= 0 where they overlap or touch.
   """
   dx, dy = b_xy[..., 0] - a_xy[..., 0], b_xy[..., 1] - a_xy[..., 1]
-  ca, sa = jnp.cos(a_yaw), jnp.sin(a_yaw)
-  cb, sb = jnp.cos(b_yaw), jnp.sin(b_yaw)
+  ca, sa = (jnp.cos(a_yaw), jnp.sin(a_yaw)) if a_cs is None else a_cs
+  cb, sb = (jnp.cos(b_yaw), jnp.sin(b_yaw)) if b_cs is None else b_cs
   cos_d = jnp.abs(ca * cb + sa * sb)
   sin_d = jnp.abs(sa * cb - ca * sb)
   hla, hwa, hlb, hwb = a_len / 2, a_wid / 2, b_len / 2, b_wid / 2
@@ -161,16 +163,20 @@ def candidate_costs(cand, ego_size, actors, maps, route, weights, params, *, gri
   eyaw = yaw[:, collision_stride - 1::collision_stride]
   a_len, a_wid = actors["size_m"][:, 0], actors["size_m"][:, 1]
 
-  def per_sample(axy, ayaw):  # (N, Tc, 2), (N, Tc) -> (K,), (K,)
-    gap = box_gaps_jnp(exy[:, None], eyaw[:, None], e_len, e_wid,
-                       axy[None], ayaw[None], a_len[None, :, None], a_wid[None, :, None])
+  e_cs = (jnp.cos(eyaw)[:, None], jnp.sin(eyaw)[:, None])  # (K, 1, Tc) each, once
+  a_cos, a_sin = jnp.cos(actors["yaw_rad"]), jnp.sin(actors["yaw_rad"])  # (S, N, Tc)
+
+  def per_sample(axy, acos, asin):  # (N, Tc, 2), (N, Tc) x 2 -> (K,) x 3
+    gap = box_gaps_jnp(exy[:, None], None, e_len, e_wid, axy[None], None,
+                       a_len[None, :, None], a_wid[None, :, None], a_cs=e_cs,
+                       b_cs=(acos[None], asin[None]))  # (K, N, Tc)
     ok = actors["valid"][None, :, None]
     over = jnp.any((gap <= 1e-6) & ok, axis=1)  # (K, Tc)
     prox = jnp.where(ok, jax.nn.relu(params["proximity_margin_m"] - gap) ** 2, 0.0)
     return (jnp.any(over, -1).astype(jnp.float32), jnp.mean(over.astype(jnp.float32), -1),
             jnp.sum(jnp.mean(prox, -1), -1))
 
-  hit, steps, prox = jax.lax.map(lambda a: per_sample(*a), (actors["xy_m"], actors["yaw_rad"]))
+  hit, steps, prox = jax.lax.map(lambda z: per_sample(*z), (actors["xy_m"], a_cos, a_sin))
   terms = {"collision": jnp.mean(hit, 0), "collision_steps": jnp.mean(steps, 0),
            "proximity": jnp.mean(prox, 0)}
   # ---- comfort and progress

@@ -65,15 +65,15 @@ def grid_of(data_cfg) -> geometry.BevGrid:
 
 
 def scene_maps(scene: Scene, grid: geometry.BevGrid, source: str | None = None) -> dict:
-  """'drivable', 'intersection' (nx, ny) rasters and 'red': the ego centre at t on a
-  'tl_red' cell outside any intersection."""
+  """'drivable' (nx, ny); 'intersection' (nx, ny): intersection cells that are not painted
+  'tl_red' (junction shapes overlap the ends of the incoming lanes by up to a cell, where
+  a car waiting at the line has its centre); 'red': the ego centre at t on a 'tl_red'
+  cell."""
   drv = cand_lib.map_layer(scene.map, "drivable", source)
-  inter = cand_lib.map_layer(scene.map, "intersection", source)
   red_layer = cand_lib.map_layer(scene.map, "tl_red", source)
-  o = np.zeros((2,), np.float32)
-  red = bool(cand_lib.lookup(red_layer, grid, o) > 0.5) and not bool(
-      cand_lib.lookup(inter, grid, o) > 0.5)
-  return dict(drivable=drv, intersection=inter, red=red)
+  inter = cand_lib.map_layer(scene.map, "intersection", source) * (red_layer < 0.5)
+  red = bool(cand_lib.lookup(red_layer, grid, np.zeros((2,), np.float32)) > 0.5)
+  return dict(drivable=drv, intersection=inter.astype(np.float32), red=red)
 
 
 def scene_route(scene: Scene, use_route: bool = True, extend_m: float = 200.0) -> dict:
@@ -97,8 +97,9 @@ def scene_route(scene: Scene, use_route: bool = True, extend_m: float = 200.0) -
 
 
 def _as_forecast(scene: Scene, fc, source=None) -> Forecast:
-  """A Forecast from a Forecast, an (S, N, T, 2) array or a (traj, valid) pair (boxes from
-  scene.actors, which then must have N actors)."""
+  """A Forecast from a Forecast, an (S, N, T, 2) array or a (traj, valid) pair of the
+  scene's actors (boxes from scene.actors). N may exceed the scene's actor count (samples
+  padded to a budget, e.g. a cache): the extra actors must then be invalid."""
   if isinstance(fc, Forecast):
     return fc
   valid = None
@@ -106,13 +107,30 @@ def _as_forecast(scene: Scene, fc, source=None) -> Forecast:
     fc, valid = fc
   traj = np.asarray(fc)
   a = scene.actors
-  if traj.ndim != 4 or traj.shape[1] != np.asarray(a.valid).shape[-1]:
-    where = f"{source}: " if source else ""
+  n_scene = np.asarray(a.valid).shape[-1]
+  where = f"{source}: " if source else ""
+  if traj.ndim != 4 or traj.shape[1] < n_scene or traj.shape[-1] != 2:
     raise ValidationError(f"{where}field 'forecast': shape {traj.shape}, want (S, N, T, 2) with "
-                          f"N = {np.asarray(a.valid).shape[-1]} actors of the scene (or a Forecast)")
-  valid = np.asarray(a.valid, bool) if valid is None else np.asarray(valid, bool)
-  return Forecast(traj_m=traj, valid=valid, xy_m=np.asarray(a.xy_m), yaw_rad=np.asarray(a.yaw_rad),
-                  length_m=np.asarray(a.length_m), width_m=np.asarray(a.width_m))
+                          f"N >= {n_scene} actors of the scene (or a Forecast)")
+  n = traj.shape[1]
+  scene_valid = np.zeros(n, bool)
+  scene_valid[:n_scene] = np.asarray(a.valid, bool)
+  if valid is None:
+    valid = scene_valid
+  else:
+    valid = np.asarray(valid, bool)
+    if valid.shape != (n,):
+      raise ValidationError(f"{where}field 'valid': shape {valid.shape}, want ({n},)")
+    if valid[n_scene:].any():
+      raise ValidationError(f"{where}field 'valid': actors beyond the scene's {n_scene} are "
+                            "marked valid (pass a Forecast with their boxes)")
+
+  def padded(x, fill):
+    x = np.asarray(x)
+    return np.concatenate([x, np.full((n - n_scene,) + x.shape[1:], fill, x.dtype)], 0)
+
+  return Forecast(traj_m=traj, valid=valid, xy_m=padded(a.xy_m, 0.0), yaw_rad=padded(a.yaw_rad, 0.0),
+                  length_m=padded(a.length_m, 1.0), width_m=padded(a.width_m, 1.0))
 
 
 def plan_scene(scene: Scene, forecast_ego, valid=None, config=None, source: str | None = None) -> Plan:
@@ -252,8 +270,10 @@ def evaluate_planner(scenes, forecasts_per_scene, config, return_per_scene: bool
   Args:
     scenes: sequence of unbatched Scenes (or scene file paths, read with `data.store`).
     forecasts_per_scene: one entry per scene: an (S, N, T, 2) ego-frame array of samples of
-      the scene's actors, a (samples, valid) pair, or a `Forecast`; or the name of a
-      reference forecaster ('oracle', 'constant_velocity', 'no_forecast').
+      the scene's actors (N >= the scene's actor count; extra, padded actors ignored), a
+      (samples, valid (N,)) pair, or a `Forecast` (forecasts on detections, with their
+      boxes); or the name of a reference forecaster ('oracle', 'constant_velocity',
+      'no_forecast').
     config: the full config (planning and data sections).
     return_per_scene: also return the per-scene rows under 'per_scene'.
   Returns:

@@ -1,9 +1,11 @@
 """The sampling-based planner: tau = argmin_k cost(tau_k, {Y^s}) over K candidates (paper
 "Motion Planning Results"), with the expected cost over S forecast scene samples.
 
-`plan` is the device part (jitted costs, one compiled shape per (K, S, N bucket, map));
-forecasts are padded on the host to a multiple of `planning.actor_budget` actors so that
-few shapes compile. Ties go to the lowest candidate index.
+`plan` runs the jitted costs (one compiled shape per (K, S, N bucket, map)). On the host,
+the forecast is first reduced to the actors that can come near any candidate
+(`relevant_actors`, exact: dropping the others changes no cost) and padded to a multiple of
+`planning.actor_budget` actors so that few shapes compile. Ties go to the lowest candidate
+index.
 """
 from __future__ import annotations
 
