@@ -666,7 +666,9 @@ def stage_eval(config, workdir: str, runs) -> dict:
       params = load_head(head_path(workdir, run), template)
       sampler = head_sampler(config, head, params)
     res, fig = eval_run(config, cache, sampler)
-    np.savez(os.path.join(workdir, "eval", f"{run}_figure.npz"), **fig) if fig else None
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    if fig:
+      np.savez(os.path.join(workdir, "eval", f"{run}_figure.npz"), **fig)
     _write_json(path, res)
     info[run] = res["wall_s"]
     _log(f"eval {run}: done in {res['wall_s']:.1f} s")
@@ -769,8 +771,8 @@ def stage_report(config, workdir: str, suite: str, runs, timings: dict) -> dict:
     p = os.path.join(workdir, "stages", f"{name}.json")
     if os.path.exists(p):
       stages[name] = _read_json(p)
-  data_info = stages.get("data", {})
-  cache_info = stages.get("cache", {})
+  data_info = stages.get("data", {}).get("info", {})
+  cache_info = stages.get("cache", {}).get("info", {})
   out_dir = os.path.join(workdir, "results")
   os.makedirs(out_dir, exist_ok=True)
   suites = ("table1", "ablations", "beta") if suite == "all" else (suite,)
@@ -834,7 +836,7 @@ def protocol_header(config, data_info: dict, cache_info: dict) -> str:
                f"actor features of the end-to-end ILVM (checkpoint step "
                f"{cache_info.get('checkpoint_step')}); 'ILVM (end to end)' is that model's own "
                "prior and decoder.")
-  return "\n".join(lines)
+  return "\n".join("- " + l for l in lines)
 
 
 # ------------------------------------------------------------------------------ main

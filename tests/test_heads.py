@@ -2,7 +2,8 @@
 samplers (deterministic decoder, constant noise, causal auto-regression), equivariance and
 padding invariance. Tiny sizes from configs/test.py.
 
-Compilation dominates on the shared CPU, so each head is compiled ONCE: `_probe(name)`
+Compilation dominates on the shared CPU, so each head is compiled ONCE (at XLA optimisation
+level 0): `_probe(name)`
 jits one program that initialises the head, runs Adam steps on a stacked (real, empty)
 batch pair, and evaluates every sampler variant the tests need (vmapped over variants);
 the tests assert properties of its outputs. Every property is paired with a check that
@@ -28,6 +29,7 @@ D = CFG.actor_feature_dim
 SIM_HEADS = ("ilvm", "m1_explicit", "m2_fixed_prior", "m3_mlp_latent", "m4_mlp_decoder",
              "spagnn")
 PADDED_HEADS = SIM_HEADS + AUTOREGRESSIVE_HEADS
+CHUNKED_HEADS = ("ilvm", "m1_explicit")
 ADAM_STEPS = 12
 AR_STEP = 1                     # step whose noise the causality test perturbs (actor 0)
 PERM = np.asarray([3, 0, 4, 2, 1])
@@ -91,6 +93,12 @@ def _set_output(params, path, lead_shape):
   return params
 
 
+def _compile(fn, *args):
+  """jit + compile at XLA backend optimisation level 0: ~40% less compile time on the CPU
+  (measured), same results; run time is negligible at these sizes."""
+  return jax.jit(fn).lower(*args).compile(compiler_options={"xla_backend_optimization_level": 0})
+
+
 def _init_params(head, key):
   """Parameters with the shapes of `head.init` (traced by `jax.eval_shape`, never compiled:
   compiling flax's initialisers costs ~15 s per head on the shared CPU), drawn with numpy:
@@ -122,7 +130,6 @@ def _probe(name):
   vg_pair = jax.vmap(jax.value_and_grad(loss_fn, has_aux=True), in_axes=(None, 0, None))
   swn = lambda p, b, nz: head.apply(p, *_args(b), nz, method="sample_with_noise")
 
-  @jax.jit
   def run(params):
     out = {}
     opt = optax.adam(1e-2)
@@ -152,6 +159,11 @@ def _probe(name):
 
     if name in PADDED_HEADS:
       out["y_pad"] = swn(params, PADDED, {k: _spread(v, 2, 7.0) for k, v in noise.items()})
+    if name in CHUNKED_HEADS:                    # S = 3 decoded in chunks of 2 (one padded)
+      chunked = CFG.copy_and_resolve_references()
+      chunked.sample_chunk = 2
+      out["y_chunked"] = make_head(name, chunked, T).apply(
+          params, *_args(BATCH), noise, method="sample_with_noise")
     if name == "spagnn":                         # deterministic loss: padding-invariant too
       out["loss_pad"] = loss_fn(params, PADDED, key)[0]
     if name in AUTOREGRESSIVE_HEADS:
@@ -167,7 +179,8 @@ def _probe(name):
           lambda b: head.apply(params, *_args(b), method="prior"))(_stack(BATCH, MOVED))
     return out
 
-  return jax.tree.map(np.asarray, run(_init_params(head, key)))
+  params = _init_params(head, key)
+  return jax.tree.map(np.asarray, _compile(run, params)(params))
 
 
 VALID = np.asarray(BATCH["valid"])
@@ -218,9 +231,8 @@ def test_sample_method(name):
   (HeadBase.sample is shared by every head; two heads with different noise leaves.)"""
   head = make_head(name, CFG, T)
   params = _init_params(head, KEY)
-  f = jax.jit(lambda p, k: head.apply(p, *_args(BATCH), S, method="sample", rngs={"sample": k}),
-              static_argnums=())
-  y = np.asarray(f(params, KEY))
+  f = lambda p, k: head.apply(p, *_args(BATCH), S, method="sample", rngs={"sample": k})
+  y = np.asarray(_compile(f, params, KEY)(params, KEY))
   assert y.shape == (S, B, N, T, 2)
   np.testing.assert_allclose(y, _probe(name)["y"][0], atol=1e-5)
 
@@ -251,6 +263,13 @@ def test_decoder_deterministic_given_z(name):
     assert np.abs(b[VALID] - a[VALID]).max() > 1e-3
   else:
     np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("name", CHUNKED_HEADS)
+def test_chunked_sampling_matches(name):
+  assert CFG.sample_chunk >= S                     # the base samples are one chunk
+  r = _probe(name)
+  np.testing.assert_allclose(r["y_chunked"], r["y"][0], atol=1e-5)
 
 
 def test_priors():

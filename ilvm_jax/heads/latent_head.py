@@ -1,7 +1,8 @@
 """Latent variable heads: ILVM (M0) and its ablations M1-M5 (paper Table 4), one module.
 
     'ilvm'           prior SIMs,      encoder SIMs, SIM decoder (deterministic), Huber + beta KL
-    'm1_explicit'    prior SIMs,      encoder SIMs, SIM decoder -> Gaussian per waypoint, NLL + beta KL
+    'm1_explicit'    prior SIMs,      encoder SIMs, SIM decoder -> a Gaussian per waypoint,
+                                                    NLL + beta KL, ancestral sampling
     'm2_fixed_prior' N(0, I) prior,   encoder SIMs, SIM decoder, Huber + beta KL(q || N(0, I))
     'm3_mlp_latent'  per-actor MLPs,  per-actor MLPs, SIM decoder
     'm4_mlp_decoder' prior SIMs,      encoder SIMs, per-actor MLP decoder
@@ -21,11 +22,15 @@ Z-independent terms (W_x x, the SIM's pose term) are computed once, as in
 `ilvm.sample_scenes`). M1 then draws every waypoint from its own Gaussian (ancestral).
 Noise leaves: 'z' (S, B, N, latent_dim) and, for M1, 'waypoints' (S, B, N, T, 2).
 
-Where the paper is silent: S is not chunked here (S = 50 at N = 48 holds ~30 MB per edge
-tensor); for S in the thousands use `ilvm_jax.model.ilvm.sample_scenes` on the full model.
+S is decoded in chunks of `model.sample_chunk` samples (0: `ilvm.auto_chunk`, cache-sized
+edge tensors), sequentially over chunks, as `ilvm.sample_scenes` (see `sample_with_noise`).
 """
 from __future__ import annotations
 
+import functools
+import math
+
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
@@ -37,6 +42,7 @@ from ilvm_jax.heads.explicit_decoder import GaussianSimDecoder
 from ilvm_jax.heads.mlp_decoder import MlpDecoder
 from ilvm_jax.heads.mlp_latent import MlpEncoder, MlpPrior
 from ilvm_jax.model import latent
+from ilvm_jax.model.ilvm import auto_chunk
 
 PRIOR_KINDS = ("sim", "mlp", "fixed")
 ENCODER_KINDS = ("sim", "mlp")
@@ -143,10 +149,53 @@ class LatentHead(HeadBase):
       spec["waypoints"] = ((num_samples,) + batch_shape + (int(self.num_future), 2), "normal")
     return spec
 
+  def sample_chunk(self, num_samples: int, batch_shape) -> int:
+    """Samples decoded at once: `model.sample_chunk`, 0 = `ilvm.auto_chunk` (cache-sized)."""
+    chunk = int(self.model_config.get("sample_chunk", 0))
+    if chunk < 0:
+      raise ValueError(f"config key 'model.sample_chunk': {chunk}, want >= 0 (0: auto)")
+    if not chunk:
+      chunk = auto_chunk(batch_shape[-1], math.prod(batch_shape[:-1]))
+    return max(1, min(chunk, num_samples))
+
   def sample_with_noise(self, x, xy_m, yaw_rad, valid, noise):
-    """(S, B, N, T, 2): Z^s = mu + sigma * noise['z'][s] from the prior, decoded."""
+    """(S, B, N, T, 2): Z^s = mu + sigma * noise['z'][s] from the prior, decoded.
+
+    The prior runs once. S is decoded in ceil(S / chunk) sequential chunks (`nn.scan`,
+    i.e. lax.scan, over chunks; within a chunk the samples broadcast through the decoder)
+    so that the (chunk, B, N, N, hidden) edge tensors stay cache-sized, as
+    `ilvm.sample_scenes` does; the last chunk is padded with copies of the last sample's
+    noise and the padding dropped. Chunking does not change the samples (tested).
+    """
+    x, xy_m, yaw_rad, valid = sanitize_inputs(x, xy_m, yaw_rad, valid)
     mu, sigma = self.prior(x, xy_m, yaw_rad, valid)
-    z = mu + sigma * noise["z"]                       # (S, B, N, L)
-    y = self.sample_given_z(x, z, xy_m, yaw_rad, valid, noise.get("waypoints"))
-    return masked(y, jnp.asarray(valid, bool), 2)
+    ctx = (x, mu, sigma, xy_m, yaw_rad, valid)
+    s = noise["z"].shape[0]
+    chunk = self.sample_chunk(s, valid.shape)
+    body = functools.partial(_decode_noise, explicit=self.explicit)
+    if chunk >= s:
+      return body(self.decoder, noise, ctx)
+    n_chunks = -(-s // chunk)
+    pad = n_chunks * chunk - s
+
+    def split(a):
+      if pad:
+        a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
+      return a.reshape((n_chunks, chunk) + a.shape[1:])
+
+    scan = nn.scan(lambda mdl, c, nz, cx: (c, body(mdl, nz, cx)), variable_broadcast="params",
+                   split_rngs={"params": False}, in_axes=(0, nn.broadcast), out_axes=0)
+    _, y = scan(self.decoder, jnp.zeros(()), jax.tree.map(split, noise), ctx)
+    return y.reshape((n_chunks * chunk,) + y.shape[2:])[:s]
+
+
+def _decode_noise(decoder, noise, ctx, *, explicit: bool):
+  """Decodes latent noise (leading sample axis) with the prior (mu, sigma) of `ctx`:
+  (S', B, N, T, 2) trajectories (M1: one independent draw per waypoint), 0 for padding."""
+  x, mu, sigma, xy_m, yaw_rad, valid = ctx
+  z = masked(mu + sigma * noise["z"], valid)            # (S', B, N, L)
+  out = decoder(x, z, xy_m, yaw_rad, valid)
+  if explicit:
+    out = gaussian.independent_sample(*out, noise["waypoints"])
+  return masked(out, valid, 2)
 
