@@ -43,6 +43,17 @@ def time_compiled(fn, args, iters: int):
   return compiled, compile_s, float(np.median(times)), float(np.min(times))
 
 
+def call_times(fn, repeats: int) -> list[float]:
+  """Wall times (s) of `repeats` calls of the thunk `fn` after one warm-up (compile) call."""
+  jax.block_until_ready(fn())
+  ts = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    ts.append(time.perf_counter() - t0)
+  return ts
+
+
 def matmul_peak_gflops(n: int = 2048, iters: int = 10) -> float:
   """GFLOP/s of an n x n float32 jnp.dot, from the fastest of `iters` calls (a peak)."""
   rng = np.random.default_rng(0)

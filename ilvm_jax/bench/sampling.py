@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import statistics
 import time
 
@@ -27,34 +26,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ilvm_jax.bench.common import call_times as _times
+from ilvm_jax.bench.common import matmul_peak_gflops
+from ilvm_jax.bench.common import peak_rss_gib as _rss_gib
+
 SAMPLES = (1, 15, 50, 200, 1000)
 
 
-def _times(fn, repeats: int) -> list[float]:
-  jax.block_until_ready(fn())  # warm-up (and compile)
-  ts = []
-  for _ in range(repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    ts.append(time.perf_counter() - t0)
-  return ts
+def matmul_gflops(repeats: int = 10, n: int = 2048) -> float:
+  """f32 n x n matmul peak, GFLOP/s (`ilvm_jax.bench.common.matmul_peak_gflops`)."""
+  return matmul_peak_gflops(n, repeats)
 
 
 def _time(fn, repeats: int) -> float:
   """Median wall time of `repeats` calls after one warm-up call."""
   return statistics.median(_times(fn, repeats))
-
-
-def matmul_gflops(repeats: int = 10, n: int = 2048) -> float:
-  """f32 n x n matmul rate, GFLOP/s, from the FASTEST of `repeats` runs (a peak)."""
-  a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
-  b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float32)
-  f = jax.jit(jnp.dot)
-  return 2 * n ** 3 / min(_times(lambda: f(a, b), repeats)) / 1e9
-
-
-def _rss_gib() -> float:
-  return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20  # KiB on Linux
 
 
 def _scene(num_valid: int, budget: int, feature_dim: int, seed: int = 0):
