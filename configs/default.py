@@ -130,11 +130,11 @@ def get_config() -> ml_collections.ConfigDict:
   # ---------------------------------------------------------------- experiments
   # python -m ilvm_jax.experiments --suite table1|ablations|beta|all --workdir W
   x = c.experiments = ml_collections.ConfigDict()
-  x.head_steps = 1500          # each forecasting head, trained on cached actor features
-  x.head_batch_size = 16       # scenes per head step
+  x.head_steps = 1000          # each forecasting head, trained on cached actor features
+  x.head_batch_size = 4        # scenes per head step (ILVM head: ~0.12-0.4 s/step on 2 cores)
   x.head_learning_rate = 1e-3
-  x.head_beta_cycle_steps = 250  # cyclic beta of the heads (Fu et al.), peak train.beta
-  x.head_beta_warmup_steps = 1000
+  x.head_beta_cycle_steps = 200  # cyclic beta of the heads (Fu et al.), peak train.beta
+  x.head_beta_warmup_steps = 600
   x.num_samples = 15           # S for the tables (paper: 15)
   x.eval_batch_size = 8        # test scenes sampled together
   x.log_every = 100

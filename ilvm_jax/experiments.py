@@ -157,9 +157,9 @@ def validate_experiments_config(config) -> None:
 class _Stage:
   """Context manager recording a stage's wall time in W/stages/NAME.json."""
 
-  def __init__(self, workdir: str, name: str, timings: dict):
+  def __init__(self, workdir: str, name: str):
     self.path = os.path.join(workdir, "stages", f"{name}.json")
-    self.name, self.timings = name, timings
+    self.name = name
 
   @property
   def done(self) -> bool:
@@ -712,7 +712,8 @@ def _suite_table_runs(config, suite: str) -> list[tuple[str, str]]:
   raise ValueError(suite)
 
 
-def suite_markdown(config, suite: str, evals: dict, cache_info: dict, data_info: dict) -> str:
+def suite_markdown(config, suite: str, evals: dict) -> str:
+  """One suite's two markdown tables (detections, ground-truth boxes) from the eval dicts."""
   parts = []
   titles = {"table1": "ILVM vs baselines (paper Table 1)",
             "ablations": "Ablations M1-M5 (paper Table 4)",
@@ -780,14 +781,14 @@ def stage_report(config, workdir: str, suite: str, runs, timings: dict) -> dict:
   header = protocol_header(config, data_info, cache_info)
   written = []
   for s in suites:
-    md = f"# {s}\n\n{header}\n\n" + suite_markdown(config, s, evals, cache_info, data_info)
+    md = f"# {s}\n\n{header}\n\n" + suite_markdown(config, s, evals)
     p = os.path.join(out_dir, f"{s}.md")
     with open(p, "w") as fh:
       fh.write(md)
     written.append(p)
   if suite == "all":
     md = "# all suites\n\n" + header + "\n\n" + "\n".join(
-        suite_markdown(config, s, evals, cache_info, data_info) for s in suites)
+        suite_markdown(config, s, evals) for s in suites)
     p = os.path.join(out_dir, "all.md")
     with open(p, "w") as fh:
       fh.write(md)
@@ -851,16 +852,16 @@ def run_experiments(config, workdir: str, suite: str = "all") -> dict:
   os.makedirs(workdir, exist_ok=True)
   timings: dict[str, Any] = {}
 
-  def run_stage(name, fn, always: bool = False):
-    st = _Stage(workdir, name, timings)
-    if st.done and not always:
+  def run_stage(name, fn):
+    st = _Stage(workdir, name)
+    if st.done:
       _log(f"stage {name}: skipped ({st.path} exists)")
       timings[name] = "skipped"
       return st.record()
     _log(f"stage {name}: running")
     t0 = time.perf_counter()
     info = fn()
-    rec = st.finish(t0, info=info) if name != "report" else None
+    rec = st.finish(t0, info=info)
     timings[name] = time.perf_counter() - t0
     _log(f"stage {name}: done in {timings[name]:.1f} s")
     return rec
@@ -869,7 +870,7 @@ def run_experiments(config, workdir: str, suite: str = "all") -> dict:
   run_stage("e2e", lambda: stage_e2e(config, workdir))
   run_stage("cache", lambda: stage_cache(config, workdir))
   # heads / eval: one record per suite content; per-run outputs make them resumable too.
-  heads_stage = _Stage(workdir, f"heads_{suite}", timings)
+  heads_stage = _Stage(workdir, f"heads_{suite}")
   if heads_stage.done:
     timings["heads"] = "skipped"
     _log(f"stage heads ({suite}): skipped ({heads_stage.path} exists)")
@@ -877,7 +878,7 @@ def run_experiments(config, workdir: str, suite: str = "all") -> dict:
     t0 = time.perf_counter()
     heads_stage.finish(t0, info=stage_heads(config, workdir, runs))
     timings["heads"] = time.perf_counter() - t0
-  eval_stage = _Stage(workdir, f"eval_{suite}", timings)
+  eval_stage = _Stage(workdir, f"eval_{suite}")
   if eval_stage.done:
     timings["eval"] = "skipped"
     _log(f"stage eval ({suite}): skipped ({eval_stage.path} exists)")

@@ -35,3 +35,11 @@ def tiny_dataset(tmp_path_factory, tiny_config):
 import jax  # noqa: E402
 
 jax.config.update("jax_threefry_partitionable", False)
+
+# Property tests draw the same examples on every run (CI must not be flaky); a run with
+# HYPOTHESIS_PROFILE=explore searches new examples.
+from hypothesis import settings as _hyp_settings  # noqa: E402
+
+_hyp_settings.register_profile("ci", derandomize=True, deadline=None)
+_hyp_settings.register_profile("explore", derandomize=False, deadline=None)
+_hyp_settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))

@@ -112,10 +112,16 @@ def test_displacement_permutation_invariant(seed, perm_s, perm_n):
     assert _f(rp[k]) == pytest.approx(_f(r[k]), abs=1e-5)
   for k in a:
     assert _f(ap[k]) == pytest.approx(_f(a[k]), abs=1e-5)
-  # Ordering facts: min <= mean, actor-level min <= scene-level min.
+  # Ordering facts: min <= mean; and, with per-actor masks (every actor weighted alike
+  # in both metrics), actor-level min <= scene-level min (a mean of minima is at most the
+  # minimum of means). With (N, T) masks SADE weights waypoints and ADE weights actors, so
+  # the second fact need not hold there.
   assert _f(r["min_sade"]) <= _f(r["mean_sade"]) + 1e-6
-  assert _f(a["min_ade"]) <= _f(r["min_sade"]) + 1e-6
-  assert _f(a["min_fde"]) <= _f(r["min_sfde"]) + 1e-6
+  valid_n = valid.any(-1)
+  r_n = metrics.scene_displacement_errors(pred, gt, valid_n)
+  a_n = metrics.actor_displacement_errors(pred, gt, valid_n)
+  assert _f(a_n["min_ade"]) <= _f(r_n["min_sade"]) + 1e-6
+  assert _f(a_n["min_fde"]) <= _f(r_n["min_sfde"]) + 1e-6
 
 
 def test_displacement_jit_matches_eager():
