@@ -6,8 +6,11 @@
 Protocol (the CPU version of the paper's "all baselines share the same backbone and actor
 features")
 ------------------------------------------------------------------------------------------
-Every stage writes its output and a record W/stages/STAGE.json (wall time, UTC end time); a
-stage whose record exists is skipped, so a killed run resumes by re-running the command.
+Every stage writes its output and a record W/stages/STAGE.json (wall time, UTC end time;
+heads and eval per suite: heads_SUITE.json, eval_SUITE.json); a stage whose record exists is
+skipped, and within heads / eval every run whose output file exists is skipped, so a killed
+run resumes by re-running the command. Changing the e2e training (e.g. train.num_steps) in
+an existing W needs its downstream records and outputs removed (they are not invalidated).
 
 1. data:     `ensure_dataset(config.data)` (SUMO scenes, generated once; splits by network),
              sizes from `ilvm_jax.data.stats.dataset_stats` plus scenes / actors / networks
