@@ -855,40 +855,28 @@ def run_experiments(config, workdir: str, suite: str = "all") -> dict:
   os.makedirs(workdir, exist_ok=True)
   timings: dict[str, Any] = {}
 
-  def run_stage(name, fn):
+  def run_stage(name, fn, key=None):
+    """Runs stage `name` unless its record exists; its wall time goes to timings[key]."""
+    key = key or name
     st = _Stage(workdir, name)
     if st.done:
       _log(f"stage {name}: skipped ({st.path} exists)")
-      timings[name] = "skipped"
+      timings[key] = "skipped"
       return st.record()
     _log(f"stage {name}: running")
     t0 = time.perf_counter()
     info = fn()
     rec = st.finish(t0, info=info)
-    timings[name] = time.perf_counter() - t0
-    _log(f"stage {name}: done in {timings[name]:.1f} s")
+    timings[key] = time.perf_counter() - t0
+    _log(f"stage {name}: done in {timings[key]:.1f} s")
     return rec
 
   run_stage("data", lambda: stage_data(config, workdir))
   run_stage("e2e", lambda: stage_e2e(config, workdir))
   run_stage("cache", lambda: stage_cache(config, workdir))
   # heads / eval: one record per suite content; per-run outputs make them resumable too.
-  heads_stage = _Stage(workdir, f"heads_{suite}")
-  if heads_stage.done:
-    timings["heads"] = "skipped"
-    _log(f"stage heads ({suite}): skipped ({heads_stage.path} exists)")
-  else:
-    t0 = time.perf_counter()
-    heads_stage.finish(t0, info=stage_heads(config, workdir, runs))
-    timings["heads"] = time.perf_counter() - t0
-  eval_stage = _Stage(workdir, f"eval_{suite}")
-  if eval_stage.done:
-    timings["eval"] = "skipped"
-    _log(f"stage eval ({suite}): skipped ({eval_stage.path} exists)")
-  else:
-    t0 = time.perf_counter()
-    eval_stage.finish(t0, info=stage_eval(config, workdir, runs))
-    timings["eval"] = time.perf_counter() - t0
+  run_stage(f"heads_{suite}", lambda: stage_heads(config, workdir, runs), key="heads")
+  run_stage(f"eval_{suite}", lambda: stage_eval(config, workdir, runs), key="eval")
   t0 = time.perf_counter()
   summary = stage_report(config, workdir, suite, runs, timings)
   timings["report"] = time.perf_counter() - t0
