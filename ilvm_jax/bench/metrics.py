@@ -50,6 +50,9 @@ def plausible_scene(num_samples: int = 50, num_actors: int = 40, num_steps: int 
 
 
 def _median_time(fn, repeats: int) -> float:
+  """Median wall time of a host (numpy) function. Not `bench.common.call_times`: that module
+  imports jax, whose thread pools measurably slowed these numpy timings (18 -> 25 ms).
+  """
   fn()
   ts = []
   for _ in range(repeats):
