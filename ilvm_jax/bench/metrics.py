@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
-
 import numpy as np
 
+from ilvm_jax.bench.common import call_times
 from ilvm_jax.metrics import collision, displacement
 
 
@@ -50,16 +49,7 @@ def plausible_scene(num_samples: int = 50, num_actors: int = 40, num_steps: int 
 
 
 def _median_time(fn, repeats: int) -> float:
-  """Median wall time of a host (numpy) function. Not `bench.common.call_times`: that module
-  imports jax, whose thread pools measurably slowed these numpy timings (18 -> 25 ms).
-  """
-  fn()
-  ts = []
-  for _ in range(repeats):
-    t0 = time.perf_counter()
-    fn()
-    ts.append(time.perf_counter() - t0)
-  return float(np.median(ts))
+  return float(np.median(call_times(fn, repeats)))
 
 
 def main(argv=None) -> None:
