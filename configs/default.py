@@ -67,6 +67,10 @@ def get_config() -> ml_collections.ConfigDict:
   m.roi_ahead_m = 70.0
   m.roi_side_m = 40.0
   m.roi_size = 16              # paper: 40 x 40
+  m.local_roi_size = 6         # the actor's own surroundings, flattened (roi.LocalFeatures); 0: off
+  m.local_roi_behind_m = 16.0
+  m.local_roi_ahead_m = 8.0
+  m.local_roi_side_m = 4.0
   m.actor_cnn_filters = (32, 64, 64, 128)
   m.actor_feature_dim = 128    # paper: 512
   m.sim_hidden = 64
@@ -92,7 +96,10 @@ def get_config() -> ml_collections.ConfigDict:
   t = c.train = ml_collections.ConfigDict()
   t.batch_size = 2
   t.num_steps = 1200           # sized so plain `python train.py` fits in ~30 min on 2 cores
-  t.learning_rate = 1e-3
+  t.learning_rate = 1e-3       # peak of the schedule (schedules.warmup_cosine_lr)
+  t.lr_warmup_steps = 50
+  t.lr_decay_steps = -1        # cosine decay ends here; -1: train.num_steps; 0: constant rate
+  t.lr_final_fraction = 0.05
   t.grad_clip_norm = 5.0
   t.alpha = 0.1                # box regression weight
   t.lam = 0.5                  # forecasting weight

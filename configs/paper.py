@@ -28,11 +28,17 @@ def get_config() -> ml_collections.ConfigDict:
   m.groups = 32
   m.det_hidden = 256
   m.roi_size = 40
+  m.local_roi_size = 0         # 0: off (the paper's actor features)
+  m.local_roi_behind_m = 16.0
+  m.local_roi_ahead_m = 8.0
+  m.local_roi_side_m = 4.0
   m.actor_cnn_filters = (256, 256, 512, 512)
   m.actor_feature_dim = 512
 
   t = c.train
   t.learning_rate = 1.25e-5
+  t.lr_warmup_steps = 0
+  t.lr_decay_steps = 0         # constant, as the paper
   t.num_steps = 100_000
   t.beta_cycle_steps = 10_000
   t.beta_warmup_steps = 40_000

@@ -32,6 +32,10 @@ def get_config() -> ml_collections.ConfigDict:
   m.groups = 4
   m.det_hidden = 16
   m.roi_size = 8
+  m.local_roi_size = 4
+  m.local_roi_behind_m = 16.0
+  m.local_roi_ahead_m = 8.0
+  m.local_roi_side_m = 4.0
   m.actor_cnn_filters = (8, 8, 16, 16)
   m.actor_feature_dim = 16
   m.sim_hidden = 16
@@ -44,6 +48,8 @@ def get_config() -> ml_collections.ConfigDict:
   t = c.train
   t.batch_size = 2
   t.num_steps = 6
+  t.lr_warmup_steps = 0
+  t.lr_decay_steps = -1        # cosine over the run
   t.log_every = 2
   t.checkpoint_every = 3
   t.beta_cycle_steps = 4

@@ -1,6 +1,7 @@
-"""Experiment suites: ILVM vs baselines (Table 1), ablations M1-M5 (Table 4), the beta sweep.
+"""Experiment suites: ILVM vs baselines (Table 1), ablations M1-M5 (Table 4), the beta sweep,
+motion planning on the forecasts (Table 3).
 
-    python -m ilvm_jax.experiments --suite table1|ablations|beta|all --workdir W \
+    python -m ilvm_jax.experiments --suite table1|ablations|beta|planning|all --workdir W \
         [--config configs/default.py] [--config.train.num_steps=600 ...]
 
 Protocol (the CPU version of the paper's "all baselines share the same backbone and actor
@@ -38,9 +39,36 @@ an existing W needs its downstream records and outputs removed (they are not inv
              perception" table); plus the end-to-end ILVM (its own prior and decoder on the
              same cached features) and the reference rows constant_velocity and
              ground_truth. One W/eval/RUN.json per run.
-6. report:   W/results/{suite}.md (markdown tables), W/results/samples_RUN.png (one test
+6. planning: (suites planning and all; record W/stages/planning.json) the table1 runs
+             (end-to-end ILVM, ILVM head, the table1 baselines; suite planning trains
+             missing heads through stage heads_planning and skips the forecasting eval)
+             each draw S = `planning.num_samples` (50) scene samples of every test scene
+             (`sample_test`, the same keys for every run), in BOTH perception modes:
+             * detections: the real system; the planner's obstacles are all the
+               detections above the recall-point threshold (true AND false positives,
+               each with its own box and samples); a missed actor is not avoided.
+               The detector is weak (AP@0.5 < 0.1; the 300-step one of
+               runs/experiments* 0.0004, with about 63 false positives per test scene),
+               so this mode mostly measures the detector: the planner brakes for false
+               positives and drives into missed actors.
+             * gt_boxes: oracle perception; samples of every ground-truth actor from
+               the features pooled at its true box: what the forecasts alone do.
+             `planning.open_loop.evaluate_planner` plans each scene once (open loop) and
+             measures the plan against the logged future: collision rate with the true
+             future boxes up to 5 s (%), L2 to the logged ego at 5 s (m), lateral
+             acceleration (m/s^2), jerk (m/s^3), progress at 5 s (m). References, on the
+             ground-truth actors: the ground-truth future as an oracle forecast,
+             constant velocity, static actors. One W/planning/NAME.json per run or
+             reference (skipped when it exists; per-scene rows included) and
+             W/planning/RUN_figure.npz (the samples of the figure scene,
+             `planning_figure_index`).
+7. report:   W/results/{suite}.md (markdown tables), W/results/samples_RUN.png (one test
              scene, the two most distinct of the S samples, detections mode) and
-             W/results/summary.json (every number and every stage's wall time).
+             W/results/summary.json (every number and every stage's wall time); with
+             planning, W/results/planning.md (one Table-3 table per perception mode, the
+             references in the oracle-perception one; suite all appends it to all.md)
+             and W/results/planning_RUN.png (the planned ego trajectory among the
+             forecast samples at t = 0..5 s, both modes, one figure per run).
 
 Choices where the paper is silent (or the CPU forces them)
 ---------------------------------------------------------
@@ -68,8 +96,8 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-SUITES = ("table1", "ablations", "beta", "all")
-STAGES = ("data", "e2e", "cache", "heads", "eval", "report")
+SUITES = ("table1", "ablations", "beta", "planning", "all")
+STAGES = ("data", "e2e", "cache", "heads", "eval", "planning", "report")
 E2E_RUN = "ilvm_e2e"
 REFERENCE_ROWS = ("constant_velocity", "ground_truth")
 MODES = ("detections", "gt_boxes")
@@ -118,15 +146,15 @@ def beta_run_name(beta: float) -> str:
 def suite_runs(config, suite: str) -> list[tuple[str, str, float]]:
   """The (run name, head name, beta peak) triples a suite trains, each once.
 
-  table1: `experiments.table1_heads`; ablations: `experiments.ablation_heads`; beta: the
-  'ilvm' head at every `experiments.betas` (the one equal to train.beta is the 'ilvm' run);
-  all: the union.
+  table1 and planning: `experiments.table1_heads`; ablations: `experiments.ablation_heads`;
+  beta: the 'ilvm' head at every `experiments.betas` (the one equal to train.beta is the
+  'ilvm' run); all: the union.
   """
   if suite not in SUITES:
     raise ValueError(f"--suite {suite!r}, want one of {SUITES}")
   e, beta0 = config.experiments, float(config.train.beta)
   runs: list[tuple[str, str, float]] = []
-  if suite in ("table1", "all"):
+  if suite in ("table1", "planning", "all"):
     runs += [(h, h, beta0) for h in e.table1_heads]
   if suite in ("ablations", "all"):
     runs += [(h, h, beta0) for h in e.ablation_heads]
@@ -155,6 +183,15 @@ def validate_experiments_config(config) -> None:
                      f"{e.head_learning_rate}")
   if not all(float(b) >= 0 for b in e.betas):
     raise ValueError(f"config key 'experiments.betas' must be >= 0, got {e.betas}")
+
+
+def validate_planning_config(config) -> None:
+  """The planning suite's keys (the planner checks its own weights and steps)."""
+  if config.get("planning") is None:
+    raise ValueError("config has no 'planning' section (see configs/default.py)")
+  v = config.planning.get("num_samples")
+  if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+    raise ValueError(f"config key 'planning.num_samples' must be a positive int, got {v!r}")
 
 
 class _Stage:
@@ -569,15 +606,18 @@ def mode_inputs(cache: dict, mode: str, i: int) -> dict:
               num_fp=0, num_fn=0)
 
 
-def sample_test(config, sampler: Callable, cache: dict, mode: str) -> np.ndarray:
+def sample_test(config, sampler: Callable, cache: dict, mode: str,
+                num_samples: int | None = None) -> np.ndarray:
   """(M, S, N, T, 2) ego-frame samples of every test scene.
 
   `sampler(x, xy, yaw, valid, key, S)` returns (S, B, N, T, 2) ego-frame waypoints. Scenes
   go in batches of `experiments.eval_batch_size` (the last completed by repeats and
-  dropped); batch k uses key fold_in(PRNGKey(seed + 11), k) for every run.
+  dropped); batch k uses key fold_in(PRNGKey(seed + 11), k) for every run. S is
+  `num_samples` (default `experiments.num_samples`).
   """
   e = config.experiments
-  num_s, bs = int(e.num_samples), int(e.eval_batch_size)
+  num_s = int(e.num_samples if num_samples is None else num_samples)
+  bs = int(e.eval_batch_size)
   m_scenes = cache["valid"].shape[0]
   base = jax.random.PRNGKey(int(config.seed) + 11)
   out = []
@@ -628,6 +668,18 @@ def head_sampler(config, head, params) -> Callable:
   return sampler
 
 
+def run_sampler(config, workdir: str, run: str, head_name: str | None,
+                train_cache: dict | None) -> Callable:
+  """The sampler of a run: the end-to-end ILVM (run == E2E_RUN) or a trained head
+  (W/heads/RUN.msgpack; its parameter template initialised on `train_cache`)."""
+  if run == E2E_RUN:
+    model, variables, _ = _e2e_model_and_params(config, workdir)
+    return e2e_sampler(config, model, variables)
+  head = make_head(config, head_name)
+  template = init_head(head, config, train_cache)["params"]
+  return head_sampler(config, head, load_head(head_path(workdir, run), template))
+
+
 def eval_run(config, cache: dict, sampler: Callable) -> dict:
   """{mode: rows} for both modes, plus the detection-mode samples of the figure scene."""
   out, t0 = {}, time.perf_counter()
@@ -658,16 +710,9 @@ def stage_eval(config, workdir: str, runs) -> dict:
       _log(f"eval {run}: skipped ({path} exists)")
       info[run] = _read_json(path)["wall_s"]
       continue
-    if run == E2E_RUN:
-      model, variables, _ = _e2e_model_and_params(config, workdir)
-      sampler = e2e_sampler(config, model, variables)
-    else:
-      if train_cache is None:
-        train_cache = load_cache(workdir, "train")
-      head = make_head(config, head_name)
-      template = init_head(head, config, train_cache)["params"]
-      params = load_head(head_path(workdir, run), template)
-      sampler = head_sampler(config, head, params)
+    if run != E2E_RUN and train_cache is None:
+      train_cache = load_cache(workdir, "train")
+    sampler = run_sampler(config, workdir, run, head_name, train_cache)
     res, fig = eval_run(config, cache, sampler)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     if fig:
@@ -779,7 +824,7 @@ def stage_report(config, workdir: str, suite: str, runs, timings: dict) -> dict:
   cache_info = stages.get("cache", {}).get("info", {})
   out_dir = os.path.join(workdir, "results")
   os.makedirs(out_dir, exist_ok=True)
-  suites = ("table1", "ablations", "beta") if suite == "all" else (suite,)
+  suites = {"all": ("table1", "ablations", "beta"), "planning": ()}.get(suite, (suite,))
   test = load_cache(workdir, "test")
   header = protocol_header(config, data_info, cache_info)
   written = []
@@ -789,14 +834,23 @@ def stage_report(config, workdir: str, suite: str, runs, timings: dict) -> dict:
     with open(p, "w") as fh:
       fh.write(md)
     written.append(p)
+  planning = None
+  if suite in ("planning", "all"):
+    planning = planning_report(config, workdir, planning_runs(config), cache_info)
   if suite == "all":
     md = "# all suites\n\n" + header + "\n\n" + "\n".join(
         suite_markdown(config, s, evals) for s in suites)
+    md += "\n" + planning["markdown"].replace("# planning", "## planning", 1)
     p = os.path.join(out_dir, "all.md")
     with open(p, "w") as fh:
       fh.write(md)
     written.append(p)
-  figures = [write_figure(config, workdir, run, test) for run in evals]
+  if planning is not None:
+    written.append(planning["table"])
+  # Forecast sample figures belong to the forecasting suites (planning has its own).
+  figures = [write_figure(config, workdir, run, test) for run in evals] if suites else []
+  if planning is not None:
+    figures += planning["figures"]
   heads = {}
   for run, _, _ in runs:
     p = head_path(workdir, run, "json")
@@ -809,6 +863,7 @@ def stage_report(config, workdir: str, suite: str, runs, timings: dict) -> dict:
                  this_invocation=timings, heads=heads,
                  results={run: {m: ev[m] for m in MODES} for run, ev in evals.items()},
                  eval_wall_s={run: ev["wall_s"] for run, ev in evals.items()},
+                 planning=None if planning is None else planning["tables"],
                  tables=[os.path.basename(p) for p in written],
                  figures=[os.path.basename(p) for p in figures if p])
   _write_json(os.path.join(out_dir, "summary.json"), summary)
@@ -843,6 +898,294 @@ def protocol_header(config, data_info: dict, cache_info: dict) -> str:
   return "\n".join("- " + l for l in lines)
 
 
+# ------------------------------------------------------------------------------ 7. planning
+
+# (reference forecaster of `planning.open_loop`, table label)
+PLANNING_REFERENCES = (("oracle", "ground-truth future (oracle forecast)"),
+                       ("constant_velocity", "constant velocity (reference)"),
+                       ("no_forecast", "static actors (reference)"))
+PLANNING_MODE_SHORT = {"detections": "detections (green TP, orange FP)",
+                       "gt_boxes": "ground-truth boxes (oracle perception)"}
+PLANNING_MODE_TITLES = {
+    "detections": "detections (the real system: every detection above the recall-point "
+                  "threshold is an obstacle, missed actors are not)",
+    "gt_boxes": "ground-truth boxes (oracle perception)"}
+
+
+def planning_runs(config) -> list[tuple[str, str, float]]:
+  """The (run, head, beta) triples planned on: the table1 runs (the e2e ILVM is added)."""
+  return suite_runs(config, "table1")
+
+
+def planning_path(workdir: str, run: str, ext: str = "json") -> str:
+  return os.path.join(workdir, "planning", f"{run}.{ext}")
+
+
+def planning_scene(config, path: str, keep_lidar: bool = False):
+  """Test scene `path` as the loader pads it (the cache's actor order); lidar replaced by a
+  (1, 1, 1) placeholder unless `keep_lidar` (the planner reads map, ego and actors only)."""
+  from ilvm_jax.data import loader
+  scene = loader.SceneDataset([path], config.data, 1, 0, shuffle=False,
+                              cache_bytes=0).scene(0)
+  return scene if keep_lidar else scene.replace(lidar=np.zeros((1, 1, 1), np.float32))
+
+
+def mode_forecast(cache: dict, mode: str, i: int, samples):
+  """`planning.Forecast` of test scene i: (S, N, T, 2) ego-frame samples of the actors of
+  `mode` (detections: the detected boxes, true and false positives; gt_boxes: the
+  ground-truth boxes), headings by finite differences of the samples."""
+  from ilvm_jax.planning.planner import Forecast
+  p = "det_" if mode == "detections" else ""
+  return Forecast(traj_m=np.asarray(samples), valid=cache[p + "valid"][i],
+                  xy_m=cache[p + "xy"][i], yaw_rad=cache[p + "yaw"][i],
+                  length_m=cache[p + "length"][i], width_m=cache[p + "width"][i])
+
+
+def logged_ego_progress_m(scene) -> float:
+  """Path length (m) of the logged ego future up to 5 s (nan if its last waypoint is not
+  valid): the human's progress, the yardstick of the planner's."""
+  fv = np.asarray(scene.ego.future_valid, bool)
+  if not fv[-1]:
+    return float("nan")
+  pts = np.concatenate([np.zeros((1, 2)), np.asarray(scene.ego.future_xy_m, np.float64)[fv]])
+  return float(np.linalg.norm(np.diff(pts, axis=0), axis=-1).sum())
+
+
+def planning_figure_index(cache: dict, ego_progress_m, near_m: float = 30.0,
+                          moving_m: float = 2.0, ego_moving_m: float = 15.0) -> int:
+  """The test scene drawn in planning_RUN.png: among the scenes whose logged ego moves at
+  least `ego_moving_m` in 5 s (all scenes if none does), the one with the most
+  ground-truth actors within `near_m` of the ego that move more than `moving_m` over the
+  horizon (first on ties). ego_progress_m: (M,) `logged_ego_progress_m` per scene."""
+  v = cache["future_valid"][..., -1] & cache["valid"]
+  moved = np.linalg.norm(cache["future_xy"][:, :, -1] - cache["xy"], axis=-1) > moving_m
+  near = np.linalg.norm(cache["xy"], axis=-1) < near_m
+  score = (v & moved & near).sum(-1).astype(np.float64)
+  ok = np.nan_to_num(np.asarray(ego_progress_m, np.float64), nan=0.0) >= ego_moving_m
+  if ok.any():
+    score = np.where(ok, score, -1.0)
+  return int(np.argmax(score))
+
+
+def _planning_json(res: dict) -> dict:
+  """evaluate_planner output with per-scene rows as plain python values."""
+  out = dict(res)
+  out["per_scene"] = [{k: (v.item() if hasattr(v, "item") else v) for k, v in r.items()}
+                      for r in res.get("per_scene", [])]
+  return out
+
+
+def stage_planning(config, workdir: str, runs) -> dict:
+  """Plans every test scene from every run's S = planning.num_samples scene samples, in
+  both perception modes, and from the reference forecasters; one W/planning/NAME.json per
+  run or reference (skipped when it exists) and W/planning/RUN_figure.npz (the figure
+  scene's samples of both modes)."""
+  from ilvm_jax.planning import open_loop
+  cache = load_cache(workdir, "test")
+  num_s = int(config.planning.num_samples)
+  scenes = [planning_scene(config, str(p)) for p in cache["paths"]]
+  ego_prog = np.asarray([logged_ego_progress_m(sc) for sc in scenes])
+  fig_i = planning_figure_index(cache, ego_prog)
+  _write_json(planning_path(workdir, "logged_ego"), dict(
+      progress_5s_m=float(np.nanmean(ego_prog)), per_scene_progress_5s_m=ego_prog.tolist(),
+      num_scenes_valid_5s=int(np.isfinite(ego_prog).sum())))
+  info, train_cache = {}, None
+  for name, _ in PLANNING_REFERENCES:
+    path = planning_path(workdir, f"reference_{name}")
+    if os.path.exists(path):
+      info[name] = _read_json(path)["wall_s"]
+      continue
+    t0 = time.perf_counter()
+    res = _planning_json(open_loop.evaluate_planner(scenes, name, config,
+                                                    return_per_scene=True))
+    res["wall_s"] = time.perf_counter() - t0
+    _write_json(path, res)
+    info[name] = res["wall_s"]
+    _log(f"planning reference {name}: done in {res['wall_s']:.1f} s")
+  for run, head_name, _ in [(E2E_RUN, None, None)] + list(runs):
+    path = planning_path(workdir, run)
+    if os.path.exists(path):
+      _log(f"planning {run}: skipped ({path} exists)")
+      info[run] = _read_json(path)["wall_s"]
+      continue
+    if run != E2E_RUN and train_cache is None:
+      train_cache = load_cache(workdir, "train")
+    sampler = run_sampler(config, workdir, run, head_name, train_cache)
+    t0 = time.perf_counter()
+    res, fig = {}, dict(index=fig_i)
+    for mode in MODES:
+      ts = time.perf_counter()
+      samples = sample_test(config, sampler, cache, mode, num_samples=num_s)
+      t_sample = time.perf_counter() - ts
+      fcs = [mode_forecast(cache, mode, i, samples[i]) for i in range(len(scenes))]
+      res[mode] = _planning_json(open_loop.evaluate_planner(scenes, fcs, config,
+                                                            return_per_scene=True))
+      res[mode].update(sample_wall_s=t_sample, plan_wall_s=time.perf_counter() - ts - t_sample)
+      fig[mode] = samples[fig_i]
+    res["wall_s"] = time.perf_counter() - t0
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    np.savez(planning_path(workdir, f"{run}_figure", "npz"), **fig)
+    _write_json(path, res)
+    info[run] = res["wall_s"]
+    _log(f"planning {run}: done in {res['wall_s']:.1f} s")
+  return dict(wall_s=info, num_samples=num_s, num_scenes=len(scenes), figure_scene=fig_i)
+
+
+def planning_figure(out: str, config, scene, title: str, panels: list[dict]) -> str:
+  """One panel per perception mode: the map, the other actors' boxes at t, their S forecast
+  samples (waypoints coloured by time, red 0 s -> pink 5 s, as paper Fig. 4), the planned
+  ego trajectory (fine steps, same colours, black edge), the ego box at t and at 5 s, and
+  the logged ego future (black dashed). Zoomed to the plan's neighbourhood.
+
+  panels: dicts title, samples (S, N, T, 2), valid (N,), boxes (N, 5) metric order,
+  colours (N,) of the boxes, plan_xy (Tf, 2), plan_yaw (Tf,), dt_s (fine step).
+  """
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  from ilvm_jax import viz
+  horizon_s = int(config.data.num_future) * float(config.data.future_dt_s)
+  ego_future = np.asarray(scene.ego.future_xy_m)[np.asarray(scene.ego.future_valid, bool)]
+  pts = np.concatenate([np.zeros((1, 2))] + [p["plan_xy"] for p in panels] + [ego_future], 0)
+  x0, x1 = min(-15.0, pts[:, 0].min() - 15.0), max(45.0, pts[:, 0].max() + 15.0)
+  y0, y1 = min(-18.0, pts[:, 1].min() - 12.0), max(18.0, pts[:, 1].max() + 12.0)
+  sc_scene = dict(map=np.asarray(scene.map), lidar=np.asarray(scene.lidar))
+  fig, axes = plt.subplots(1, len(panels), figsize=(7.2 * len(panels), 5.0), squeeze=False)
+  sc = None
+  for ax, p in zip(axes[0], panels):
+    viz._background(ax, sc_scene, config.data)
+    valid = np.asarray(p["valid"], bool)
+    fan = np.asarray(p["samples"])[:, valid]  # (S, n, T, 2)
+    num_t = fan.shape[2]
+    times = np.broadcast_to(float(config.data.future_dt_s) * np.arange(1, num_t + 1),
+                            fan.shape[:3])
+    sc = ax.scatter(fan[..., 0].ravel(), fan[..., 1].ravel(), c=times.ravel(), s=3,
+                    cmap="gist_rainbow", vmin=0.0, vmax=horizon_s, alpha=0.3, linewidths=0)
+    viz._boxes(ax, p["boxes"], valid, None, lw=1.0, colours=p["colours"])
+    ego_len, ego_wid = float(scene.ego.length_m), float(scene.ego.width_m)
+    viz._boxes(ax, np.asarray([[0.0, 0.0, 0.0, ego_len, ego_wid]]), [True], "tab:blue",
+               lw=1.5, fill=True)
+    xy, yaw = np.asarray(p["plan_xy"]), np.asarray(p["plan_yaw"])
+    viz._boxes(ax, np.asarray([[xy[-1, 0], xy[-1, 1], yaw[-1], ego_len, ego_wid]]), [True],
+               "tab:blue", lw=1.5)
+    if ego_future.size:
+      f = np.concatenate([np.zeros((1, 2)), ego_future], 0)
+      ax.plot(f[:, 0], f[:, 1], "k--", lw=1.2, label="logged ego (human)")
+    t_plan = float(p["dt_s"]) * np.arange(1, xy.shape[0] + 1)
+    ax.plot(np.r_[0.0, xy[:, 0]], np.r_[0.0, xy[:, 1]], "-", color="tab:blue", lw=1.0,
+            label="planned ego")
+    ax.scatter(xy[:, 0], xy[:, 1], c=t_plan, cmap="gist_rainbow", vmin=0.0, vmax=horizon_s,
+               s=16, edgecolors="k", linewidths=0.4, zorder=5)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_title(p["title"], fontsize=9)
+    ax.legend(loc="lower left", fontsize=7)
+  fig.colorbar(sc, ax=list(axes[0]), label="time (s)", fraction=0.02, pad=0.01)
+  fig.suptitle(title, fontsize=10)
+  os.makedirs(os.path.dirname(out), exist_ok=True)
+  fig.savefig(out, dpi=120, bbox_inches="tight")
+  plt.close(fig)
+  return out
+
+
+def write_planning_figure(config, workdir: str, run: str, cache: dict) -> str | None:
+  """W/results/planning_RUN.png from W/planning/RUN_figure.npz (re-planned: exact, the
+  planner is deterministic)."""
+  from ilvm_jax.planning import open_loop
+  fig_path = planning_path(workdir, f"{run}_figure", "npz")
+  if not os.path.exists(fig_path):
+    return None
+  f = dict(np.load(fig_path))
+  i = int(f["index"])
+  scene = planning_scene(config, str(cache["paths"][i]), keep_lidar=True)
+  panels = []
+  for mode in MODES:
+    fc = mode_forecast(cache, mode, i, f[mode])
+    p = open_loop.plan_scene(scene, fc, None, config)
+    met = open_loop.scene_metrics(scene, p, config.planning)
+    m = mode_inputs(cache, mode, i)
+    colours = (np.where(m["tp"], "tab:green", "tab:orange") if mode == "detections"
+               else np.full(m["tp"].shape, "k"))
+    n_obst = int(np.sum(fc.valid))
+    panels.append(dict(
+        title=(f"{PLANNING_MODE_SHORT[mode]}: {n_obst} actors x {fc.num_samples} samples\n"
+               f"plan {'COLLIDES' if met['collision'] else 'does not collide'} with the "
+               f"true future; L2 @ 5 s {met['l2_5s_m']:.1f} m; progress "
+               f"{met['progress_5s_m']:.1f} m"),
+        samples=f[mode], valid=fc.valid, boxes=m["boxes"], colours=colours,
+        plan_xy=np.asarray(p.trajectory.xy_m[0]), plan_yaw=np.asarray(p.trajectory.yaw_rad[0]),
+        dt_s=float(p.trajectory.dt_s)))
+  out = os.path.join(workdir, "results", f"planning_{run}.png")
+  title = (f"{run}, {os.path.basename(str(cache['paths'][i]))}: planned ego (blue: box at t, "
+           "outline at 5 s) among the forecast samples")
+  return planning_figure(out, config, scene, title, panels)
+
+
+def planning_markdown(config, workdir: str, runs, cache_info: dict) -> tuple[str, dict]:
+  """W/results/planning.md's text (one table per perception mode, references in the oracle
+  perception table) and {row label: evaluate_planner dict without per-scene rows}."""
+  from ilvm_jax.planning import open_loop
+  res = {}
+  for run in [E2E_RUN] + [r[0] for r in runs]:
+    if os.path.exists(planning_path(workdir, run)):
+      res[run] = _read_json(planning_path(workdir, run))
+  refs = {}
+  for name, label in PLANNING_REFERENCES:
+    if os.path.exists(planning_path(workdir, f"reference_{name}")):
+      refs[label] = _read_json(planning_path(workdir, f"reference_{name}"))
+  labels = dict(_suite_table_runs(config, "table1"))
+  labels = {run: label for label, run in labels.items()}
+  strip = lambda d: {k: v for k, v in d.items() if k != "per_scene"}
+  any_row = next(iter(refs.values()), None) or next(
+      (r[m] for r in res.values() for m in MODES), None)
+  t = cache_info.get("splits", {}).get("test", {})
+  lines = [f"# planning (paper Table 3): open-loop ego planning on the forecasts\n"]
+  if any_row:
+    lines.append(
+        f"- {any_row['num_scenes']} test scenes; K = {any_row['num_candidates']} candidate "
+        f"ego trajectories per scene; S = {config.planning.num_samples} scene samples per "
+        "model (references: one sample); metrics against the logged future "
+        "(`ilvm_jax.planning.open_loop`).")
+    lines.append(f"- Some candidate avoids every logged actor in {any_row['free_path_pct']:.1f}"
+                 " % of scenes (the collision floor of any forecaster is 100 minus that).")
+  ego_path = planning_path(workdir, "logged_ego")
+  if os.path.exists(ego_path):
+    eg = _read_json(ego_path)
+    lines.append(f"- The logged (human) ego progresses {eg['progress_5s_m']:.2f} m in 5 s on "
+                 f"average ({eg['num_scenes_valid_5s']} scenes with a logged 5 s waypoint).")
+  if t:
+    lines.append(f"- Detections on test: {t.get('num_detections')} boxes, {t.get('num_tp')} "
+                 f"true positives, {t.get('num_fp')} false positives, {t.get('num_fn')} "
+                 "missed actors (the planner cannot avoid a missed actor).")
+  lines.append("- References plan on the ground-truth actors (oracle perception).\n")
+  tables = {}
+  for mode in MODES:
+    rows = {labels.get(run, run): strip(r[mode]) for run, r in res.items()}
+    if mode == "gt_boxes":
+      rows.update({label: strip(r) for label, r in refs.items()})
+    tables[mode] = rows
+    lines.append(f"### Planning on {PLANNING_MODE_TITLES[mode]}\n")
+    lines.append(open_loop.planning_table(rows))
+  missing = [run for run in [E2E_RUN] + [r[0] for r in runs] if run not in res]
+  if missing:
+    lines.append(f"Not planned (did not finish): {', '.join(missing)}\n")
+  return "\n".join(lines), tables
+
+
+def planning_report(config, workdir: str, runs, cache_info: dict) -> dict:
+  """Writes W/results/planning.md and planning_RUN.png; returns paths and the tables."""
+  md, tables = planning_markdown(config, workdir, runs, cache_info)
+  out_dir = os.path.join(workdir, "results")
+  os.makedirs(out_dir, exist_ok=True)
+  path = os.path.join(out_dir, "planning.md")
+  with open(path, "w") as fh:
+    fh.write(md)
+  cache = load_cache(workdir, "test")
+  figures = [write_planning_figure(config, workdir, run, cache)
+             for run in [E2E_RUN] + [r[0] for r in runs]]
+  return dict(table=path, markdown=md, tables=tables, figures=[f for f in figures if f])
+
+
 # ------------------------------------------------------------------------------ main
 
 
@@ -851,6 +1194,8 @@ def run_experiments(config, workdir: str, suite: str = "all") -> dict:
   from ilvm_jax import train_lib
   validate_experiments_config(config)
   runs = suite_runs(config, suite)
+  if suite in ("planning", "all"):
+    validate_planning_config(config)
   train_lib.setup_compilation_cache(config.train.get("compilation_cache_dir", ""))
   os.makedirs(workdir, exist_ok=True)
   timings: dict[str, Any] = {}
@@ -876,7 +1221,10 @@ def run_experiments(config, workdir: str, suite: str = "all") -> dict:
   run_stage("cache", lambda: stage_cache(config, workdir))
   # heads / eval: one record per suite content; per-run outputs make them resumable too.
   run_stage(f"heads_{suite}", lambda: stage_heads(config, workdir, runs), key="heads")
-  run_stage(f"eval_{suite}", lambda: stage_eval(config, workdir, runs), key="eval")
+  if suite != "planning":
+    run_stage(f"eval_{suite}", lambda: stage_eval(config, workdir, runs), key="eval")
+  if suite in ("planning", "all"):
+    run_stage("planning", lambda: stage_planning(config, workdir, planning_runs(config)))
   t0 = time.perf_counter()
   summary = stage_report(config, workdir, suite, runs, timings)
   timings["report"] = time.perf_counter() - t0

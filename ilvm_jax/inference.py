@@ -31,7 +31,6 @@ import numpy as np
 from ilvm_jax.model import detection as det_lib
 from ilvm_jax.model.ilvm import ILVM, sample_scenes
 from ilvm_jax.model.latent import actor_to_ego
-from ilvm_jax.model.roi import rotated_roi_align
 
 
 def _backbone_and_head(module: ILVM, lidar, map):  # noqa: A002
@@ -41,12 +40,7 @@ def _backbone_and_head(module: ILVM, lidar, map):  # noqa: A002
 
 
 def _pool(module: ILVM, feats, xy_m, yaw_rad, valid):
-  m = module.model_config
-  roi = rotated_roi_align(feats, module.feature_grid(), xy_m, yaw_rad, valid=valid,
-                          behind_m=float(m.roi_behind_m), ahead_m=float(m.roi_ahead_m),
-                          side_m=float(m.roi_side_m), size=int(m.roi_size))
-  x = module.actor_cnn(roi)
-  return jnp.where(valid[..., None], x, 0.0)
+  return module.pool(feats, xy_m, yaw_rad, valid)
 
 
 @functools.partial(jax.jit, static_argnames=("model",))

@@ -8,6 +8,11 @@ Within each cycle of `cycle_steps` steps beta ramps linearly from 0 (the first s
 cycle) to `beta_max` over the first `ramp_fraction` of the cycle, then stays at `beta_max`
 for the rest of the cycle. Once `warmup_steps` steps have passed, beta stays at `beta_max`.
 The paper is silent on the ramp fraction; 0.5 is Fu et al.'s default (R = 0.5).
+
+The learning rate (`warmup_cosine_lr`) is a function of the step too: a linear warmup then a
+cosine decay to a fraction of the peak. The paper trains with a constant 1.25e-5 for a long
+time on GPUs; on the CPU budget (about a thousand steps) a decaying rate reaches a lower loss
+in the same steps (our choice; `train.lr_decay_steps = 0` gives the constant rate).
 """
 from __future__ import annotations
 
@@ -65,4 +70,65 @@ def make_beta_schedule(train_config) -> Callable:
     raise ValueError(f"train.beta_cycle_steps must be > 0 when train.beta_warmup_steps > 0, got {cycle}")
   if not 0.0 < ramp <= 1.0:
     raise ValueError(f"train.beta_ramp_fraction must be in (0, 1], got {ramp}")
+  return schedule
+
+
+def warmup_cosine_lr(step, *, peak: float, warmup_steps: int, decay_steps: int,
+                     final_fraction: float = 0.05):
+  """Learning rate at `step`: linear warmup, then cosine decay, then constant.
+
+  Args:
+    step: () int training step (0-based), python / numpy / jax scalar or array.
+    peak: the rate after warmup (train.learning_rate).
+    warmup_steps: steps of linear rise from peak / warmup_steps (step 0) to peak (step
+      warmup_steps - 1); 0: no warmup.
+    decay_steps: the step where the cosine decay ends (counted from 0, warmup included);
+      0: no decay (constant peak after warmup). Must be 0 or > warmup_steps.
+    final_fraction: the rate from decay_steps on is final_fraction * peak.
+  Returns:
+    float32 array of the shape of `step`.
+  """
+  if warmup_steps < 0 or decay_steps < 0:
+    raise ValueError(f"lr warmup_steps / decay_steps must be >= 0, got {warmup_steps}, {decay_steps}")
+  if decay_steps and decay_steps <= warmup_steps:
+    raise ValueError(f"lr decay_steps ({decay_steps}) must exceed warmup_steps ({warmup_steps})")
+  step = jnp.asarray(step).astype(jnp.float32)
+  lr = jnp.full(step.shape, peak, jnp.float32)
+  if decay_steps:
+    frac = jnp.clip((step - warmup_steps) / (decay_steps - warmup_steps), 0.0, 1.0)
+    lr = peak * (final_fraction + (1.0 - final_fraction) * 0.5 * (1.0 + jnp.cos(jnp.pi * frac)))
+  if warmup_steps:
+    lr = jnp.where(step < warmup_steps, peak * (step + 1.0) / warmup_steps, lr)
+  return lr.astype(jnp.float32)
+
+
+def lr_decay_steps(train_config) -> int:
+  """train.lr_decay_steps, where -1 means train.num_steps (0 when the key is absent)."""
+  d = int(train_config.get("lr_decay_steps", 0))
+  return int(train_config.num_steps) if d == -1 else d
+
+
+def make_lr_schedule(train_config) -> Callable:
+  """The learning-rate schedule of a `config.train`: `step -> lr`.
+
+  Reads train.learning_rate (peak), train.lr_warmup_steps (0 when absent),
+  train.lr_decay_steps (0 when absent; -1: train.num_steps) and train.lr_final_fraction.
+  Validates eagerly, naming the key.
+  """
+  peak = float(train_config.learning_rate)
+  warmup = int(train_config.get("lr_warmup_steps", 0))
+  decay = lr_decay_steps(train_config)
+  final = float(train_config.get("lr_final_fraction", 0.05))
+  if warmup < 0:
+    raise ValueError(f"config key 'train.lr_warmup_steps' must be >= 0, got {warmup}")
+  if decay < 0 or (decay and decay <= warmup):
+    raise ValueError(f"config key 'train.lr_decay_steps' must be 0, -1 or > "
+                     f"train.lr_warmup_steps ({warmup}), got {decay}")
+  if not 0.0 <= final <= 1.0:
+    raise ValueError(f"config key 'train.lr_final_fraction' must be in [0, 1], got {final}")
+
+  def schedule(step):
+    return warmup_cosine_lr(step, peak=peak, warmup_steps=warmup, decay_steps=decay,
+                            final_fraction=final)
+
   return schedule

@@ -79,10 +79,10 @@ class TrainState:
 def make_optimizer(train_config) -> optax.GradientTransformation:
   """Adam (no weight decay, as in the paper) after global-norm gradient clipping.
 
-  Reads train.learning_rate (constant; paper 1.25e-5 on GPUs) and train.grad_clip_norm
+  Reads train.learning_rate (the peak; paper 1.25e-5 on GPUs) and train.grad_clip_norm
   (<= 0 disables clipping; the paper is silent on clipping). The learning rate lives in the
-  optimiser state (`optax.inject_hyperparams`), so runs that differ only in it share one
-  compiled step; `set_learning_rate` puts the config's value into a restored state.
+  optimiser state (`optax.inject_hyperparams`); `train_step` sets it to
+  `schedules.make_lr_schedule(train)(step)` before every update (`set_learning_rate`).
   """
   lr = float(train_config.learning_rate)
   if not lr > 0:
@@ -125,7 +125,7 @@ def train_step(state: TrainState, batch, *, model, config):
     model: the flax module; config: the full ConfigDict.
   Returns:
     (new_state, metrics): metrics are scalars: 'loss' and every loss term, 'beta', 'kl',
-    'grad_norm' (before clipping), 'param_norm' (after the update), 'update_norm', and
+    'learning_rate' (`schedules.make_lr_schedule`), 'grad_norm' (before clipping), 'param_norm' (after the update), 'update_norm', and
     'finite' (1.0 when the loss and gradient are finite).
   """
   beta = schedules.make_beta_schedule(config.train)(state.step)
@@ -134,11 +134,12 @@ def train_step(state: TrainState, batch, *, model, config):
       functools.partial(compute_loss, model=model, config=config, beta=beta), has_aux=True)
   (loss, terms), grads = grad_fn(state.params, batch, key)
   tx = make_optimizer(config.train)
-  updates, opt_state = tx.update(grads, state.opt_state, state.params)
+  lr = schedules.make_lr_schedule(config.train)(state.step)
+  updates, opt_state = tx.update(grads, set_learning_rate(state.opt_state, lr), state.params)
   params = optax.apply_updates(state.params, updates)
   grad_norm = optax.tree.norm(grads)
   metrics = dict(terms)
-  metrics.update(grad_norm=grad_norm, param_norm=optax.tree.norm(params),
+  metrics.update(learning_rate=lr, grad_norm=grad_norm, param_norm=optax.tree.norm(params),
                  update_norm=optax.tree.norm(updates),
                  finite=(jnp.isfinite(loss) & jnp.isfinite(grad_norm)).astype(jnp.float32))
   new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
@@ -148,7 +149,8 @@ def train_step(state: TrainState, batch, *, model, config):
 # Train-config keys the jitted step depends on (the rest only steer the loop).
 STEP_TRAIN_KEYS = ("alpha", "lam", "beta", "beta_cycle_steps", "beta_warmup_steps",
                    "beta_ramp_fraction", "huber_delta", "hard_negative_ratio",
-                   "min_hard_negatives", "grad_clip_norm", "learning_rate")
+                   "min_hard_negatives", "grad_clip_norm", "learning_rate",
+                   "lr_warmup_steps", "lr_final_fraction")
 
 
 def step_config(config) -> ml_collections.FrozenConfigDict:
@@ -160,7 +162,8 @@ def step_config(config) -> ml_collections.FrozenConfigDict:
   d = config.data
   return ml_collections.FrozenConfigDict({
       "data": {k: d[k] for k in ("length_m", "width_m", "cell_m")},
-      "train": {k: config.train[k] for k in STEP_TRAIN_KEYS if k in config.train}})
+      "train": dict({k: config.train[k] for k in STEP_TRAIN_KEYS if k in config.train},
+                    lr_decay_steps=schedules.lr_decay_steps(config.train))})
 
 
 @functools.partial(jax.jit, static_argnames=("model", "config"), donate_argnums=0)
@@ -315,6 +318,8 @@ def validate_train_config(config) -> None:
     v = t[key]
     if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
       raise ValueError(f"config key 'train.{key}' must be a positive int, got {v!r}")
+  schedules.make_lr_schedule(t)    # raises naming the train.lr_* key
+  schedules.make_beta_schedule(t)  # raises naming the train.beta_* key
 
 
 # ------------------------------------------------------------------------------ loop

@@ -204,3 +204,36 @@ def test_beta_schedule_from_config():
   t.beta_warmup_steps, t.beta_cycle_steps = 8, 0
   with pytest.raises(ValueError, match="train.beta_cycle_steps"):
     schedules.make_beta_schedule(t)
+
+
+def test_warmup_cosine_lr_values():
+  kw = dict(peak=1e-3, warmup_steps=10, decay_steps=110, final_fraction=0.1)
+  lr = lambda s: float(schedules.warmup_cosine_lr(s, **kw))
+  assert lr(0) == pytest.approx(1e-4)            # peak / warmup at step 0
+  assert lr(9) == pytest.approx(1e-3)            # end of warmup
+  assert lr(10) == pytest.approx(1e-3)           # start of the cosine
+  assert lr(60) == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5), rel=1e-5)   # halfway
+  assert lr(110) == pytest.approx(1e-4) and lr(10_000) == pytest.approx(1e-4)
+  steps = np.arange(10, 111)
+  vals = np.asarray(schedules.warmup_cosine_lr(steps, **kw))
+  assert np.all(np.diff(vals) <= 1e-12)           # monotone decay
+  # Jitted == eager, and decay_steps = 0 is the constant rate.
+  assert float(jax.jit(lambda s: schedules.warmup_cosine_lr(s, **kw))(60)) == pytest.approx(lr(60))
+  assert float(schedules.warmup_cosine_lr(500, peak=2e-3, warmup_steps=0, decay_steps=0)) == (
+      pytest.approx(2e-3, rel=1e-7))
+
+
+def test_lr_schedule_from_config_and_bad_keys():
+  t = default_config.get_config().train
+  t.num_steps, t.lr_warmup_steps, t.lr_decay_steps = 200, 20, -1
+  sched = schedules.make_lr_schedule(t)
+  assert float(sched(200)) == pytest.approx(t.learning_rate * t.lr_final_fraction)
+  t.lr_decay_steps = 10
+  with pytest.raises(ValueError, match="train.lr_decay_steps"):
+    schedules.make_lr_schedule(t)
+  t.lr_decay_steps, t.lr_warmup_steps = 0, -1
+  with pytest.raises(ValueError, match="train.lr_warmup_steps"):
+    schedules.make_lr_schedule(t)
+  t.lr_warmup_steps, t.lr_final_fraction = 0, 1.5
+  with pytest.raises(ValueError, match="train.lr_final_fraction"):
+    schedules.make_lr_schedule(t)

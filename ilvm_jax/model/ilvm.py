@@ -30,7 +30,7 @@ from ilvm_jax.geometry import BevGrid
 from ilvm_jax.model import backbone as backbone_lib
 from ilvm_jax.model.detection import DetectionHead
 from ilvm_jax.model.latent import Decoder, Encoder, Prior, ego_to_actor, sample_diag_gaussian
-from ilvm_jax.model.roi import ActorCNN, rotated_roi_align
+from ilvm_jax.model.roi import ActorCNN, LocalFeatures, rotated_roi_align
 
 
 def bev_grid(data_config) -> BevGrid:
@@ -64,6 +64,8 @@ class ILVM(nn.Module):
     self.det_head = DetectionHead(int(m.det_hidden), int(m.groups))
     self.actor_cnn = ActorCNN(tuple(m.actor_cnn_filters), int(m.actor_feature_dim),
                               int(m.groups))
+    if int(m.get("local_roi_size", 0)) > 0:
+      self.local_features = LocalFeatures(int(m.actor_feature_dim))
     self.prior_net = Prior(m)
     self.encoder = Encoder(m)
     self.decoder = Decoder(m, int(self.data_config.num_future))
@@ -83,14 +85,35 @@ class ILVM(nn.Module):
       x (B, N, actor_feature_dim) (0 for padded actors), and
       (det_logits (B, fx, fy), det_box_params (B, fx, fy, 6)).
     """
-    m = self.model_config
     feats = self.backbone(jnp.asarray(lidar, jnp.float32), jnp.asarray(map, jnp.float32))
     det = self.det_head(feats)
-    roi = rotated_roi_align(feats, self.feature_grid(), xy_m, yaw_rad, valid=valid,
+    return self.pool(feats, xy_m, yaw_rad, valid), det
+
+  def pool(self, feats, xy_m, yaw_rad, valid):
+    """Actor features from backbone features at given boxes.
+
+    x_n = ActorCNN(RRoI(feats, box_n))            (paper: 80 x 80 m context region)
+        + LocalFeatures(RRoI_local(feats, box_n))  (only if model.local_roi_size > 0)
+
+    Args:
+      feats: (B, fx, fy, F) on `feature_grid()`. xy_m (B, N, 2), yaw_rad (B, N): boxes
+        (ego frame); valid (B, N) bool.
+    Returns:
+      (B, N, actor_feature_dim), 0 for padded actors.
+    """
+    m = self.model_config
+    grid = self.feature_grid()
+    roi = rotated_roi_align(feats, grid, xy_m, yaw_rad, valid=valid,
                             behind_m=float(m.roi_behind_m), ahead_m=float(m.roi_ahead_m),
                             side_m=float(m.roi_side_m), size=int(m.roi_size))
     x = self.actor_cnn(roi)
-    return jnp.where(valid[..., None], x, 0.0), det
+    if int(m.get("local_roi_size", 0)) > 0:
+      local = rotated_roi_align(feats, grid, xy_m, yaw_rad, valid=valid,
+                                behind_m=float(m.local_roi_behind_m),
+                                ahead_m=float(m.local_roi_ahead_m),
+                                side_m=float(m.local_roi_side_m), size=int(m.local_roi_size))
+      x = x + self.local_features(local)
+    return jnp.where(valid[..., None], x, 0.0)
 
   def prior(self, x, xy_m, yaw_rad, valid):
     """p(Z|X): x (..., N, D), poses, valid -> (mu, sigma) (..., N, latent_dim)."""

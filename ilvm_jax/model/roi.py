@@ -189,3 +189,28 @@ class ActorCNN(nn.Module):
     x = jnp.max(x, axis=(1, 2))
     x = nn.Dense(self.feature_dim, name="out")(x)
     return x.reshape(b, n, self.feature_dim)
+
+
+class LocalFeatures(nn.Module):
+  """The actor's own neighbourhood, kept in place: a small rotated RoI (config
+  `model.local_roi_*`, default 16 m behind to 8 m ahead, +-4 m across, 6 x 6 points)
+  flattened -> Dense(feature_dim), added to the ActorCNN output.
+
+  Why (a choice of ours, not the paper's): the paper's context RoI (80 x 80 m) is read at
+  2 m bins (40 x 40) and max-pooled, which the paper's resolution affords. At the CPU
+  default (16 x 16 bins of 5 m) the actor itself falls between bins and the max-pool mixes
+  it with every other actor of the region, so the features barely say whether THIS actor
+  moves: measured on the default data after 1200 steps (oracle boxes, test split), actors
+  that moved 20-100 m in 5 s were forecast to move 9.8 m on average (truth 33.8 m). The
+  LiDAR history (1 s of sweeps) behind and ahead of the actor is where its motion shows;
+  flattening keeps where each cell lies relative to the actor. `configs/paper.py` leaves it
+  off (`local_roi_size = 0`).
+
+  __call__(local (B, N, r, r, C)) -> (B, N, feature_dim).
+  """
+  feature_dim: int
+
+  @nn.compact
+  def __call__(self, local):
+    b, n = local.shape[:2]
+    return nn.Dense(self.feature_dim, name="out")(local.reshape(b, n, -1))
