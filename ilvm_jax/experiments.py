@@ -64,11 +64,13 @@ an existing W needs its downstream records and outputs removed (they are not inv
              `planning_figure_index`).
 7. report:   W/results/{suite}.md (markdown tables), W/results/samples_RUN.png (one test
              scene, the two most distinct of the S samples, detections mode) and
-             W/results/summary.json (every number and every stage's wall time); with
-             planning, W/results/planning.md (one Table-3 table per perception mode, the
-             references in the oracle-perception one; suite all appends it to all.md)
-             and W/results/planning_RUN.png (the planned ego trajectory among the
-             forecast samples at t = 0..5 s, both modes, one figure per run).
+             W/results/summary.json (every number and every stage's wall time;
+             summary_planning.json for suite planning, so that it does not replace the
+             forecasting suites' one). With planning: W/results/planning.md (one
+             Table-3 table per perception mode, the references in the oracle-perception
+             one; suite all appends it to all.md) and W/results/planning_RUN.png (the
+             planned ego trajectory among the forecast samples at t = 0..5 s, both
+             modes, one figure per run).
 
 Choices where the paper is silent (or the CPU forces them)
 ---------------------------------------------------------
@@ -78,6 +80,13 @@ Choices where the paper is silent (or the CPU forces them)
 * All runs use the same sampling keys per test batch (common random numbers).
 * The beta sweep's run at beta == train.beta is the 'ilvm' run itself (not trained twice).
 * Reference rows are computed on the same true positives as the models (`eval_lib`).
+* Planning: both perception modes are planned (sampling S = 50 and planning 80 scenes cost
+  about 15-35 s per run on the 2-core CPU). The planning references have no detection
+  mode (constant velocity needs the actors' pasts, which detections do not carry): they
+  plan on the ground-truth actors. Every run and mode uses the same sampling keys; the
+  planner and its candidate set K (`planning.candidates`) are the same for every row.
+* The figure scene is chosen from the data only (`planning_figure_index`), not from any
+  model's result.
 """
 from __future__ import annotations
 
@@ -809,6 +818,12 @@ def write_figure(config, workdir: str, run: str, cache: dict) -> str | None:
   return viz.scene_samples_figure(out, sc, config.data)
 
 
+def summary_name(suite: str) -> str:
+  """summary.json; summary_planning.json for the planning suite (which adds a table to a
+  workdir whose forecasting suites' summary.json it must not replace)."""
+  return "summary_planning.json" if suite == "planning" else "summary.json"
+
+
 def stage_report(config, workdir: str, suite: str, runs, timings: dict) -> dict:
   evals = {}
   for run in [E2E_RUN] + [r[0] for r in runs]:
@@ -866,7 +881,7 @@ def stage_report(config, workdir: str, suite: str, runs, timings: dict) -> dict:
                  planning=None if planning is None else planning["tables"],
                  tables=[os.path.basename(p) for p in written],
                  figures=[os.path.basename(p) for p in figures if p])
-  _write_json(os.path.join(out_dir, "summary.json"), summary)
+  _write_json(os.path.join(out_dir, summary_name(suite)), summary)
   return summary
 
 
@@ -1229,7 +1244,7 @@ def run_experiments(config, workdir: str, suite: str = "all") -> dict:
   summary = stage_report(config, workdir, suite, runs, timings)
   timings["report"] = time.perf_counter() - t0
   summary["this_invocation"] = timings
-  _write_json(os.path.join(workdir, "results", "summary.json"), summary)
+  _write_json(os.path.join(workdir, "results", summary_name(suite)), summary)
   for p in summary["tables"]:
     _log(f"wrote {os.path.join(workdir, 'results', p)}")
   return summary

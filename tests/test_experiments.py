@@ -60,8 +60,11 @@ def test_bad_config_key_named(tiny_config):
 def test_all_suite_writes_tables(run_all):
   config, workdir, summary = run_all
   res = os.path.join(workdir, "results")
-  for s in ("table1", "ablations", "beta", "all"):
+  for s in ("table1", "ablations", "beta", "planning", "all"):
     assert os.path.exists(os.path.join(res, f"{s}.md")), s
+  # --suite all includes planning (tests/test_experiments_planning.py checks its table).
+  assert "## planning (paper Table 3)" in open(os.path.join(res, "all.md")).read()
+  assert summary["stages"]["planning"]["wall_s"] > 0
   md = open(os.path.join(res, "table1.md")).read()
   header = "| model | SCR_5s % | minSFDE m | minSADE m | meanSFDE m | meanSADE m |"
   assert md.count(header) == 2  # detections and oracle (ground-truth boxes) tables
