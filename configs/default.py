@@ -95,7 +95,7 @@ def get_config() -> ml_collections.ConfigDict:
   # ---------------------------------------------------------------- train
   t = c.train = ml_collections.ConfigDict()
   t.batch_size = 2
-  t.num_steps = 1200           # sized so plain `python train.py` fits in ~30 min on 2 cores
+  t.num_steps = 1600           # sized so plain `python train.py` fits in 30 min on 2 cores
   t.learning_rate = 1e-3       # peak of the schedule (schedules.warmup_cosine_lr)
   t.lr_warmup_steps = 50
   t.lr_decay_steps = -1        # cosine decay ends here; -1: train.num_steps; 0: constant rate
@@ -103,6 +103,7 @@ def get_config() -> ml_collections.ConfigDict:
   t.grad_clip_norm = 5.0
   t.alpha = 0.1                # box regression weight
   t.lam = 0.5                  # forecasting weight
+  t.velocity_weight = 1.0      # auxiliary velocity of the local actor features (roi.LocalFeatures)
   t.beta = 0.05                # KL weight (peak of the cyclic schedule)
   t.beta_cycle_steps = 300     # paper: 10k-step cycles
   t.beta_warmup_steps = 1200   # paper: 40k steps of cyclic warmup

@@ -1,8 +1,10 @@
 """ILVM training objective (paper, "Learning"; supplementary, "Optimization Details").
 
-    L = L_det + lambda * L_forecast
+    L = L_det + lambda * L_forecast (+ w_v * L_velocity)
     L_det = L_cls + alpha * L_reg
     L_forecast = Huber(Y - Y_gt) + beta * KL(q(Z | X, Y_gt) || p(Z | X))
+    L_velocity = smooth-L1(v - v_gt): the auxiliary velocity of the local actor features
+      (model/roi.py `LocalFeatures`, our addition; only when the model outputs it)
 
 Every function here is pure, jittable and shape-static, and reduces with masks: padding
 (invalid actors, invalid waypoints, non-positive cells for box regression) is replaced by
@@ -19,6 +21,8 @@ depend on the batch size or traffic density, and document the choice):
   * Huber: summed over waypoints and (x, y) (as in the paper), averaged over the valid actors
     of the batch (max 1).
   * KL: summed over latent dimensions, averaged over the valid actors of the batch (max 1).
+  * L_velocity: smooth-L1 (delta 1 m/s) summed over (vx, vy), averaged over the actors with
+    a labelled velocity (max 1).
 """
 from __future__ import annotations
 
@@ -150,8 +154,18 @@ def forecast_loss(traj, target, target_valid, actor_valid, prior_mu, prior_sigma
   return huber + beta * kl, terms
 
 
+def velocity_loss(velocity_mps, target_mps, valid):
+  """Smooth-L1 (delta 1 m/s) of (..., N, 2) velocities, summed over the 2 components and
+  averaged over `valid` (..., N) actors (0 when none). Padding never reaches arithmetic."""
+  m = jnp.asarray(valid, bool)
+  d = jnp.where(m[..., None], velocity_mps - target_mps, 0.0)
+  per = jnp.sum(smooth_l1(d, 1.0), -1)
+  return jnp.sum(jnp.where(m, per, 0.0)) / jnp.maximum(jnp.sum(m), 1)
+
+
 def ilvm_loss(outputs, cls_target, box_target, positive, *, beta, alpha: float, lam: float,
-              huber_delta: float, neg_ratio: int = 3, min_negatives: int = 32):
+              huber_delta: float, neg_ratio: int = 3, min_negatives: int = 32,
+              velocity_weight: float = 1.0):
   """The full objective L = L_det + lambda * L_forecast.
 
   Args:
@@ -159,10 +173,11 @@ def ilvm_loss(outputs, cls_target, box_target, positive, *, beta, alpha: float, 
       'target', 'target_valid', 'actor_valid', 'prior_mu', 'prior_sigma', 'post_mu',
       'post_sigma'; shapes in `detection_loss` / `forecast_loss`).
     cls_target, box_target, positive: detection targets on the feature grid.
-    beta, alpha, lam, huber_delta, neg_ratio, min_negatives: weights (see above).
+    beta, alpha, lam, huber_delta, neg_ratio, min_negatives, velocity_weight: weights (see
+      above); the velocity term is used when `outputs` has 'velocity_mps'.
   Returns:
     (loss, terms): terms holds 'loss', 'det', 'det_cls', 'det_reg', 'forecast', 'huber',
-    'kl', 'beta' and the counts 'num_positives', 'num_negatives', 'num_actors'.
+    'kl', 'beta', ('velocity') and the counts 'num_positives', 'num_negatives', 'num_actors'.
   """
   det, det_terms = detection_loss(outputs["det_logits"], outputs["det_box_params"], cls_target,
                                   box_target, positive, alpha=alpha, neg_ratio=neg_ratio,
@@ -172,8 +187,14 @@ def ilvm_loss(outputs, cls_target, box_target, positive, *, beta, alpha: float, 
                                outputs["prior_sigma"], outputs["post_mu"], outputs["post_sigma"],
                                beta=beta, huber_delta=huber_delta)
   loss = det + lam * fc
-  terms = {"loss": loss, "det": det, "forecast": fc, "beta": jnp.asarray(beta, jnp.float32),
+  terms = {"det": det, "forecast": fc, "beta": jnp.asarray(beta, jnp.float32),
            **det_terms, **fc_terms}
+  if "velocity_mps" in outputs:
+    vel = velocity_loss(outputs["velocity_mps"], outputs["velocity_target_mps"],
+                        outputs["velocity_valid"])
+    loss = loss + velocity_weight * vel
+    terms["velocity"] = vel
+  terms["loss"] = loss
   return loss, terms
 
 
@@ -183,4 +204,5 @@ def ilvm_loss_from_config(outputs, cls_target, box_target, positive, *, beta, tr
                    alpha=float(train_config.alpha), lam=float(train_config.lam),
                    huber_delta=float(train_config.huber_delta),
                    neg_ratio=int(train_config.get("hard_negative_ratio", 3)),
-                   min_negatives=int(train_config.get("min_hard_negatives", 32)))
+                   min_negatives=int(train_config.get("min_hard_negatives", 32)),
+                   velocity_weight=float(train_config.get("velocity_weight", 1.0)))

@@ -150,7 +150,7 @@ def train_step(state: TrainState, batch, *, model, config):
 STEP_TRAIN_KEYS = ("alpha", "lam", "beta", "beta_cycle_steps", "beta_warmup_steps",
                    "beta_ramp_fraction", "huber_delta", "hard_negative_ratio",
                    "min_hard_negatives", "grad_clip_norm", "learning_rate",
-                   "lr_warmup_steps", "lr_final_fraction")
+                   "lr_warmup_steps", "lr_final_fraction", "velocity_weight")
 
 
 def step_config(config) -> ml_collections.FrozenConfigDict:

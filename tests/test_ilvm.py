@@ -99,11 +99,13 @@ def test_training_outputs_shapes_and_finite_grads(step0):
   want = {"det_logits": (B, fx, fy), "det_box_params": (B, fx, fy, 6), "traj": (B, N, T, 2),
           "target": (B, N, T, 2), "target_valid": (B, N, T), "prior_mu": (B, N, d),
           "prior_sigma": (B, N, d), "post_mu": (B, N, d), "post_sigma": (B, N, d),
-          "actor_valid": (B, N)}
+          "actor_valid": (B, N), "velocity_mps": (B, N, 2), "velocity_target_mps": (B, N, 2),
+          "velocity_valid": (B, N)}
   assert {k: tuple(v.shape) for k, v in out.items()} == want
   assert np.isfinite(float(loss)) and _finite(out) and _finite(grads)
   # Every sub-network receives gradient (end to end).
-  for name in ("backbone", "det_head", "actor_cnn", "prior_net", "encoder", "decoder"):
+  for name in ("backbone", "det_head", "actor_cnn", "local_features", "prior_net", "encoder",
+               "decoder"):
     norm = sum(float(jnp.sum(g ** 2)) for g in jax.tree.leaves(grads["params"][name]))
     assert norm > 0, name
 
@@ -243,3 +245,48 @@ def test_paper_config_builds_paper_sized_model():
                  for s in jax.tree.leaves(shapes[k]))
   print(f"paper-sized ILVM: {count:,} parameters ({forecast:,} in prior/encoder/decoder)")
   assert 1e6 < count < 1e8
+
+
+def _actors_moving(xy, yaw, heading_v, past_dt=0.1, p=10):
+  """Actors (batch 1) moving with velocity `heading_v` (N, 2) in their own frames."""
+  n = len(xy)
+  c, s = np.cos(yaw), np.sin(yaw)
+  v_ego = np.stack([c * heading_v[:, 0] - s * heading_v[:, 1],
+                    s * heading_v[:, 0] + c * heading_v[:, 1]], -1)
+  t = (np.arange(p) - (p - 1)) * past_dt
+  past = xy[:, None] + v_ego[:, None] * t[None, :, None]
+  z = np.zeros((1, n), np.float32)
+  return Actors(xy_m=xy[None], yaw_rad=yaw[None], length_m=z + 4, width_m=z + 2,
+                speed_mps=z, class_id=z.astype(np.int32), track_id=z.astype(np.int32),
+                valid=np.ones((1, n), bool), past_xy_m=past[None].astype(np.float32),
+                past_yaw_rad=np.repeat(yaw[None, :, None], p, -1),
+                past_valid=np.ones((1, n, p), bool),
+                future_xy_m=np.zeros((1, n, 1, 2), np.float32),
+                future_yaw_rad=np.zeros((1, n, 1), np.float32),
+                future_valid=np.ones((1, n, 1), bool))
+
+
+def test_past_velocity_in_actor_frame_is_se2_invariant():
+  r = np.random.default_rng(3)
+  n = 6
+  xy = r.uniform(-20, 20, (n, 2))
+  yaw = r.uniform(-np.pi, np.pi, n)
+  v_actor = r.uniform(-3, 12, (n, 2))
+  v, ok = ilvm.past_velocity(_actors_moving(xy, yaw, v_actor), 0.1)
+  assert bool(np.all(ok))
+  np.testing.assert_allclose(np.asarray(v)[0], v_actor, atol=2e-3)
+  # The same motion seen from a rotated and shifted ego frame: same actor-frame velocity.
+  th, shift = 0.7, np.array([5.0, -3.0])
+  rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+  v2, _ = ilvm.past_velocity(_actors_moving(xy @ rot.T + shift, yaw + th, v_actor), 0.1)
+  np.testing.assert_allclose(np.asarray(v2), np.asarray(v), atol=2e-3)
+  # An unlabelled last step gives no target.
+  a = _actors_moving(xy, yaw, v_actor)
+  a.past_valid[0, 2, -2] = False
+  _, ok = ilvm.past_velocity(a, 0.1)
+  assert not bool(ok[0, 2]) and int(np.sum(ok)) == n - 1
+
+
+def test_paper_config_has_no_local_features():
+  c = paper_config.get_config()
+  assert c.model.local_roi_size == 0

@@ -237,3 +237,15 @@ def test_lr_schedule_from_config_and_bad_keys():
   t.lr_warmup_steps, t.lr_final_fraction = 0, 1.5
   with pytest.raises(ValueError, match="train.lr_final_fraction"):
     schedules.make_lr_schedule(t)
+
+
+def test_velocity_loss_hand_computed_and_masked():
+  v = jnp.array([[[1.0, 0.0], [3.0, 0.5], [np.nan, np.inf]]])
+  t = jnp.array([[[1.5, 0.0], [0.0, 0.0], [0.0, 0.0]]])
+  valid = jnp.array([[True, True, False]])
+  # actor 0: 0.5 * 0.5^2 = 0.125; actor 1: (3 - 0.5) + 0.5 * 0.5^2 = 2.625; mean over 2.
+  got = float(losses.velocity_loss(v, t, valid))
+  assert got == pytest.approx((0.125 + 2.625) / 2)
+  g = jax.grad(lambda x: losses.velocity_loss(x, t, valid))(v)
+  assert bool(jnp.all(jnp.isfinite(g))) and float(jnp.abs(g[0, 2]).sum()) == 0.0
+  assert float(losses.velocity_loss(v, t, jnp.zeros_like(valid))) == 0.0

@@ -85,11 +85,18 @@ class ILVM(nn.Module):
       x (B, N, actor_feature_dim) (0 for padded actors), and
       (det_logits (B, fx, fy), det_box_params (B, fx, fy, 6)).
     """
+    x, _, det = self.actor_features_and_velocity(lidar, map, xy_m, yaw_rad, valid)
+    return x, det
+
+  def actor_features_and_velocity(self, lidar, map, xy_m, yaw_rad, valid):  # noqa: A002
+    """`actor_features` plus the velocities read by the local features: (x, velocity_mps
+    (B, N, 2) in each actor's frame or None without local features, det)."""
     feats = self.backbone(jnp.asarray(lidar, jnp.float32), jnp.asarray(map, jnp.float32))
     det = self.det_head(feats)
-    return self.pool(feats, xy_m, yaw_rad, valid), det
+    x, v = self.pool(feats, xy_m, yaw_rad, valid, return_velocity=True)
+    return x, v, det
 
-  def pool(self, feats, xy_m, yaw_rad, valid):
+  def pool(self, feats, xy_m, yaw_rad, valid, return_velocity: bool = False):
     """Actor features from backbone features at given boxes.
 
     x_n = ActorCNN(RRoI(feats, box_n))            (paper: 80 x 80 m context region)
@@ -98,8 +105,10 @@ class ILVM(nn.Module):
     Args:
       feats: (B, fx, fy, F) on `feature_grid()`. xy_m (B, N, 2), yaw_rad (B, N): boxes
         (ego frame); valid (B, N) bool.
+      return_velocity: also return the local features' velocity estimate.
     Returns:
-      (B, N, actor_feature_dim), 0 for padded actors.
+      (B, N, actor_feature_dim), 0 for padded actors; with return_velocity a pair
+      (x, velocity_mps (B, N, 2) in each actor's frame, or None without local features).
     """
     m = self.model_config
     grid = self.feature_grid()
@@ -107,13 +116,17 @@ class ILVM(nn.Module):
                             behind_m=float(m.roi_behind_m), ahead_m=float(m.roi_ahead_m),
                             side_m=float(m.roi_side_m), size=int(m.roi_size))
     x = self.actor_cnn(roi)
+    v = None
     if int(m.get("local_roi_size", 0)) > 0:
       local = rotated_roi_align(feats, grid, xy_m, yaw_rad, valid=valid,
                                 behind_m=float(m.local_roi_behind_m),
                                 ahead_m=float(m.local_roi_ahead_m),
                                 side_m=float(m.local_roi_side_m), size=int(m.local_roi_size))
-      x = x + self.local_features(local)
-    return jnp.where(valid[..., None], x, 0.0)
+      x_local, v = self.local_features(local)
+      x = x + x_local
+      v = jnp.where(valid[..., None], v, 0.0)
+    x = jnp.where(valid[..., None], x, 0.0)
+    return (x, v) if return_velocity else x
 
   def prior(self, x, xy_m, yaw_rad, valid):
     """p(Z|X): x (..., N, D), poses, valid -> (mu, sigma) (..., N, latent_dim)."""
@@ -145,14 +158,17 @@ class ILVM(nn.Module):
       target (B, N, T, 2) ground-truth future in the actor frame (0 where invalid);
       target_valid (B, N, T) bool (future_valid and actor valid);
       prior_mu, prior_sigma, post_mu, post_sigma (B, N, latent_dim);
-      actor_valid (B, N) bool.
+      actor_valid (B, N) bool; with local features (model.local_roi_size > 0) also
+      velocity_mps, velocity_target_mps (B, N, 2) in each actor's frame, and
+      velocity_valid (B, N) bool (`past_velocity`).
     """
     a = scene.actors
     valid = jnp.asarray(a.valid, bool)
     # Padding may hold anything: sanitise poses before any arithmetic.
     xy = jnp.where(valid[..., None], jnp.asarray(a.xy_m, jnp.float32), 0.0)
     yaw = jnp.where(valid, jnp.asarray(a.yaw_rad, jnp.float32), 0.0)
-    x, (logits, box) = self.actor_features(scene.lidar, scene.map, xy, yaw, valid)
+    x, vel, (logits, box) = self.actor_features_and_velocity(scene.lidar, scene.map, xy, yaw,
+                                                             valid)
     target_valid = jnp.asarray(a.future_valid, bool) & valid[..., None]
     fut = jnp.where(target_valid[..., None], jnp.asarray(a.future_xy_m, jnp.float32), 0.0)
     target = jnp.where(target_valid[..., None], ego_to_actor(fut, xy, yaw), 0.0)
@@ -160,9 +176,39 @@ class ILVM(nn.Module):
     post_mu, post_sigma = self.encode(x, target, target_valid, xy, yaw, valid)
     z = sample_diag_gaussian(self.make_rng("latent"), post_mu, post_sigma)
     traj = self.decode(x, z, xy, yaw, valid)
-    return {"det_logits": logits, "det_box_params": box, "traj": traj, "target": target,
-            "target_valid": target_valid, "prior_mu": prior_mu, "prior_sigma": prior_sigma,
-            "post_mu": post_mu, "post_sigma": post_sigma, "actor_valid": valid}
+    out = {"det_logits": logits, "det_box_params": box, "traj": traj, "target": target,
+           "target_valid": target_valid, "prior_mu": prior_mu, "prior_sigma": prior_sigma,
+           "post_mu": post_mu, "post_sigma": post_sigma, "actor_valid": valid}
+    if vel is not None:
+      v_target, v_valid = past_velocity(a, _past_dt_s(self.data_config))
+      out.update(velocity_mps=vel, velocity_target_mps=v_target,
+                 velocity_valid=v_valid & valid)
+    return out
+
+
+def _past_dt_s(data_config) -> float:
+  """Spacing of the labelled past samples: data.sim.step_s (0.1 s when absent)."""
+  sim = data_config.get("sim", None)
+  return float(sim.get("step_s", 0.1)) if sim is not None else 0.1
+
+
+def past_velocity(actors, past_dt_s: float):
+  """Velocity of the labelled past at t, in each actor's frame: (past[-1] - past[-2]) / dt.
+
+  Args:
+    actors: batched `Actors` (past_xy_m (B, N, P, 2) in the ego frame, past_valid, yaw_rad).
+    past_dt_s: spacing of the past samples (data.sim.step_s, 0.1 s).
+  Returns:
+    (velocity (B, N, 2) m/s, 0 where invalid; valid (B, N): both samples labelled).
+  """
+  pv = jnp.asarray(actors.past_valid, bool)
+  ok = pv[..., -1] & pv[..., -2]
+  p = jnp.where(pv[..., None], jnp.asarray(actors.past_xy_m, jnp.float32), 0.0)
+  v_ego = jnp.where(ok[..., None], (p[..., -1, :] - p[..., -2, :]) / past_dt_s, 0.0)
+  yaw = jnp.where(ok, jnp.asarray(actors.yaw_rad, jnp.float32), 0.0)
+  c, s = jnp.cos(yaw), jnp.sin(yaw)
+  v = jnp.stack([c * v_ego[..., 0] + s * v_ego[..., 1], -s * v_ego[..., 0] + c * v_ego[..., 1]], -1)
+  return v, ok
 
 
 def build_model(config) -> ILVM:

@@ -191,26 +191,41 @@ class ActorCNN(nn.Module):
     return x.reshape(b, n, self.feature_dim)
 
 
+VELOCITY_SCALE_MPS = 10.0  # the velocity output is an O(1) network output times this
+
+
 class LocalFeatures(nn.Module):
-  """The actor's own neighbourhood, kept in place: a small rotated RoI (config
-  `model.local_roi_*`, default 16 m behind to 8 m ahead, +-4 m across, 6 x 6 points)
-  flattened -> Dense(feature_dim), added to the ActorCNN output.
+  """The actor's own surroundings, kept in place, and its velocity read from them.
 
-  Why (a choice of ours, not the paper's): the paper's context RoI (80 x 80 m) is read at
-  2 m bins (40 x 40) and max-pooled, which the paper's resolution affords. At the CPU
-  default (16 x 16 bins of 5 m) the actor itself falls between bins and the max-pool mixes
-  it with every other actor of the region, so the features barely say whether THIS actor
-  moves: measured on the default data after 1200 steps (oracle boxes, test split), actors
-  that moved 20-100 m in 5 s were forecast to move 9.8 m on average (truth 33.8 m). The
-  LiDAR history (1 s of sweeps) behind and ahead of the actor is where its motion shows;
-  flattening keeps where each cell lies relative to the actor. `configs/paper.py` leaves it
-  off (`local_roi_size = 0`).
+  A small rotated RoI (config `model.local_roi_*`; default 16 m behind to 8 m ahead, +-4 m
+  across, 6 x 6 points) is flattened -> h = ReLU(Dense(hidden)); the actor's current
+  velocity v (its frame, m/s) = Dense(2)(h) * VELOCITY_SCALE_MPS; the output
+  Dense(feature_dim)([h; v / scale]) is added to the ActorCNN output. v is supervised by
+  `losses.velocity_loss` (weight `train.velocity_weight`) against the velocity of the
+  labelled past track (last 0.1 s).
 
-  __call__(local (B, N, r, r, C)) -> (B, N, feature_dim).
+  Why (choices of ours, not the paper's): the paper's context RoI (80 x 80 m) is read at
+  2 m bins (40 x 40) and max-pooled, which its resolution affords. At the CPU default
+  (16 x 16 bins of 5 m) the actor falls between bins and the max-pool mixes it with every
+  other actor of the region, so the features barely say whether THIS actor moves: measured
+  on the default data after 1200 steps (oracle boxes, test split), actors that moved
+  20-100 m in 5 s were forecast to move 9.8 m on average (truth 33.8 m), and constant
+  velocity beat the model on minSFDE. The sweeps of the last second behind and ahead of the
+  actor are where its motion shows; flattening keeps where each cell lies relative to it,
+  and the velocity target (the detector-style auxiliary task of joint perception and
+  prediction models such as FaF / IntentNet) makes the backbone read the motion out of the
+  sweeps within a CPU-sized training run. `configs/paper.py` turns it off
+  (`local_roi_size = 0`).
+
+  __call__(local (B, N, r, r, C)) -> (x (B, N, feature_dim), velocity_mps (B, N, 2)).
   """
   feature_dim: int
+  hidden: int = 64
 
   @nn.compact
   def __call__(self, local):
     b, n = local.shape[:2]
-    return nn.Dense(self.feature_dim, name="out")(local.reshape(b, n, -1))
+    h = nn.relu(nn.Dense(self.hidden, name="hidden")(local.reshape(b, n, -1)))
+    v = nn.Dense(2, name="velocity")(h)
+    x = nn.Dense(self.feature_dim, name="out")(jnp.concatenate([h, v], -1))
+    return x, v * VELOCITY_SCALE_MPS
