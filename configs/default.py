@@ -71,6 +71,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.local_roi_behind_m = 16.0
   m.local_roi_ahead_m = 8.0
   m.local_roi_side_m = 4.0
+  m.local_grad_scale = 0.1     # share of the local features' gradient reaching the backbone
   m.actor_cnn_filters = (32, 64, 64, 128)
   m.actor_feature_dim = 128    # paper: 512
   m.sim_hidden = 64

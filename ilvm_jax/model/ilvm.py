@@ -118,7 +118,10 @@ class ILVM(nn.Module):
     x = self.actor_cnn(roi)
     v = None
     if int(m.get("local_roi_size", 0)) > 0:
-      local = rotated_roi_align(feats, grid, xy_m, yaw_rad, valid=valid,
+      g = float(m.get("local_grad_scale", 1.0))
+      feats_local = feats if g == 1.0 else (
+          g * feats + (1.0 - g) * jax.lax.stop_gradient(feats))
+      local = rotated_roi_align(feats_local, grid, xy_m, yaw_rad, valid=valid,
                                 behind_m=float(m.local_roi_behind_m),
                                 ahead_m=float(m.local_roi_ahead_m),
                                 side_m=float(m.local_roi_side_m), size=int(m.local_roi_size))

@@ -217,6 +217,14 @@ class LocalFeatures(nn.Module):
   sweeps within a CPU-sized training run. `configs/paper.py` turns it off
   (`local_roi_size = 0`).
 
+  Gradient share (`model.local_grad_scale`, default 0.1, applied in `ILVM.pool`): the
+  backbone receives only this fraction of the gradient that flows through the local RoI
+  (the forward pass is unchanged). With the full gradient the forecasting and velocity
+  terms, concentrated on the cells at the actors, which are the detector's positive cells,
+  stalled the detector: its classification loss stayed at 0.56 over 1600 steps (AP@0.5
+  0.001) where it fell to 0.46-0.51 by step 400-1200 without local features; with 0.1 it
+  fell as without them (0.512 at step 400, same batches).
+
   __call__(local (B, N, r, r, C)) -> (x (B, N, feature_dim), velocity_mps (B, N, 2)).
   """
   feature_dim: int
