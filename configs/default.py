@@ -72,6 +72,16 @@ def get_config() -> ml_collections.ConfigDict:
   m.local_roi_ahead_m = 8.0
   m.local_roi_side_m = 4.0
   m.local_grad_scale = 0.1     # share of the local features' gradient reaching the backbone
+  m.motion_roi_size = 24        # raw-LiDAR velocity stream at each box (model/motion.py); 0: off
+  m.motion_roi_behind_m = 16.0
+  m.motion_roi_ahead_m = 8.0
+  m.motion_roi_side_m = 3.0
+  m.pose_noise_xy_m = 0.3      # training-time noise on the forecasting poses (ILVM._perturb_poses)
+  m.pose_noise_yaw_deg = 5.0
+  m.pose_flip_prob = 0.0
+  m.graph_drop_prob = 0.2      # training-time actor-set noise (ILVM._perturb_actor_set)
+  m.graph_distractor_prob = 1.0
+  m.graph_distractor_offset_m = 3.0
   m.actor_cnn_filters = (32, 64, 64, 128)
   m.actor_feature_dim = 128    # paper: 512
   m.sim_hidden = 64

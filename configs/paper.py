@@ -29,6 +29,11 @@ def get_config() -> ml_collections.ConfigDict:
   m.det_hidden = 256
   m.roi_size = 40
   m.local_roi_size = 0         # 0: off (the paper's actor features)
+  m.motion_roi_size = 0        # 0: off (the paper's actor features)
+  m.pose_noise_xy_m = 0.0      # the paper trains forecasting on clean ground-truth boxes
+  m.pose_noise_yaw_deg = 0.0
+  m.graph_drop_prob = 0.0
+  m.graph_distractor_prob = 0.0
   m.local_roi_behind_m = 16.0
   m.local_roi_ahead_m = 8.0
   m.local_roi_side_m = 4.0

@@ -36,6 +36,13 @@ def get_config() -> ml_collections.ConfigDict:
   m.local_roi_behind_m = 16.0
   m.local_roi_ahead_m = 8.0
   m.local_roi_side_m = 4.0
+  m.motion_roi_size = 6
+  # Training-time perturbations off, so tests see the plain forward pass (tests/test_ilvm.py
+  # turns each on where it tests it).
+  m.pose_noise_xy_m = 0.0
+  m.pose_noise_yaw_deg = 0.0
+  m.graph_drop_prob = 0.0
+  m.graph_distractor_prob = 0.0
   m.actor_cnn_filters = (8, 8, 16, 16)
   m.actor_feature_dim = 16
   m.sim_hidden = 16

@@ -34,8 +34,7 @@ from ilvm_jax.model.latent import actor_to_ego
 
 
 def _backbone_and_head(module: ILVM, lidar, map):  # noqa: A002
-  feats = module.backbone(jnp.asarray(lidar, jnp.float32), jnp.asarray(map, jnp.float32))
-  logits, box = module.det_head(feats)
+  feats, (logits, box) = module.perceive(lidar, map)
   return feats, logits, box
 
 
@@ -56,7 +55,8 @@ def perceive(model: ILVM, params, lidar, map, score_threshold=0.0):  # noqa: A00
     det: dict of xy_m (B, D, 2), yaw_rad (B, D), length_m, width_m, score (B, D), valid
       (B, D) bool, D = model.max_detections, sorted by decreasing score (NMS at
       model.nms_iou);
-    feats: (B, fx, fy, F) backbone features (input of `pool_actor_features`).
+    feats: what `pool_actor_features` reads: (B, fx, fy, F) backbone features, or
+      {'bev': those, 'lidar': the input} with the motion stream (`ILVM.perceive`).
   """
   m = model.model_config
   feats, logits, box = model.apply(params, lidar, map, method=_backbone_and_head)

@@ -320,6 +320,23 @@ def validate_train_config(config) -> None:
       raise ValueError(f"config key 'train.{key}' must be a positive int, got {v!r}")
   schedules.make_lr_schedule(t)    # raises naming the train.lr_* key
   schedules.make_beta_schedule(t)  # raises naming the train.beta_* key
+  validate_model_noise_config(config.model)
+
+
+def validate_model_noise_config(m) -> None:
+  """The motion stream and training-time perturbation keys of `config.model`
+  (ILVM._perturb_poses / _perturb_actor_set, model/motion.py); raises naming the key."""
+  for key in ("pose_flip_prob", "graph_drop_prob", "graph_distractor_prob"):
+    v = m.get(key, 0.0)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+      raise ValueError(f"config key 'model.{key}' must be a probability in [0, 1], got {v!r}")
+  for key in ("pose_noise_xy_m", "pose_noise_yaw_deg", "graph_distractor_offset_m"):
+    v = m.get(key, 0.0)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0.0:
+      raise ValueError(f"config key 'model.{key}' must be a number >= 0, got {v!r}")
+  v = m.get("motion_roi_size", 0)
+  if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+    raise ValueError(f"config key 'model.motion_roi_size' must be an int >= 0 (0: off), got {v!r}")
 
 
 # ------------------------------------------------------------------------------ loop

@@ -104,7 +104,8 @@ def test_training_outputs_shapes_and_finite_grads(step0):
   assert {k: tuple(v.shape) for k, v in out.items()} == want
   assert np.isfinite(float(loss)) and _finite(out) and _finite(grads)
   # Every sub-network receives gradient (end to end).
-  for name in ("backbone", "det_head", "actor_cnn", "local_features", "prior_net", "encoder",
+  for name in ("backbone", "det_head", "actor_cnn", "local_features", "motion_features",
+               "prior_net", "encoder",
                "decoder"):
     norm = sum(float(jnp.sum(g ** 2)) for g in jax.tree.leaves(grads["params"][name]))
     assert norm > 0, name
@@ -290,3 +291,91 @@ def test_past_velocity_in_actor_frame_is_se2_invariant():
 def test_paper_config_has_no_local_features():
   c = paper_config.get_config()
   assert c.model.local_roi_size == 0
+
+
+def _with_model(**overrides):
+  c = _config()
+  for k, v in overrides.items():
+    c.model[k] = v
+  return ilvm.build_model(c)
+
+
+def test_pose_flip_negates_targets_and_velocities():
+  """pose_flip_prob = 1 turns every training frame by pi: the targets and the velocity
+  targets in the actor frame change sign, padded actors are untouched."""
+  rng = {"latent": jax.random.PRNGKey(3)}
+  base = MODEL.apply(VARS, SCENE, rngs=rng)
+  flipped = _with_model(pose_flip_prob=1.0).apply(VARS, SCENE, rngs=rng)
+  tv = np.asarray(base["target_valid"])
+  np.testing.assert_allclose(np.asarray(flipped["target"])[tv], -np.asarray(base["target"])[tv],
+                             atol=1e-4)
+  vv = np.asarray(base["velocity_valid"])
+  assert vv.any()
+  np.testing.assert_allclose(np.asarray(flipped["velocity_target_mps"])[vv],
+                             -np.asarray(base["velocity_target_mps"])[vv], atol=1e-3)
+  np.testing.assert_array_equal(np.asarray(flipped["target"])[~VALID], 0.0)
+
+
+def test_pose_noise_targets_are_the_same_future_in_the_noisy_frame():
+  """With centre and heading noise the target is the unchanged ground-truth future expressed
+  in the perturbed frame: the frame's pose is recoverable and differs from the label."""
+  model = _with_model(pose_noise_xy_m=0.5, pose_noise_yaw_deg=10.0)
+  out = model.apply(VARS, SCENE, rngs={"latent": jax.random.PRNGKey(4)})
+  base = MODEL.apply(VARS, SCENE, rngs={"latent": jax.random.PRNGKey(4)})
+  tv = np.asarray(out["target_valid"])
+  assert not np.allclose(np.asarray(out["target"])[tv], np.asarray(base["target"])[tv], atol=1e-2)
+  # Distances between waypoints of one actor are frame-invariant.
+  d = lambda t: np.linalg.norm(np.diff(np.asarray(t), axis=-2), axis=-1)
+  both = tv[..., 1:] & tv[..., :-1]
+  np.testing.assert_allclose(d(out["target"])[both], d(base["target"])[both], atol=1e-3)
+
+
+def test_actor_set_noise_adds_distractors_outside_every_loss():
+  """graph_distractor_prob / graph_drop_prob: distractors fill padded slots of the graph but
+  carry no target, KL or velocity mask; dropped actors leave the losses; labelled actors
+  that stay keep exactly their targets (the poses are not perturbed here)."""
+  model = _with_model(graph_distractor_prob=1.0, graph_drop_prob=0.3)
+  base = MODEL.apply(VARS, SCENE, rngs={"latent": jax.random.PRNGKey(5)})
+  seen_distractor = seen_drop = False
+  for seed in range(6):
+    out = model.apply(VARS, SCENE, rngs={"latent": jax.random.PRNGKey(seed)})
+    av = np.asarray(out["actor_valid"])
+    assert not (av & ~VALID).any()                       # losses only on labelled actors
+    assert not np.asarray(out["target_valid"])[~av].any()
+    assert not np.asarray(out["velocity_valid"])[~av].any()
+    seen_drop |= bool((VALID & ~av).any())
+    # Distractors are pooled: a padded slot with non-zero prior statistics is in the graph.
+    mu = np.asarray(out["prior_mu"])
+    seen_distractor |= bool(np.abs(mu[~VALID]).sum() > 0)
+    tv = np.asarray(out["target_valid"])
+    np.testing.assert_allclose(np.asarray(out["target"])[tv], np.asarray(base["target"])[tv],
+                               atol=1e-5)
+  assert seen_distractor and seen_drop
+  np.testing.assert_array_equal(np.asarray(base["prior_mu"])[~VALID], 0.0)
+
+
+def test_motion_stream_reads_the_raw_lidar_at_the_box():
+  """With model.motion_roi_size > 0 `perceive` hands the input LiDAR to `pool`: changing
+  LiDAR cells inside an actor's motion RoI changes its features and velocity, changing cells
+  outside every motion RoI (backbone features held fixed) changes nothing."""
+  assert CFG.model.motion_roi_size > 0
+  lidar, map_ = jnp.asarray(SCENE.lidar), jnp.asarray(SCENE.map)
+  feats, _ = MODEL.apply(VARS, lidar, map_, method=ilvm.ILVM.perceive)
+  assert set(feats) == {"bev", "lidar"}
+  xy = np.zeros((B, 1, 2), np.float32)
+  yaw = np.zeros((B, 1), np.float32)
+  valid = np.ones((B, 1), bool)
+  pool = lambda f: MODEL.apply(VARS, f, xy, yaw, valid, True, method=ilvm.ILVM.pool)
+  x0, v0 = pool(feats)
+  grid = ilvm.bev_grid(CFG.data)
+  far = np.asarray(lidar).copy()
+  far[:, -2:] = 1.0 - far[:, -2:]         # the last two x-columns: 14-16 m ahead, outside
+  near = np.asarray(lidar).copy()
+  i, j = grid.shape[0] // 2, grid.shape[1] // 2
+  near[:, i - 3:i + 3, j - 1:j + 1] = 1.0 - near[:, i - 3:i + 3, j - 1:j + 1]
+  x1, v1 = pool({"bev": feats["bev"], "lidar": jnp.asarray(far)})
+  x2, v2 = pool({"bev": feats["bev"], "lidar": jnp.asarray(near)})
+  np.testing.assert_array_equal(np.asarray(x1), np.asarray(x0))
+  np.testing.assert_array_equal(np.asarray(v1), np.asarray(v0))
+  assert not np.allclose(np.asarray(x2), np.asarray(x0))
+  assert not np.allclose(np.asarray(v2), np.asarray(v0))

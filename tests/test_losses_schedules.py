@@ -249,3 +249,16 @@ def test_velocity_loss_hand_computed_and_masked():
   g = jax.grad(lambda x: losses.velocity_loss(x, t, valid))(v)
   assert bool(jnp.all(jnp.isfinite(g))) and float(jnp.abs(g[0, 2]).sum()) == 0.0
   assert float(losses.velocity_loss(v, t, jnp.zeros_like(valid))) == 0.0
+
+
+@pytest.mark.parametrize("key, value", [("pose_flip_prob", 1.5), ("graph_drop_prob", -0.1),
+                                        ("graph_distractor_prob", 2.0),
+                                        ("pose_noise_xy_m", -1.0), ("pose_noise_yaw_deg", -2.0),
+                                        ("motion_roi_size", -3)])
+def test_model_noise_keys_are_validated(key, value):
+  from ilvm_jax import train_lib
+  c = default_config.get_config()
+  train_lib.validate_train_config(c)           # the defaults are valid
+  c.model[key] = value
+  with pytest.raises(ValueError, match=f"model.{key}"):
+    train_lib.validate_train_config(c)

@@ -30,6 +30,7 @@ from ilvm_jax.geometry import BevGrid
 from ilvm_jax.model import backbone as backbone_lib
 from ilvm_jax.model.detection import DetectionHead
 from ilvm_jax.model.latent import Decoder, Encoder, Prior, ego_to_actor, sample_diag_gaussian
+from ilvm_jax.model.motion import MotionFeatures
 from ilvm_jax.model.roi import ActorCNN, LocalFeatures, rotated_roi_align
 
 
@@ -66,6 +67,8 @@ class ILVM(nn.Module):
                               int(m.groups))
     if int(m.get("local_roi_size", 0)) > 0:
       self.local_features = LocalFeatures(int(m.actor_feature_dim))
+    if int(m.get("motion_roi_size", 0)) > 0:
+      self.motion_features = MotionFeatures(int(m.actor_feature_dim))
     self.prior_net = Prior(m)
     self.encoder = Encoder(m)
     self.decoder = Decoder(m, int(self.data_config.num_future))
@@ -91,19 +94,35 @@ class ILVM(nn.Module):
   def actor_features_and_velocity(self, lidar, map, xy_m, yaw_rad, valid):  # noqa: A002
     """`actor_features` plus the velocities read by the local features: (x, velocity_mps
     (B, N, 2) in each actor's frame or None without local features, det)."""
-    feats = self.backbone(jnp.asarray(lidar, jnp.float32), jnp.asarray(map, jnp.float32))
-    det = self.det_head(feats)
+    feats, det = self.perceive(lidar, map)
     x, v = self.pool(feats, xy_m, yaw_rad, valid, return_velocity=True)
     return x, v, det
+
+  def perceive(self, lidar, map):  # noqa: A002
+    """Backbone and detection head: (feats, (det_logits, det_box_params)).
+
+    feats is what `pool` reads: the backbone features (B, fx, fy, F), or with the motion
+    stream (model.motion_roi_size > 0) the dict {'bev': those, 'lidar': the input LiDAR}.
+    """
+    lidar = jnp.asarray(lidar, jnp.float32)
+    bev = self.backbone(lidar, jnp.asarray(map, jnp.float32))
+    det = self.det_head(bev)
+    if int(self.model_config.get("motion_roi_size", 0)) > 0:
+      return {"bev": bev, "lidar": lidar}, det
+    return bev, det
 
   def pool(self, feats, xy_m, yaw_rad, valid, return_velocity: bool = False):
     """Actor features from backbone features at given boxes.
 
     x_n = ActorCNN(RRoI(feats, box_n))            (paper: 80 x 80 m context region)
         + LocalFeatures(RRoI_local(feats, box_n))  (only if model.local_roi_size > 0)
+        + MotionFeatures(RRoI_motion(lidar, box_n)) (only if model.motion_roi_size > 0)
+
+    The velocity estimate is the motion stream's when it is on, else the local features'.
 
     Args:
-      feats: (B, fx, fy, F) on `feature_grid()`. xy_m (B, N, 2), yaw_rad (B, N): boxes
+      feats: (B, fx, fy, F) on `feature_grid()` (or `perceive`'s dict with the input
+        LiDAR for the motion stream). xy_m (B, N, 2), yaw_rad (B, N): boxes
         (ego frame); valid (B, N) bool.
       return_velocity: also return the local features' velocity estimate.
     Returns:
@@ -112,6 +131,9 @@ class ILVM(nn.Module):
     """
     m = self.model_config
     grid = self.feature_grid()
+    lidar = None
+    if isinstance(feats, dict):
+      feats, lidar = feats["bev"], feats["lidar"]
     roi = rotated_roi_align(feats, grid, xy_m, yaw_rad, valid=valid,
                             behind_m=float(m.roi_behind_m), ahead_m=float(m.roi_ahead_m),
                             side_m=float(m.roi_side_m), size=int(m.roi_size))
@@ -127,6 +149,14 @@ class ILVM(nn.Module):
                                 side_m=float(m.local_roi_side_m), size=int(m.local_roi_size))
       x_local, v = self.local_features(local)
       x = x + x_local
+    if lidar is not None:
+      raw = rotated_roi_align(jax.lax.stop_gradient(lidar), bev_grid(self.data_config), xy_m,
+                              yaw_rad, valid=valid, behind_m=float(m.motion_roi_behind_m),
+                              ahead_m=float(m.motion_roi_ahead_m),
+                              side_m=float(m.motion_roi_side_m), size=int(m.motion_roi_size))
+      x_motion, v = self.motion_features(raw)   # the supervised velocity is the motion one
+      x = x + x_motion
+    if v is not None:
       v = jnp.where(valid[..., None], v, 0.0)
     x = jnp.where(valid[..., None], x, 0.0)
     return (x, v) if return_velocity else x
@@ -170,23 +200,103 @@ class ILVM(nn.Module):
     # Padding may hold anything: sanitise poses before any arithmetic.
     xy = jnp.where(valid[..., None], jnp.asarray(a.xy_m, jnp.float32), 0.0)
     yaw = jnp.where(valid, jnp.asarray(a.yaw_rad, jnp.float32), 0.0)
+    xy, yaw = self._perturb_poses(xy, yaw, valid)
+    xy, yaw, graph_valid, valid = self._perturb_actor_set(xy, yaw, valid)
     x, vel, (logits, box) = self.actor_features_and_velocity(scene.lidar, scene.map, xy, yaw,
-                                                             valid)
+                                                             graph_valid)
     target_valid = jnp.asarray(a.future_valid, bool) & valid[..., None]
     fut = jnp.where(target_valid[..., None], jnp.asarray(a.future_xy_m, jnp.float32), 0.0)
     target = jnp.where(target_valid[..., None], ego_to_actor(fut, xy, yaw), 0.0)
-    prior_mu, prior_sigma = self.prior(x, xy, yaw, valid)
-    post_mu, post_sigma = self.encode(x, target, target_valid, xy, yaw, valid)
+    prior_mu, prior_sigma = self.prior(x, xy, yaw, graph_valid)
+    post_mu, post_sigma = self.encode(x, target, target_valid, xy, yaw, graph_valid)
     z = sample_diag_gaussian(self.make_rng("latent"), post_mu, post_sigma)
-    traj = self.decode(x, z, xy, yaw, valid)
+    traj = self.decode(x, z, xy, yaw, graph_valid)
     out = {"det_logits": logits, "det_box_params": box, "traj": traj, "target": target,
            "target_valid": target_valid, "prior_mu": prior_mu, "prior_sigma": prior_sigma,
            "post_mu": post_mu, "post_sigma": post_sigma, "actor_valid": valid}
     if vel is not None:
-      v_target, v_valid = past_velocity(a, _past_dt_s(self.data_config))
+      v_target, v_valid = past_velocity(a, _past_dt_s(self.data_config), yaw_rad=yaw)
       out.update(velocity_mps=vel, velocity_target_mps=v_target,
                  velocity_valid=v_valid & valid)
     return out
+
+
+  def _perturb_poses(self, xy, yaw, valid):
+    """Training-time pose noise: the boxes the forecasting path pools at (and whose frame
+    the targets are expressed in) are the ground-truth boxes perturbed like detections.
+
+    The paper trains forecasting on ground-truth boxes and evaluates on detections; a CPU-sized
+    detector's boxes are off by a fraction of a metre and a few degrees, and sometimes point
+    backwards (a parked car's heading is ambiguous in LiDAR). Without noise the decoder only
+    ever sees perfectly centred, forward-facing frames. Config (model.*; 0 turns each off):
+    pose_noise_xy_m (std of a Gaussian centre offset, metres), pose_noise_yaw_deg (std of a
+    heading offset, degrees), pose_flip_prob (probability of a 180 degree heading flip).
+    Uses the 'latent' rng stream. xy (B, N, 2), yaw (B, N) -> perturbed (xy, yaw), padded
+    actors untouched.
+    """
+    m = self.model_config
+    s_xy = float(m.get("pose_noise_xy_m", 0.0))
+    s_yaw = math.radians(float(m.get("pose_noise_yaw_deg", 0.0)))
+    p_flip = float(m.get("pose_flip_prob", 0.0))
+    if s_xy <= 0 and s_yaw <= 0 and p_flip <= 0:
+      return xy, yaw
+    k_xy, k_yaw, k_flip = jax.random.split(self.make_rng("latent"), 3)
+    d_xy = s_xy * jax.random.normal(k_xy, xy.shape, xy.dtype)
+    d_yaw = s_yaw * jax.random.normal(k_yaw, yaw.shape, yaw.dtype)
+    d_yaw = d_yaw + jnp.where(jax.random.bernoulli(k_flip, p_flip, yaw.shape), jnp.pi, 0.0)
+    new_yaw = jnp.arctan2(jnp.sin(yaw + d_yaw), jnp.cos(yaw + d_yaw))
+    return (jnp.where(valid[..., None], xy + d_xy, xy), jnp.where(valid, new_yaw, yaw))
+
+
+  def _perturb_actor_set(self, xy, yaw, valid):
+    """Training-time actor-set noise: the graph the forecasting path runs on drops some
+    labelled actors (missed detections) and adds distractor boxes (false positives).
+
+    Measured on the default model without it (docs/results.md): an actor's forecast moved by
+    metres when far-away actors were removed from or added to the scene graph, and a weak
+    detector at the 90%-recall threshold fills the graph with false positives. Trained on
+    clean label sets only, the SIM never sees either. Config (model.*; 0 turns each off):
+    * graph_drop_prob: each labelled actor leaves the graph (and the losses) with this
+      probability.
+    * graph_distractor_prob: the maximum probability that a free (padded) slot holds a
+      distractor; per scene the probability is drawn uniformly in [0, max], so training sees
+      clean and crowded graphs. Half the distractors are labelled boxes moved by a Gaussian
+      offset (std graph_distractor_offset_m) with a random heading (duplicates and offset
+      detections), half are uniform over the BEV region with a random heading.
+    Distractors get features pooled at their boxes, send and receive messages, and are never
+    in a loss (no target, no KL, no velocity). Uses the 'latent' rng stream.
+
+    Args: xy (B, N, 2), yaw (B, N), valid (B, N) bool (labelled actors).
+    Returns: (xy, yaw, graph_valid, loss_valid), all (B, N[, 2]).
+    """
+    m = self.model_config
+    p_drop = float(m.get("graph_drop_prob", 0.0))
+    p_add = float(m.get("graph_distractor_prob", 0.0))
+    if p_drop <= 0 and p_add <= 0:
+      return xy, yaw, valid, valid
+    k = jax.random.split(self.make_rng("latent"), 7)
+    loss_valid = valid & ~jax.random.bernoulli(k[0], p_drop, valid.shape)
+    if p_add <= 0:
+      return xy, yaw, loss_valid, loss_valid
+    b, n = valid.shape
+    rate = p_add * jax.random.uniform(k[1], (b, 1))
+    add = ~valid & jax.random.bernoulli(k[2], jnp.broadcast_to(rate, (b, n)))
+    d = self.data_config
+    half = jnp.asarray([float(d.length_m) / 2, float(d.width_m) / 2], xy.dtype)
+    uniform_xy = jax.random.uniform(k[3], xy.shape, xy.dtype, -1.0, 1.0) * half
+    # Near-duplicates: offset copies of a random labelled actor of the same scene.
+    logits = jnp.where(valid, 0.0, -jnp.inf)
+    src = jax.random.categorical(k[4], logits[:, None, :], axis=-1, shape=(b, n))   # (B, N)
+    src_xy = jnp.take_along_axis(xy, src[..., None], axis=1)
+    near_xy = src_xy + float(m.get("graph_distractor_offset_m", 3.0)) * jax.random.normal(
+        k[5], xy.shape, xy.dtype)
+    has_any = jnp.any(valid, axis=-1, keepdims=True)
+    use_near = has_any & (jnp.arange(n) % 2 == 0)[None]
+    new_xy = jnp.clip(jnp.where(use_near[..., None], near_xy, uniform_xy), -half, half)
+    new_yaw = jax.random.uniform(k[6], yaw.shape, yaw.dtype, -jnp.pi, jnp.pi)
+    xy = jnp.where(add[..., None], new_xy, xy)
+    yaw = jnp.where(add, new_yaw, yaw)
+    return xy, yaw, loss_valid | add, loss_valid
 
 
 def _past_dt_s(data_config) -> float:
@@ -195,12 +305,14 @@ def _past_dt_s(data_config) -> float:
   return float(sim.get("step_s", 0.1)) if sim is not None else 0.1
 
 
-def past_velocity(actors, past_dt_s: float):
+def past_velocity(actors, past_dt_s: float, yaw_rad=None):
   """Velocity of the labelled past at t, in each actor's frame: (past[-1] - past[-2]) / dt.
 
   Args:
     actors: batched `Actors` (past_xy_m (B, N, P, 2) in the ego frame, past_valid, yaw_rad).
     past_dt_s: spacing of the past samples (data.sim.step_s, 0.1 s).
+    yaw_rad: (B, N) headings of the frames to express it in (default actors.yaw_rad; the
+      perturbed training poses, see `ILVM._perturb_poses`).
   Returns:
     (velocity (B, N, 2) m/s, 0 where invalid; valid (B, N): both samples labelled).
   """
@@ -208,7 +320,8 @@ def past_velocity(actors, past_dt_s: float):
   ok = pv[..., -1] & pv[..., -2]
   p = jnp.where(pv[..., None], jnp.asarray(actors.past_xy_m, jnp.float32), 0.0)
   v_ego = jnp.where(ok[..., None], (p[..., -1, :] - p[..., -2, :]) / past_dt_s, 0.0)
-  yaw = jnp.where(ok, jnp.asarray(actors.yaw_rad, jnp.float32), 0.0)
+  yaw = jnp.asarray(actors.yaw_rad if yaw_rad is None else yaw_rad, jnp.float32)
+  yaw = jnp.where(ok, yaw, 0.0)
   c, s = jnp.cos(yaw), jnp.sin(yaw)
   v = jnp.stack([c * v_ego[..., 0] + s * v_ego[..., 1], -s * v_ego[..., 0] + c * v_ego[..., 1]], -1)
   return v, ok
