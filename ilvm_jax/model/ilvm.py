@@ -5,7 +5,8 @@
     x, boxes --Prior--> p(Z|X);  x, Y_gt, boxes --Encoder--> q(Z|X,Y)   (training only)
     x, Z, boxes --Decoder (deterministic)--> Y (B, N, T, 2) waypoints in each actor's frame
 
-Training (`ILVM.__call__`) pools actor features at the GROUND-TRUTH boxes and decodes one
+Training (`ILVM.__call__`) pools actor features at the GROUND-TRUTH boxes (optionally
+perturbed like detections: `_perturb_poses`, `_perturb_actor_set`) and decodes one
 posterior latent per scene drawn with the 'latent' rng stream; inference pools them at
 detected boxes (`ILVM.actor_features` with detection poses) and draws S scene samples from
 the prior with `sample_scenes`, which starts from the actor features, so perception runs
