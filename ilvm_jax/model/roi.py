@@ -215,7 +215,9 @@ class LocalFeatures(nn.Module):
   and the velocity target (the detector-style auxiliary task of joint perception and
   prediction models such as FaF / IntentNet) makes the backbone read the motion out of the
   sweeps within a CPU-sized training run. `configs/paper.py` turns it off
-  (`local_roi_size = 0`).
+  (`local_roi_size = 0`). With the motion stream on (`model.motion_roi_size > 0`, the
+  default; `ilvm_jax/model/motion.py`) the supervised velocity is the motion stream's, read
+  from the raw sweeps, and this v is an unsupervised bottleneck of the local features.
 
   Gradient share (`model.local_grad_scale`, default 0.1, applied in `ILVM.pool`): the
   backbone receives only this fraction of the gradient that flows through the local RoI
