@@ -348,7 +348,8 @@ def _scalars(metrics: dict) -> dict:
 
 def evaluate_split(model, config, params, data_dir: str, split: str, mesh: Mesh,
                    beta: float) -> dict:
-  """Mean loss terms over the batches of a split (posterior latents, fixed key).
+  """Mean loss terms over the batches of a split (posterior latents, fixed key), with the
+  training-time pose / actor-set noise of the model off (`ilvm.without_training_noise`).
 
   ceil(#scenes / train.batch_size) batches of equal weight (the last one is completed with
   scenes from the start of the split, so every scene is seen), at most train.val_batches
@@ -367,6 +368,9 @@ def evaluate_split(model, config, params, data_dir: str, split: str, mesh: Mesh,
   limit = int(config.train.get("val_batches", -1))
   if limit >= 0:
     n = min(n, limit)
+  from ilvm_jax.model import ilvm as ilvm_lib
+  if isinstance(model, ilvm_lib.ILVM):   # validation on the clean scene (no training noise)
+    model = ilvm_lib.without_training_noise(model)
   eval_step = make_eval_step(model, config)
   key = jax.random.PRNGKey(int(config.seed) + 1)
   sums: dict[str, float] = {}

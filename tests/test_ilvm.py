@@ -379,3 +379,15 @@ def test_motion_stream_reads_the_raw_lidar_at_the_box():
   np.testing.assert_array_equal(np.asarray(v1), np.asarray(v0))
   assert not np.allclose(np.asarray(x2), np.asarray(x0))
   assert not np.allclose(np.asarray(v2), np.asarray(v0))
+
+
+def test_without_training_noise_is_the_clean_forward_pass():
+  noisy = _with_model(pose_noise_xy_m=0.5, pose_noise_yaw_deg=10.0, graph_drop_prob=0.5,
+                      graph_distractor_prob=1.0)
+  rng = {"latent": jax.random.PRNGKey(7)}
+  clean = ilvm.without_training_noise(noisy).apply(VARS, SCENE, rngs=rng)
+  base = MODEL.apply(VARS, SCENE, rngs=rng)
+  a = noisy.apply(VARS, SCENE, rngs=rng)          # the original is left noisy
+  assert noisy.model_config.graph_drop_prob == 0.5
+  np.testing.assert_allclose(np.asarray(clean["traj"]), np.asarray(base["traj"]), atol=1e-6)
+  assert not np.allclose(np.asarray(a["target"]), np.asarray(base["target"]), atol=1e-3)

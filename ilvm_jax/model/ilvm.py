@@ -328,6 +328,20 @@ def past_velocity(actors, past_dt_s: float, yaw_rad=None):
   return v, ok
 
 
+TRAINING_NOISE_KEYS = ("pose_noise_xy_m", "pose_noise_yaw_deg", "pose_flip_prob",
+                       "graph_drop_prob", "graph_distractor_prob")
+
+
+def without_training_noise(model: ILVM) -> ILVM:
+  """The same model (same parameters) with the training-time pose and actor-set noise off:
+  validation losses are measured on the clean labelled scene (`train_lib.evaluate_split`)."""
+  m = ml_collections.ConfigDict(model.model_config.to_dict())  # a copy: never edit in place
+  for key in TRAINING_NOISE_KEYS:
+    if key in m:
+      m[key] = 0.0
+  return ILVM(m, model.data_config)
+
+
 def build_model(config) -> ILVM:
   """ILVM from a full config (`config.model`, `config.data`)."""
   return ILVM(config.model, config.data)
