@@ -356,6 +356,7 @@ def evaluate_split(model, config, params, data_dir: str, split: str, mesh: Mesh,
   (-1: all). Returns {} when the split has no scene.
   """
   from ilvm_jax.data import loader
+  from ilvm_jax.model import ilvm as ilvm_lib
   from ilvm_jax.types import ValidationError
   try:
     paths = loader.scenes_for_split(data_dir, split, config.data)
@@ -368,7 +369,6 @@ def evaluate_split(model, config, params, data_dir: str, split: str, mesh: Mesh,
   limit = int(config.train.get("val_batches", -1))
   if limit >= 0:
     n = min(n, limit)
-  from ilvm_jax.model import ilvm as ilvm_lib
   if isinstance(model, ilvm_lib.ILVM):   # validation on the clean scene (no training noise)
     model = ilvm_lib.without_training_noise(model)
   eval_step = make_eval_step(model, config)

@@ -318,7 +318,7 @@ def test_pose_flip_negates_targets_and_velocities():
 
 def test_pose_noise_targets_are_the_same_future_in_the_noisy_frame():
   """With centre and heading noise the target is the unchanged ground-truth future expressed
-  in the perturbed frame: the frame's pose is recoverable and differs from the label."""
+  in the perturbed frame: it differs from the clean target, distances along it do not."""
   model = _with_model(pose_noise_xy_m=0.5, pose_noise_yaw_deg=10.0)
   out = model.apply(VARS, SCENE, rngs={"latent": jax.random.PRNGKey(4)})
   base = MODEL.apply(VARS, SCENE, rngs={"latent": jax.random.PRNGKey(4)})

@@ -93,8 +93,8 @@ class ILVM(nn.Module):
     return x, det
 
   def actor_features_and_velocity(self, lidar, map, xy_m, yaw_rad, valid):  # noqa: A002
-    """`actor_features` plus the velocities read by the local features: (x, velocity_mps
-    (B, N, 2) in each actor's frame or None without local features, det)."""
+    """`actor_features` plus the velocity estimate of `pool` (motion stream, else local
+    features): (x, velocity_mps (B, N, 2) in each actor's frame or None without either, det)."""
     feats, det = self.perceive(lidar, map)
     x, v = self.pool(feats, xy_m, yaw_rad, valid, return_velocity=True)
     return x, v, det
@@ -125,10 +125,11 @@ class ILVM(nn.Module):
       feats: (B, fx, fy, F) on `feature_grid()` (or `perceive`'s dict with the input
         LiDAR for the motion stream). xy_m (B, N, 2), yaw_rad (B, N): boxes
         (ego frame); valid (B, N) bool.
-      return_velocity: also return the local features' velocity estimate.
+      return_velocity: also return the velocity estimate (motion stream, else local features).
     Returns:
       (B, N, actor_feature_dim), 0 for padded actors; with return_velocity a pair
-      (x, velocity_mps (B, N, 2) in each actor's frame, or None without local features).
+      (x, velocity_mps (B, N, 2) in each actor's frame, or None without local or motion
+      features).
     """
     m = self.model_config
     grid = self.feature_grid()
@@ -221,7 +222,6 @@ class ILVM(nn.Module):
                  velocity_valid=v_valid & valid)
     return out
 
-
   def _perturb_poses(self, xy, yaw, valid):
     """Training-time pose noise: the boxes the forecasting path pools at (and whose frame
     the targets are expressed in) are the ground-truth boxes perturbed like detections.
@@ -247,7 +247,6 @@ class ILVM(nn.Module):
     d_yaw = d_yaw + jnp.where(jax.random.bernoulli(k_flip, p_flip, yaw.shape), jnp.pi, 0.0)
     new_yaw = jnp.arctan2(jnp.sin(yaw + d_yaw), jnp.cos(yaw + d_yaw))
     return (jnp.where(valid[..., None], xy + d_xy, xy), jnp.where(valid, new_yaw, yaw))
-
 
   def _perturb_actor_set(self, xy, yaw, valid):
     """Training-time actor-set noise: the graph the forecasting path runs on drops some
