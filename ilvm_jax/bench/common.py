@@ -66,3 +66,56 @@ def matmul_peak_gflops(n: int = 2048, iters: int = 10) -> float:
 def peak_rss_gib() -> float:
   """Peak resident memory of this process so far, GiB (ru_maxrss is KiB on Linux)."""
   return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+
+
+def _sub_jaxprs(eqn):
+  """(closed or open jaxpr, multiplicity) of every sub-program of one jaxpr equation: a
+  scan's body counts `length` times, a while loop's body and cond once (trip count unknown),
+  cond branches by their maximum (handled by the caller), anything else (pjit, custom_jvp /
+  custom_vjp calls, remat) once."""
+  out = []
+  for name, value in eqn.params.items():
+    vals = value if isinstance(value, (tuple, list)) else (value,)
+    for v in vals:
+      jaxpr = getattr(v, "jaxpr", None)
+      if jaxpr is None and hasattr(v, "eqns"):
+        jaxpr = v
+      if jaxpr is None or not hasattr(jaxpr, "eqns"):
+        continue
+      mult = int(eqn.params.get("length", 1)) if eqn.primitive.name == "scan" else 1
+      out.append((name, jaxpr, mult))
+  return out
+
+
+def _jaxpr_flops(jaxpr) -> float:
+  total = 0.0
+  for eqn in jaxpr.eqns:
+    prim = eqn.primitive.name
+    if prim == "dot_general":
+      (lc, _), _ = eqn.params["dimension_numbers"]
+      lhs = eqn.invars[0].aval.shape
+      k = int(np.prod([lhs[d] for d in lc])) if lc else 1
+      total += 2.0 * float(np.prod(eqn.outvars[0].aval.shape)) * k
+    elif prim == "conv_general_dilated":
+      rhs = eqn.invars[1].aval.shape
+      dn = eqn.params["dimension_numbers"]
+      out_ch = rhs[dn.rhs_spec[0]]
+      per_out = float(np.prod(rhs)) / out_ch   # kernel window x in_ch / groups
+      total += 2.0 * float(np.prod(eqn.outvars[0].aval.shape)) * per_out
+    elif prim == "cond":
+      total += max(_jaxpr_flops(b.jaxpr) for b in eqn.params["branches"])
+    else:
+      for _, sub, mult in _sub_jaxprs(eqn):
+        total += mult * _jaxpr_flops(sub)
+  return total
+
+
+def matmul_flops(fn, *args) -> float:
+  """Matmul and convolution FLOPs of one call of `fn(*args)`, counted on its jaxpr.
+
+  Counts 2 x (output elements) x (contraction size) for every dot_general and convolution,
+  with scan bodies multiplied by their length (so sequential auto-regressive rollouts and
+  `lax.map` chunking are counted in full, which XLA's `cost_analysis` does not: it counts a
+  loop body once); elementwise work is left out. While-loop bodies count once.
+  """
+  return _jaxpr_flops(jax.make_jaxpr(fn)(*args).jaxpr)

@@ -17,6 +17,13 @@ the start and at the end; the larger is reported). The last line is one JSON obj
 (ilvm_s50_s, esp_s50_s, social_lstm_s50_s, speedup = esp / ilvm at S = 50, ...). The paper
 claims ILVM samples much faster than auto-regressive models; whatever is measured is
 reported as is (`meets_10x`).
+
+Also printed: the matmul / convolution FLOPs of each S = 50 call, counted on its jaxpr
+(`bench.common.matmul_flops`: scan bodies times their length, so the T sequential steps
+count in full), and the rate each achieves. On a throughput-bound CPU a sampler's time
+follows its arithmetic, not its sequential depth: the ratio of FLOPs bounds the speedup
+parallel decoding can show there. The latency advantage of one parallel pass over T
+dependent steps is an accelerator effect (kernel launches and synchronisation per step).
 """
 from __future__ import annotations
 
@@ -27,6 +34,7 @@ import statistics
 import jax
 import jax.numpy as jnp
 
+from ilvm_jax.bench.common import matmul_flops
 from ilvm_jax.bench.sampling import _scene, _times, matmul_gflops
 
 HEADS = ("ilvm", "esp", "social_lstm")
@@ -64,6 +72,7 @@ def main(argv=None) -> None:
   scene = tuple(a[None] for a in _scene(args.actors, args.budget, int(m.actor_feature_dim)))
   key = jax.random.PRNGKey(2)
   results: dict[str, dict[int, float]] = {}
+  flops: dict[str, float] = {}
   for name in HEADS:
     head = make_head(name, m, t)
     params = _init(head, scene, t)
@@ -73,6 +82,8 @@ def main(argv=None) -> None:
       y = fn(params, key)
       assert y.shape == (s, 1, args.budget, t, 2) and bool(jnp.all(jnp.isfinite(y))), name
       results[name][s] = statistics.median(_times(lambda: fn(params, key), args.repeats))
+      if s == 50:
+        flops[name] = matmul_flops(fn, params, key)
   peak_end = matmul_gflops()
   peak = max(peak_start, peak_end)
 
@@ -81,10 +92,19 @@ def main(argv=None) -> None:
     print(f"{name:>12} " + " ".join(f"{results[name][s]:>10.5f}" for s in samples))
   ilvm, esp, lstm = (results[n][50] for n in HEADS)
   print(f"\nS = 50: esp / ilvm = {esp / ilvm:.2f}x, social_lstm / ilvm = {lstm / ilvm:.2f}x")
+  print("S = 50 matmul FLOPs per call (jaxpr count, scans x length) and achieved rate:")
+  for name in HEADS:
+    rate = flops[name] / results[name][50] / 1e9
+    print(f"{name:>12} {flops[name] / 1e6:10.1f} MFLOP  {rate:7.1f} GFLOP/s  "
+          f"{rate / peak:.3f} of peak")
+  print(f"ILVM does {flops['ilvm'] / flops['esp']:.1f}x the matmul FLOPs of ESP: at equal "
+        f"FLOP rates it would be {flops['esp'] / flops['ilvm']:.2f}x as fast")
   print(f"matmul 2048^2 f32 at the end: {peak_end:.1f} GFLOP/s (the machine may be shared)")
   out = {"ilvm_s50_s": round(ilvm, 6), "esp_s50_s": round(esp, 6),
          "social_lstm_s50_s": round(lstm, 6), "speedup": round(esp / ilvm, 3),
          "speedup_social_lstm": round(lstm / ilvm, 3), "meets_10x": bool(esp / ilvm >= 10.0),
+         "matmul_mflop_s50": {n: round(f / 1e6, 2) for n, f in flops.items()},
+         "flop_ratio_ilvm_over_esp": round(flops["ilvm"] / flops["esp"], 3),
          "matmul_gflops": round(peak, 1), "matmul_gflops_start": round(peak_start, 1),
          "matmul_gflops_end": round(peak_end, 1), "device": str(jax.devices()[0]),
          "num_valid": args.actors, "budget": args.budget, "repeats": args.repeats,
