@@ -79,6 +79,8 @@ def get_config() -> ml_collections.ConfigDict:
   m.pose_noise_xy_m = 0.3      # training-time noise on the forecasting poses (ILVM._perturb_poses)
   m.pose_noise_yaw_deg = 5.0
   m.pose_flip_prob = 0.0
+  m.motion_aug_drop = 0.0      # training-time motion RoI augmentation (ILVM._augment_motion_roi)
+  m.motion_aug_mirror = 0.0
   m.graph_drop_prob = 0.2      # training-time actor-set noise (ILVM._perturb_actor_set)
   m.graph_distractor_prob = 1.0
   m.graph_distractor_offset_m = 3.0
@@ -106,7 +108,7 @@ def get_config() -> ml_collections.ConfigDict:
   # ---------------------------------------------------------------- train
   t = c.train = ml_collections.ConfigDict()
   t.batch_size = 2
-  t.num_steps = 1600           # sized so plain `python train.py` fits in 30 min on 2 cores
+  t.num_steps = 2000           # sized so plain `python train.py` fits in 30 min on 2 cores
   t.learning_rate = 1e-3       # peak of the schedule (schedules.warmup_cosine_lr)
   t.lr_warmup_steps = 50
   t.lr_decay_steps = -1        # cosine decay ends here; -1: train.num_steps; 0: constant rate

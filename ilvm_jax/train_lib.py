@@ -326,7 +326,8 @@ def validate_train_config(config) -> None:
 def validate_model_noise_config(m) -> None:
   """The motion stream and training-time perturbation keys of `config.model`
   (ILVM._perturb_poses / _perturb_actor_set, model/motion.py); raises naming the key."""
-  for key in ("pose_flip_prob", "graph_drop_prob", "graph_distractor_prob"):
+  for key in ("pose_flip_prob", "graph_drop_prob", "graph_distractor_prob", "motion_aug_drop",
+              "motion_aug_mirror"):
     v = m.get(key, 0.0)
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
       raise ValueError(f"config key 'model.{key}' must be a probability in [0, 1], got {v!r}")

@@ -14,6 +14,7 @@ from configs import test as test_config
 from ilvm_jax.data import hdmap
 from ilvm_jax.data import lidar as lidar_lib
 from ilvm_jax.model import ilvm, latent
+from ilvm_jax.model.roi import rotated_roi_align
 from ilvm_jax.types import Actors, Ego, Scene
 
 B, N = 2, 5
@@ -381,9 +382,53 @@ def test_motion_stream_reads_the_raw_lidar_at_the_box():
   assert not np.allclose(np.asarray(v2), np.asarray(v0))
 
 
+def _motion_roi(model, lidar, xy, yaw, valid):
+  m = model.model_config
+  return rotated_roi_align(jnp.asarray(lidar), ilvm.bev_grid(CFG.data), xy, yaw, valid=valid,
+                           behind_m=m.motion_roi_behind_m, ahead_m=m.motion_roi_ahead_m,
+                           side_m=m.motion_roi_side_m, size=m.motion_roi_size)
+
+
+def test_motion_roi_augmentation():
+  """motion_aug_mirror = 1 mirrors every RoI across the heading axis, motion_aug_drop = 1
+  zeroes every cell, both 0 leave the RoI as it is; padded actors stay 0."""
+  raw = _motion_roi(MODEL, SCENE.lidar, SCENE.actors.xy_m, SCENE.actors.yaw_rad, VALID)
+  rng = {"latent": jax.random.PRNGKey(5)}
+  aug = lambda model: model.apply(VARS, raw, method=ilvm.ILVM._augment_motion_roi, rngs=rng)
+  same, none = aug(_with_model(motion_aug_drop=0.0, motion_aug_mirror=0.0))
+  assert none is None
+  np.testing.assert_array_equal(np.asarray(same), np.asarray(raw))
+  flipped, mirror = aug(_with_model(motion_aug_drop=0.0, motion_aug_mirror=1.0))
+  assert bool(jnp.all(mirror))
+  np.testing.assert_array_equal(np.asarray(flipped), np.asarray(raw)[..., ::-1, :])
+  dropped, _ = aug(_with_model(motion_aug_drop=1.0, motion_aug_mirror=0.0))
+  assert float(jnp.abs(dropped).sum()) == 0.0
+  half, _ = aug(_with_model(motion_aug_drop=0.5, motion_aug_mirror=0.0))
+  cells = np.asarray(jnp.any(raw != 0, -1))
+  kept = np.asarray(jnp.any(half != 0, -1))[cells]
+  assert 0.3 < kept.mean() < 0.7
+
+
+def test_mirrored_motion_roi_velocity_is_mirrored_back():
+  """Training with motion_aug_mirror = 1: the supervised velocity is the stream's velocity
+  on the mirrored RoI with its lateral component negated (the mirrored world's velocity in
+  the actor's frame)."""
+  model = _with_model(motion_aug_drop=0.0, motion_aug_mirror=1.0)
+  xy, yaw = jnp.asarray(SCENE.actors.xy_m), jnp.asarray(SCENE.actors.yaw_rad)
+  valid = jnp.asarray(VALID)
+  lidar, map_ = jnp.asarray(SCENE.lidar), jnp.asarray(SCENE.map)
+  feats, _ = model.apply(VARS, lidar, map_, method=ilvm.ILVM.perceive)
+  rng = {"latent": jax.random.PRNGKey(2)}
+  _, v = model.apply(VARS, feats, xy, yaw, valid, True, True, method=ilvm.ILVM.pool, rngs=rng)
+  raw = _motion_roi(model, lidar, xy, yaw, valid)
+  _, v_flip = model.apply(VARS, raw[..., ::-1, :], method=lambda m, r: m.motion_features(r))
+  want = np.where(VALID[..., None], np.asarray(v_flip) * np.array([1.0, -1.0]), 0.0)
+  np.testing.assert_allclose(np.asarray(v), want, rtol=1e-5, atol=1e-5)
+
+
 def test_without_training_noise_is_the_clean_forward_pass():
   noisy = _with_model(pose_noise_xy_m=0.5, pose_noise_yaw_deg=10.0, graph_drop_prob=0.5,
-                      graph_distractor_prob=1.0)
+                      graph_distractor_prob=1.0, motion_aug_drop=0.3, motion_aug_mirror=0.5)
   rng = {"latent": jax.random.PRNGKey(7)}
   clean = ilvm.without_training_noise(noisy).apply(VARS, SCENE, rngs=rng)
   base = MODEL.apply(VARS, SCENE, rngs=rng)

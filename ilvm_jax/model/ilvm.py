@@ -92,11 +92,13 @@ class ILVM(nn.Module):
     x, _, det = self.actor_features_and_velocity(lidar, map, xy_m, yaw_rad, valid)
     return x, det
 
-  def actor_features_and_velocity(self, lidar, map, xy_m, yaw_rad, valid):  # noqa: A002
+  def actor_features_and_velocity(self, lidar, map, xy_m, yaw_rad, valid,  # noqa: A002
+                                  augment: bool = False):
     """`actor_features` plus the velocity estimate of `pool` (motion stream, else local
-    features): (x, velocity_mps (B, N, 2) in each actor's frame or None without either, det)."""
+    features): (x, velocity_mps (B, N, 2) in each actor's frame or None without either, det).
+    augment: the training-time motion RoI augmentation of `pool`."""
     feats, det = self.perceive(lidar, map)
-    x, v = self.pool(feats, xy_m, yaw_rad, valid, return_velocity=True)
+    x, v = self.pool(feats, xy_m, yaw_rad, valid, return_velocity=True, augment=augment)
     return x, v, det
 
   def perceive(self, lidar, map):  # noqa: A002
@@ -112,7 +114,8 @@ class ILVM(nn.Module):
       return {"bev": bev, "lidar": lidar}, det
     return bev, det
 
-  def pool(self, feats, xy_m, yaw_rad, valid, return_velocity: bool = False):
+  def pool(self, feats, xy_m, yaw_rad, valid, return_velocity: bool = False,
+           augment: bool = False):
     """Actor features from backbone features at given boxes.
 
     x_n = ActorCNN(RRoI(feats, box_n))            (paper: 80 x 80 m context region)
@@ -126,6 +129,8 @@ class ILVM(nn.Module):
         LiDAR for the motion stream). xy_m (B, N, 2), yaw_rad (B, N): boxes
         (ego frame); valid (B, N) bool.
       return_velocity: also return the velocity estimate (motion stream, else local features).
+      augment: training only (`__call__`): the motion RoI augmentation of
+        `_augment_motion_roi` (needs the 'latent' rng stream).
     Returns:
       (B, N, actor_feature_dim), 0 for padded actors; with return_velocity a pair
       (x, velocity_mps (B, N, 2) in each actor's frame, or None without local or motion
@@ -156,7 +161,12 @@ class ILVM(nn.Module):
                               yaw_rad, valid=valid, behind_m=float(m.motion_roi_behind_m),
                               ahead_m=float(m.motion_roi_ahead_m),
                               side_m=float(m.motion_roi_side_m), size=int(m.motion_roi_size))
+      mirror = None
+      if augment:
+        raw, mirror = self._augment_motion_roi(raw)
       x_motion, v = self.motion_features(raw)   # the supervised velocity is the motion one
+      if mirror is not None:   # a mirrored RoI's velocity, mirrored back to the actor's frame
+        v = jnp.where(mirror[..., None], v * jnp.asarray([1.0, -1.0], v.dtype), v)
       x = x + x_motion
     if v is not None:
       v = jnp.where(valid[..., None], v, 0.0)
@@ -205,7 +215,7 @@ class ILVM(nn.Module):
     xy, yaw = self._perturb_poses(xy, yaw, valid)
     xy, yaw, graph_valid, valid = self._perturb_actor_set(xy, yaw, valid)
     x, vel, (logits, box) = self.actor_features_and_velocity(scene.lidar, scene.map, xy, yaw,
-                                                             graph_valid)
+                                                             graph_valid, augment=True)
     target_valid = jnp.asarray(a.future_valid, bool) & valid[..., None]
     fut = jnp.where(target_valid[..., None], jnp.asarray(a.future_xy_m, jnp.float32), 0.0)
     target = jnp.where(target_valid[..., None], ego_to_actor(fut, xy, yaw), 0.0)
@@ -247,6 +257,43 @@ class ILVM(nn.Module):
     d_yaw = d_yaw + jnp.where(jax.random.bernoulli(k_flip, p_flip, yaw.shape), jnp.pi, 0.0)
     new_yaw = jnp.arctan2(jnp.sin(yaw + d_yaw), jnp.cos(yaw + d_yaw))
     return (jnp.where(valid[..., None], xy + d_xy, xy), jnp.where(valid, new_yaw, yaw))
+
+  def _augment_motion_roi(self, raw):
+    """Training-time augmentation of the motion stream's raw-LiDAR RoI (ours).
+
+    Measured (the motion stream trained alone on the RoIs of 250 training scenes at
+    ground-truth boxes, test split): without augmentation it fitted the training actors that
+    move 3-8 m/s to 0.08 m/s but missed the test ones by 2.2 m/s (visible actors), and those
+    above 8 m/s by 0.2 vs 3.1 m/s. Scenes cut every second from one simulation repeat the same
+    actors and places, and the stream memorised them. Config (model.*; 0 turns each off):
+    * motion_aug_drop: each RoI cell (all its channels) is zeroed with this probability
+      (LiDAR sparsity; the velocity target is unchanged).
+    * motion_aug_mirror: each actor's RoI is mirrored across its heading axis with this
+      probability; the stream's velocity is mirrored back (v_y negated), so the supervised
+      velocity is the mirrored world's. Its feature output is left as computed.
+    Trained alone on the same RoIs, drop 0.2 brought the test error of visible 3-8 m/s
+    actors from 2.24 to 1.75 m/s and above 8 m/s from 3.09 to 2.24 m/s (drop 0.2 and mirror
+    0.5 together: 1.61 and 2.15). In the full model one 2000-step run with drop 0.2 did not
+    show it: validation velocity loss 1.21 vs 1.16 without, test minSFDE 2.75 vs 2.52 m on
+    detections (one run each, same seed; run-to-run spread not measured). So both are off
+    by default (configs/default.py) and kept as options.
+    Uses the 'latent' rng stream. raw (B, N, R_along, R_across, C) ->
+    (augmented raw, mirrored (B, N) bool or None).
+    """
+    m = self.model_config
+    p_drop = float(m.get("motion_aug_drop", 0.0))
+    p_mirror = float(m.get("motion_aug_mirror", 0.0))
+    mirror = None
+    if p_drop <= 0 and p_mirror <= 0:
+      return raw, mirror
+    k_drop, k_mirror = jax.random.split(self.make_rng("latent"))
+    if p_mirror > 0:
+      mirror = jax.random.bernoulli(k_mirror, p_mirror, raw.shape[:2])
+      raw = jnp.where(mirror[..., None, None, None], jnp.flip(raw, axis=-2), raw)
+    if p_drop > 0:
+      keep = jax.random.bernoulli(k_drop, 1.0 - p_drop, raw.shape[:-1] + (1,))
+      raw = jnp.where(keep, raw, 0.0)
+    return raw, mirror
 
   def _perturb_actor_set(self, xy, yaw, valid):
     """Training-time actor-set noise: the graph the forecasting path runs on drops some
@@ -328,7 +375,8 @@ def past_velocity(actors, past_dt_s: float, yaw_rad=None):
 
 
 TRAINING_NOISE_KEYS = ("pose_noise_xy_m", "pose_noise_yaw_deg", "pose_flip_prob",
-                       "graph_drop_prob", "graph_distractor_prob")
+                       "graph_drop_prob", "graph_distractor_prob", "motion_aug_drop",
+                       "motion_aug_mirror")
 
 
 def without_training_noise(model: ILVM) -> ILVM:
