@@ -325,7 +325,8 @@ def validate_train_config(config) -> None:
 
 def validate_model_noise_config(m) -> None:
   """The motion stream and training-time perturbation keys of `config.model`
-  (ILVM._perturb_poses / _perturb_actor_set, model/motion.py); raises naming the key."""
+  (ILVM._perturb_poses / _perturb_actor_set / _augment_motion_roi, model/motion.py); raises
+  naming the key."""
   for key in ("pose_flip_prob", "graph_drop_prob", "graph_distractor_prob", "motion_aug_drop",
               "motion_aug_mirror"):
     v = m.get(key, 0.0)

@@ -401,6 +401,7 @@ def test_motion_roi_augmentation():
   flipped, mirror = aug(_with_model(motion_aug_drop=0.0, motion_aug_mirror=1.0))
   assert bool(jnp.all(mirror))
   np.testing.assert_array_equal(np.asarray(flipped), np.asarray(raw)[..., ::-1, :])
+  assert float(jnp.abs(flipped[~VALID]).sum()) == 0.0
   dropped, _ = aug(_with_model(motion_aug_drop=1.0, motion_aug_mirror=0.0))
   assert float(jnp.abs(dropped).sum()) == 0.0
   half, _ = aug(_with_model(motion_aug_drop=0.5, motion_aug_mirror=0.0))

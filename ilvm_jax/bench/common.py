@@ -69,21 +69,16 @@ def peak_rss_gib() -> float:
 
 
 def _sub_jaxprs(eqn):
-  """(closed or open jaxpr, multiplicity) of every sub-program of one jaxpr equation: a
-  scan's body counts `length` times, a while loop's body and cond once (trip count unknown),
-  cond branches by their maximum (handled by the caller), anything else (pjit, custom_jvp /
-  custom_vjp calls, remat) once."""
+  """(jaxpr, multiplicity) of every sub-program of one jaxpr equation other than a cond: a
+  scan's body counts `length` times; a while loop's body and cond, pjit, custom_jvp /
+  custom_vjp calls and remat count once (a while loop's trip count is unknown)."""
+  mult = int(eqn.params.get("length", 1)) if eqn.primitive.name == "scan" else 1
   out = []
-  for name, value in eqn.params.items():
-    vals = value if isinstance(value, (tuple, list)) else (value,)
-    for v in vals:
-      jaxpr = getattr(v, "jaxpr", None)
-      if jaxpr is None and hasattr(v, "eqns"):
-        jaxpr = v
-      if jaxpr is None or not hasattr(jaxpr, "eqns"):
-        continue
-      mult = int(eqn.params.get("length", 1)) if eqn.primitive.name == "scan" else 1
-      out.append((name, jaxpr, mult))
+  for value in eqn.params.values():
+    for v in value if isinstance(value, (tuple, list)) else (value,):
+      jaxpr = getattr(v, "jaxpr", v)
+      if hasattr(jaxpr, "eqns"):
+        out.append((jaxpr, mult))
   return out
 
 
@@ -102,10 +97,10 @@ def _jaxpr_flops(jaxpr) -> float:
       out_ch = rhs[dn.rhs_spec[0]]
       per_out = float(np.prod(rhs)) / out_ch   # kernel window x in_ch / groups
       total += 2.0 * float(np.prod(eqn.outvars[0].aval.shape)) * per_out
-    elif prim == "cond":
+    elif prim == "cond":   # the costliest branch
       total += max(_jaxpr_flops(b.jaxpr) for b in eqn.params["branches"])
     else:
-      for _, sub, mult in _sub_jaxprs(eqn):
+      for sub, mult in _sub_jaxprs(eqn):
         total += mult * _jaxpr_flops(sub)
   return total
 
