@@ -65,6 +65,25 @@ def test_backbone_pads_grids_not_divisible_by_8_and_rejects_bad_grids():
                    jnp.zeros((1, 34, 20, 2)))
 
 
+@settings(max_examples=20, deadline=None)
+@given(h=st.integers(4, 13), w=st.integers(4, 13), k=st.sampled_from([2, 4]),
+       seed=st.integers(0, 1000))
+def test_resample_pooling_equals_flax_avg_pool_value_and_gradient(h, w, k, seed):
+  """bb.resample's reshape-mean pooling is nn.avg_pool (VALID, window = stride = k), also
+  for sizes that are not multiples of k (the remainder is dropped), and so is its gradient."""
+  import flax.linen as nn
+  if h < k or w < k:
+    return
+  x = jax.random.normal(jax.random.PRNGKey(seed), (2, h, w, 3))
+  ref = lambda x: nn.avg_pool(x, (k, k), strides=(k, k), padding="VALID")
+  ours = lambda x: bb.resample(x, 1.0 / k)
+  np.testing.assert_allclose(ours(x), ref(x), rtol=1e-6, atol=1e-6)
+  g = jax.random.normal(jax.random.PRNGKey(seed + 1), ref(x).shape)
+  gr = jax.grad(lambda x: jnp.sum(ref(x) * g))(x)
+  go = jax.grad(lambda x: jnp.sum(ours(x) * g))(x)
+  np.testing.assert_allclose(go, gr, rtol=1e-6, atol=1e-6)
+
+
 def test_paper_config_builds():
   cfg = paper_config.get_config()
   grid = _grid(cfg)

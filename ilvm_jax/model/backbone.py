@@ -116,8 +116,13 @@ def resample(x, factor: float):
   if factor == 1:
     return x
   if factor < 1:
+    # Average pooling (window = stride = k, VALID) as a reshape and a mean: the same numbers
+    # as nn.avg_pool, but its gradient is a broadcast, where avg_pool's is a padded
+    # reduce-window that measured ~10 ms per full-resolution map on 2 CPU cores.
     k = int(round(1 / factor))
-    return nn.avg_pool(x, (k, k), strides=(k, k), padding="VALID")
+    b, h, w, c = x.shape
+    x = x[:, :h - h % k, :w - w % k]
+    return x.reshape(b, h // k, k, w // k, k, c).mean(axis=(2, 4))
   b, h, w, c = x.shape
   k = int(round(factor))
   return jax.image.resize(x, (b, h * k, w * k, c), method="bilinear")
