@@ -37,3 +37,29 @@ def test_convolution_and_its_gradient():
   # The gradient w.r.t. the input and the kernel are two more convolutions of the same size.
   grad = jax.grad(lambda x, w: _conv(x, w).sum(), argnums=(0, 1))
   assert matmul_flops(grad, x, w) == 3 * fwd
+
+
+def test_kernel_ceiling_collects_every_matmul_once_per_call_and_rebinds_them():
+  """`bench.kernel_ceiling.collect_matmul_ops` groups the matmuls / convolutions of a
+  differentiated, scanned program with their call counts; their FLOPs add up to
+  `matmul_flops`, and each collected equation, re-bound alone, computes the same numbers."""
+  import numpy as np
+
+  from ilvm_jax.bench import kernel_ceiling as kc
+  x, w, a, b = jnp.ones((2, 10, 10, 3)), jnp.ones((3, 3, 3, 5)), jnp.ones((3, 4, 8)), jnp.ones((8, 16))
+
+  def f(x, w, a, b):
+    ys = jax.lax.scan(lambda c, a_t: (c, jnp.dot(a_t, b)), 0.0, a)[1]
+    return (_conv(x, w) ** 2).sum() + (ys ** 2).sum()
+
+  g = jax.jit(jax.grad(f, argnums=(0, 1, 2, 3)))
+  ops = kc.collect_matmul_ops(jax.make_jaxpr(g)(x, w, a, b).jaxpr)
+  assert sum(c * fl for _, c, fl in ops.values()) == matmul_flops(g, x, w, a, b)
+  # the scan's dot and its two gradient dots 3x each; the conv and its two gradient convs
+  assert sum(c for _, c, _ in ops.values()) == 3 * 3 + 3
+  rng = np.random.default_rng(0)
+  for eqn, _, _ in ops.values():
+    args = [jnp.asarray(rng.standard_normal(v.aval.shape), v.aval.dtype) for v in eqn.invars]
+    out = jax.jit(lambda *z, e=eqn: e.primitive.bind(*z, **e.params))(*args)
+    assert out.shape == eqn.outvars[0].aval.shape
+    assert kc.time_op(eqn, 2, rng) > 0
