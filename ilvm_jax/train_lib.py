@@ -38,6 +38,7 @@ writes metrics.jsonl and shows the progress bar.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import json
 import os
@@ -432,9 +433,15 @@ def train_and_evaluate(config, workdir: str) -> dict:
   bar = tqdm(total=num_steps, initial=start, desc="train", unit="step", disable=not is_main,
              file=sys.stderr, dynamic_ncols=True)
   t_log, s_log = time.perf_counter(), start
+  # The next step's host batch is read (npz decompression, padding) in a background thread
+  # while the current step runs: ds.batch(step) is a pure function of the step, so this
+  # changes no number, and it took 35-65 ms of a ~0.65 s default step when done in series.
+  loader_pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+  pending = loader_pool.submit(ds.batch, start) if 0 < start < num_steps else None
   try:
     for step in range(start, num_steps):
-      batch = first if step == 0 else shard_batch(ds.batch(step), mesh)
+      batch = first if step == 0 else shard_batch(pending.result(), mesh)
+      pending = loader_pool.submit(ds.batch, step + 1) if step + 1 < num_steps else None
       state, metrics = step_fn(state, batch)
       done = step + 1
       if float(jax.device_get(metrics["finite"])) != 1.0:
@@ -454,6 +461,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
       if done % ckpt_every == 0 or done == num_steps:
         mngr.save(done, args=_save_args(state))
   finally:
+    loader_pool.shutdown(wait=True, cancel_futures=True)
     bar.close()
     mngr.wait_until_finished()
     mngr.close()
