@@ -101,7 +101,7 @@ def main(argv=None) -> None:
   p.add_argument("--top", type=int, default=12)
   args = p.parse_args(argv)
   from ilvm_jax import train_lib
-  from ilvm_jax.bench.train_step import synthetic_batch
+  from ilvm_jax.bench.train_step import synthetic_batch, time_steps
   config = importlib.import_module(f"configs.{args.config}").get_config()
   batch = jax.tree.map(jnp.asarray, synthetic_batch(config))
   model = train_lib.build_model(config)
@@ -115,12 +115,7 @@ def main(argv=None) -> None:
   xla_flops = cost_flops(compiled) if compiled is not None else None
   state, m = step(state, batch)
   jax.block_until_ready(m)
-  times = []
-  for _ in range(args.steps):
-    t = time.perf_counter()
-    state, m = step(state, batch)
-    jax.block_until_ready(m)
-    times.append(time.perf_counter() - t)
+  state, m, times = time_steps(step, state, batch, args.steps)
   step_s = float(np.min(times))
 
   rng = np.random.default_rng(0)

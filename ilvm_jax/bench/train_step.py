@@ -33,6 +33,17 @@ def synthetic_batch(config, seed: int = 0):
   return loader.stack_scenes(scenes)
 
 
+def time_steps(step, state, batch, num_steps: int):
+  """Runs `step` num_steps times on the same batch: (state, last metrics, seconds per call)."""
+  times, m = [], None
+  for _ in range(num_steps):
+    t = time.perf_counter()
+    state, m = step(state, batch)
+    jax.block_until_ready(m)
+    times.append(time.perf_counter() - t)
+  return state, m, times
+
+
 def main(argv=None) -> None:
   p = argparse.ArgumentParser()
   p.add_argument("--config", default="default", choices=("default", "test", "paper"))
@@ -52,12 +63,7 @@ def main(argv=None) -> None:
   state, m = step(state, batch)  # compile (cached) + warm-up
   jax.block_until_ready(m)
   compile_s = time.perf_counter() - t0
-  times = []
-  for _ in range(args.steps):
-    t1 = time.perf_counter()
-    state, m = step(state, batch)
-    jax.block_until_ready(m)
-    times.append(time.perf_counter() - t1)
+  state, m, times = time_steps(step, state, batch, args.steps)
   med = float(np.median(times))
   peak = matmul_peak_gflops()
   achieved = flops / med / 1e9 if flops else None
