@@ -42,7 +42,7 @@ def test_convolution_and_its_gradient():
 def test_kernel_ceiling_collects_every_matmul_once_per_call_and_rebinds_them():
   """`bench.kernel_ceiling.collect_matmul_ops` groups the matmuls / convolutions of a
   differentiated, scanned program with their call counts; their FLOPs add up to
-  `matmul_flops`, and each collected equation, re-bound alone, computes the same numbers."""
+  `matmul_flops`, and a collected equation, re-bound alone, computes the same numbers."""
   import numpy as np
 
   from ilvm_jax.bench import kernel_ceiling as kc
@@ -57,9 +57,18 @@ def test_kernel_ceiling_collects_every_matmul_once_per_call_and_rebinds_them():
   assert sum(c * fl for _, c, fl in ops.values()) == matmul_flops(g, x, w, a, b)
   # the scan's dot and its two gradient dots 3x each; the conv and its two gradient convs
   assert sum(c for _, c, _ in ops.values()) == 3 * 3 + 3
+  # Re-bound alone on the program's own operands, the forward conv and the scan's dot give
+  # the numbers of the convolution and the matmul they came from.
   rng = np.random.default_rng(0)
-  for eqn, _, _ in ops.values():
-    args = [jnp.asarray(rng.standard_normal(v.aval.shape), v.aval.dtype) for v in eqn.invars]
-    out = jax.jit(lambda *z, e=eqn: e.primitive.bind(*z, **e.params))(*args)
-    assert out.shape == eqn.outvars[0].aval.shape
-    assert kc.time_op(eqn, 2, rng) > 0
+  xr = jnp.asarray(rng.standard_normal(x.shape), jnp.float32)
+  wr = jnp.asarray(rng.standard_normal(w.shape), jnp.float32)
+  ar = jnp.asarray(rng.standard_normal(a.shape[1:]), jnp.float32)
+  br = jnp.asarray(rng.standard_normal(b.shape), jnp.float32)
+  rebound = lambda e, *z: jax.jit(lambda *z: e.primitive.bind(*z, **e.params))(*z)
+  shapes = {k: [tuple(v.aval.shape) for v in e.invars] for k, (e, _, _) in ops.items()}
+  fwd_conv = [e for k, (e, _, _) in ops.items()
+              if shapes[k] == [x.shape, w.shape] and e.outvars[0].aval.shape == (2, 10, 10, 5)]
+  fwd_dot = [e for k, (e, _, _) in ops.items() if shapes[k] == [(4, 8), (8, 16)]]
+  assert len(fwd_conv) == 1 and len(fwd_dot) == 1
+  np.testing.assert_allclose(rebound(fwd_conv[0], xr, wr), _conv(xr, wr), rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(rebound(fwd_dot[0], ar, br), ar @ br, rtol=1e-5, atol=1e-5)

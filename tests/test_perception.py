@@ -72,8 +72,6 @@ def test_resample_pooling_equals_flax_avg_pool_value_and_gradient(h, w, k, seed)
   """bb.resample's reshape-mean pooling is nn.avg_pool (VALID, window = stride = k), also
   for sizes that are not multiples of k (the remainder is dropped), and so is its gradient."""
   import flax.linen as nn
-  if h < k or w < k:
-    return
   x = jax.random.normal(jax.random.PRNGKey(seed), (2, h, w, 3))
   ref = lambda x: nn.avg_pool(x, (k, k), strides=(k, k), padding="VALID")
   ours = lambda x: bb.resample(x, 1.0 / k)

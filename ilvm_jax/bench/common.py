@@ -82,21 +82,28 @@ def _sub_jaxprs(eqn):
   return out
 
 
+def eqn_matmul_flops(eqn) -> float:
+  """FLOPs of one dot_general or conv_general_dilated equation: 2 x (output elements) x
+  (contraction size; for a convolution the kernel window x in_ch / groups)."""
+  out = float(np.prod(eqn.outvars[0].aval.shape))
+  if eqn.primitive.name == "dot_general":
+    (lc, _), _ = eqn.params["dimension_numbers"]
+    lhs = eqn.invars[0].aval.shape
+    return 2.0 * out * (int(np.prod([lhs[d] for d in lc])) if lc else 1)
+  rhs = eqn.invars[1].aval.shape
+  out_ch = rhs[eqn.params["dimension_numbers"].rhs_spec[0]]
+  return 2.0 * out * float(np.prod(rhs)) / out_ch
+
+
+MATMUL_PRIMITIVES = ("dot_general", "conv_general_dilated")
+
+
 def _jaxpr_flops(jaxpr) -> float:
   total = 0.0
   for eqn in jaxpr.eqns:
     prim = eqn.primitive.name
-    if prim == "dot_general":
-      (lc, _), _ = eqn.params["dimension_numbers"]
-      lhs = eqn.invars[0].aval.shape
-      k = int(np.prod([lhs[d] for d in lc])) if lc else 1
-      total += 2.0 * float(np.prod(eqn.outvars[0].aval.shape)) * k
-    elif prim == "conv_general_dilated":
-      rhs = eqn.invars[1].aval.shape
-      dn = eqn.params["dimension_numbers"]
-      out_ch = rhs[dn.rhs_spec[0]]
-      per_out = float(np.prod(rhs)) / out_ch   # kernel window x in_ch / groups
-      total += 2.0 * float(np.prod(eqn.outvars[0].aval.shape)) * per_out
+    if prim in MATMUL_PRIMITIVES:
+      total += eqn_matmul_flops(eqn)
     elif prim == "cond":   # the costliest branch
       total += max(_jaxpr_flops(b.jaxpr) for b in eqn.params["branches"])
     else:

@@ -18,7 +18,6 @@ the largest share of the ceiling time. The last line is one JSON object.
 from __future__ import annotations
 
 import argparse
-import collections
 import importlib
 import json
 import time
@@ -27,21 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ilvm_jax.bench.common import _sub_jaxprs, cost_flops, matmul_peak_gflops
-
-MATMUL_PRIMITIVES = ("dot_general", "conv_general_dilated")
-
-
-def _eqn_flops(eqn) -> float:
-  out = float(np.prod(eqn.outvars[0].aval.shape))
-  if eqn.primitive.name == "dot_general":
-    (lc, _), _ = eqn.params["dimension_numbers"]
-    lhs = eqn.invars[0].aval.shape
-    return 2.0 * out * (int(np.prod([lhs[d] for d in lc])) if lc else 1)
-  rhs = eqn.invars[1].aval.shape
-  out_ch = rhs[eqn.params["dimension_numbers"].rhs_spec[0]]
-  return 2.0 * out * float(np.prod(rhs)) / out_ch
-
+from ilvm_jax.bench.common import (MATMUL_PRIMITIVES, _sub_jaxprs, cost_flops,
+                                   eqn_matmul_flops, matmul_peak_gflops)
 
 def _key(eqn):
   return (eqn.primitive.name, tuple((v.aval.shape, str(v.aval.dtype)) for v in eqn.invars),
@@ -59,7 +45,7 @@ def collect_matmul_ops(jaxpr, mult: int = 1, out=None):
       if k in out:
         out[k][1] += mult
       else:
-        out[k] = [eqn, mult, _eqn_flops(eqn)]
+        out[k] = [eqn, mult, eqn_matmul_flops(eqn)]
     elif prim == "cond":
       best = max((collect_matmul_ops(b.jaxpr, mult) for b in eqn.params["branches"]),
                  key=lambda ops: sum(c * f for _, c, f in ops.values()))
@@ -138,8 +124,9 @@ def main(argv=None) -> None:
   step_frac = kernel_gflop / step_s / peak
   print(f"step (fastest of {args.steps}): {step_s * 1e3:.1f} ms -> {step_frac:.3f} of peak; "
         f"its matmuls/convs alone, each at its isolated best: {kernel_s * 1e3:.1f} ms -> "
-        f"ceiling {ceiling:.3f} of peak; the other {100 * (1 - kernel_s / step_s):.0f}% of "
-        "the step is everything else (layout copies, normalisation, gathers, elementwise)")
+        f"ceiling {ceiling:.3f} of peak; step minus kernels alone: "
+        f"{(step_s - kernel_s) * 1e3:.1f} ms (layout copies, normalisation, gathers, "
+        "elementwise; negative where ops in the step overlap or fuse better than alone)")
   res = {"bench": "kernel_ceiling", "config": args.config, "matmul_gflops": round(peak, 1),
          "step_gflop_matmul": round(kernel_gflop, 3),
          "step_gflop_xla": round(xla_flops / 1e9, 3) if xla_flops else None,
