@@ -12,7 +12,7 @@ from configs import default
 def get_config() -> ml_collections.ConfigDict:
   c = default.get_config()
   d = c.data
-  d.data_dir = "data_cache/sumo_paper"
+  d.data_dir = "data_cache/sumo_paper_v2"
   d.cell_m = 0.2
   d.height_bin_m = 0.2
   d.lidar.num_beams = 64

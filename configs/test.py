@@ -10,7 +10,7 @@ from configs import default
 def get_config() -> ml_collections.ConfigDict:
   c = default.get_config()
   d = c.data
-  d.data_dir = "data_cache/sumo_test"
+  d.data_dir = "data_cache/sumo_test_v2"
   d.network = "grid"
   d.num_scenes = 12
   d.scenes_per_network = 4

@@ -50,6 +50,9 @@ class Actors:
     future_xy_m: (..., N, T, 2) future box centres (ego frame at t), T at 0.5 s.
     future_yaw_rad: (..., N, T).
     future_valid: (..., N, T) bool (False once an actor left the simulation).
+    num_points_last: (..., N) int32 LiDAR returns on the actor's box in the latest sweep
+      (at t); 0 for padding.
+    num_points_all: (..., N) int32 LiDAR returns on its box over all sweeps of the input.
   """
   xy_m: np.ndarray
   yaw_rad: np.ndarray
@@ -65,10 +68,22 @@ class Actors:
   future_xy_m: np.ndarray
   future_yaw_rad: np.ndarray
   future_valid: np.ndarray
+  num_points_last: np.ndarray
+  num_points_all: np.ndarray
 
   @property
   def num_actors(self) -> int:
     return self.valid.shape[-1]
+
+  def visible(self, min_points: int):
+    """(..., N) bool: real actors with at least `min_points` returns in the latest sweep.
+
+    The one visibility rule (config key `data.min_points`, as nuScenes' `num_lidar_pts`):
+    visible actors are detection positives and forecasting nodes; the other real actors are
+    ignored by detection training and evaluation. Works on numpy and jax arrays.
+    """
+    return (self.valid if min_points <= 0 else
+            self.valid & (self.num_points_last >= min_points))
 
   def validate(self, source: str | None = None) -> "Actors":
     """Checks shapes, dtypes and finiteness; raises ValidationError naming the field."""
@@ -79,7 +94,7 @@ class Actors:
       a = np.asarray(getattr(self, name))
       _check(a.shape == lead + (n,), f"actors.{name}", f"shape {a.shape}, want {lead + (n,)}", source)
       _check(np.issubdtype(a.dtype, np.floating), f"actors.{name}", f"dtype {a.dtype}, want float", source)
-    for name in ("class_id", "track_id"):
+    for name in ("class_id", "track_id", "num_points_last", "num_points_all"):
       a = np.asarray(getattr(self, name))
       _check(a.shape == lead + (n,), f"actors.{name}", f"shape {a.shape}, want {lead + (n,)}", source)
       _check(np.issubdtype(a.dtype, np.integer), f"actors.{name}", f"dtype {a.dtype}, want int", source)
@@ -105,6 +120,10 @@ class Actors:
       bad = ~np.isfinite(a) & np.asarray(mask)[..., None]
       _check(not bad.any(), f"actors.{name}", "non-finite (NaN/inf) value at a valid step", source)
     _check(not (np.asarray(self.length_m)[v] <= 0).any(), "actors.length_m", "non-positive length", source)
+    last, every = np.asarray(self.num_points_last), np.asarray(self.num_points_all)
+    _check(not (last[v] < 0).any(), "actors.num_points_last", "negative count", source)
+    _check(not (every[v] < last[v]).any(), "actors.num_points_all",
+           "fewer returns over all sweeps than in the latest one", source)
     _check(not (np.asarray(self.width_m)[v] <= 0).any(), "actors.width_m", "non-positive width", source)
     return self
 

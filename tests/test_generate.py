@@ -112,8 +112,10 @@ def test_extract_actors_ego_frame_and_future(tiny_config):
   tracks = _FakeTracks()
   grid = geometry.BevGrid(d.length_m, d.width_m, d.cell_m)
   window = scenes.Window(t_index=20, ego=0)
-  actors, ego = scenes.extract_actors(tracks, window, d, grid)
+  actors, ego = scenes.extract_actors(tracks, window, d, grid, np.array([0, 7]),
+                                      np.array([0, 70]))
   assert actors.valid.shape == (1,)
+  assert actors.num_points_last.tolist() == [7] and actors.num_points_all.tolist() == [70]
   # At t = 2 s the truck is 20 + 10 - 20 = 10 m ahead; in the (fixed) ego frame at t its
   # waypoints advance at 5 m/s.
   np.testing.assert_allclose(actors.xy_m[0], [10.0, 0.0], atol=1e-5)

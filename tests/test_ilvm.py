@@ -54,7 +54,8 @@ def make_scene(seed, valid=VALID, cfg=CFG):
       track_id=np.where(valid, np.arange(b * n).reshape(b, n), -1).astype(np.int32),
       valid=valid, past_xy_m=f(b, n, p, 2), past_yaw_rad=f(b, n, p),
       past_valid=np.ones((b, n, p), bool), future_xy_m=future.astype(np.float32),
-      future_yaw_rad=np.repeat(yaw[..., None], t, -1), future_valid=fv)
+      future_yaw_rad=np.repeat(yaw[..., None], t, -1), future_valid=fv,
+      num_points_last=np.full((b, n), 10, np.int32), num_points_all=np.full((b, n), 100, np.int32))
   z2 = np.zeros((b, p, 2), np.float32)
   ego = Ego(length_m=np.full(b, 4.5, np.float32), width_m=np.full(b, 2.0, np.float32),
             speed_mps=np.zeros(b, np.float32), past_xy_m=z2, past_yaw_rad=z2[..., 0],
@@ -227,7 +228,8 @@ def test_paper_config_builds_paper_sized_model():
                   track_id=sd((1, n), jnp.int32), valid=sd((1, n), jnp.bool_),
                   past_xy_m=f32(1, n, p, 2), past_yaw_rad=f32(1, n, p),
                   past_valid=sd((1, n, p), jnp.bool_), future_xy_m=f32(1, n, t, 2),
-                  future_yaw_rad=f32(1, n, t), future_valid=sd((1, n, t), jnp.bool_))
+                  future_yaw_rad=f32(1, n, t), future_valid=sd((1, n, t), jnp.bool_),
+                  num_points_last=sd((1, n), jnp.int32), num_points_all=sd((1, n), jnp.int32))
   ego = Ego(f32(1), f32(1), f32(1), f32(1, p, 2), f32(1, p), f32(1, t, 2), f32(1, t),
             sd((1, t), jnp.bool_))
   scene = Scene(lidar=f32(1, nx, ny, cl), map=f32(1, nx, ny, hdmap.NUM_MAP_CHANNELS),
@@ -265,7 +267,9 @@ def _actors_moving(xy, yaw, heading_v, past_dt=0.1, p=10):
                 past_valid=np.ones((1, n, p), bool),
                 future_xy_m=np.zeros((1, n, 1, 2), np.float32),
                 future_yaw_rad=np.zeros((1, n, 1), np.float32),
-                future_valid=np.ones((1, n, 1), bool))
+                future_valid=np.ones((1, n, 1), bool),
+                num_points_last=np.full((1, n), 10, np.int32),
+                num_points_all=np.full((1, n), 100, np.int32))
 
 
 def test_past_velocity_in_actor_frame_is_se2_invariant():

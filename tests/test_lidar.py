@@ -36,12 +36,13 @@ def _box_sdf(points, box):
   return outside + np.minimum(q.max(-1), 0)
 
 
-def _reference_first_hit(sensor_xyz, direction, boxes):
-  """Brute-force 3D ray vs (ground + oriented boxes): first hit distance along the ray."""
-  best = np.inf
+def _reference_first_hit(sensor_xyz, direction, boxes, return_box=False):
+  """Brute-force 3D ray vs (ground + oriented boxes): first hit distance along the ray
+  (and the index of the box hit, -1 for the ground or nothing, with return_box)."""
+  best, best_k = np.inf, -1
   if direction[2] < 0:
     best = -sensor_xyz[2] / direction[2]
-  for b in boxes:
+  for k, b in enumerate(boxes):
     o = np.concatenate([geometry.to_frame(sensor_xyz[:2], b[:2], b[2]),
                         [sensor_xyz[2] - (b[5] + b[6] / 2)]])
     c, s = math.cos(b[2]), math.sin(b[2])
@@ -56,9 +57,9 @@ def _reference_first_hit(sensor_xyz, direction, boxes):
         continue
       ta, tb = sorted(((-half[ax] - o[ax]) / d[ax], (half[ax] - o[ax]) / d[ax]))
       t0, t1 = max(t0, ta), min(t1, tb)
-    if t0 <= t1 and t1 > 0:
-      best = min(best, max(t0, 0.0))
-  return best
+    if t0 <= t1 and t1 > 0 and max(t0, 0.0) < best:
+      best, best_k = max(t0, 0.0), k
+  return (best, best_k) if return_box else best
 
 
 def test_single_box_near_face_at_right_range():
@@ -118,6 +119,56 @@ def test_matches_brute_force_3d_ray_casting():
       else:
         assert abs(got - ref) < 1e-6 * max(1.0, ref), (a, b, got, ref)
   assert hits_box > 50  # the comparison exercised box hits, not just ground
+
+
+def test_return_counts_of_open_hidden_and_partly_hidden_boxes_are_exact():
+  """Returns per box (what the scene format stores as actors.num_points_*): a box in the open,
+  one fully hidden behind a larger one and one partly hidden; counts equal a brute-force 3D
+  ray cast's, ray by ray, and the hit boxes are the ones each point lies on."""
+  boxes = np.concatenate([
+      _box(12.0, -8.0, yaw=0.3),                                  # 0: in the open
+      _box(10.0, 0.0, length=4.0, width=5.0, height=3.0),         # 1: the occluder
+      _box(20.0, 0.0, length=3.0, width=2.0, height=1.5),         # 2: fully hidden behind 1
+      _box(22.0, 6.0, length=4.0, width=2.0, height=1.5)])        # 3: partly hidden behind 1
+  cfg = _lidar_cfg(num_beams=16, azimuth_steps=720)
+  params = lidar.lidar_params(cfg)
+  pts, hit = lidar.cast_sweep_hits(np.zeros(2), 0.0, boxes, cfg, 0)
+  counts = lidar.box_return_counts(hit, len(boxes))
+  assert counts.dtype == np.int32 and counts.shape == (4,)
+  sensor = np.array([0.0, 0.0, cfg.sensor_height_m])
+  az = 2 * math.pi * np.arange(params.azimuth_steps) / params.azimuth_steps
+  ref = np.zeros(4, int)
+  for a in az:
+    for e in params.elevations_rad:
+      d = np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
+      r, k = _reference_first_hit(sensor, d, boxes, return_box=True)
+      if k >= 0 and r <= params.max_range_m:
+        ref[k] += 1
+  np.testing.assert_array_equal(counts, ref)
+  assert counts[0] > 20 and counts[2] == 0
+  alone = lidar.box_return_counts(lidar.cast_sweep_hits(np.zeros(2), 0.0, boxes[3:], cfg, 0)[1], 1)
+  assert 0 < counts[3] < alone[0]
+  for k in range(4):   # every point labelled k lies on box k
+    assert (np.abs(_box_sdf(pts[hit == k].astype(np.float64), boxes[k])) < 1e-3).all()
+  # Range limit and dropout remove returns from the counts too.
+  few = lidar.cast_sweep_hits(np.zeros(2), 0.0, boxes, _lidar_cfg(num_beams=16, azimuth_steps=720,
+                                                                  dropout=0.5), 0)[1]
+  assert lidar.box_return_counts(few, 4)[0] < counts[0]
+
+
+def test_lidar_bev_counts_per_sweep():
+  d = default.get_config().data
+  d.lidar.num_sweeps = 2
+  d.lidar.range_noise_m = 0.0
+  d.lidar.dropout = 0.0
+  poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+  near, far = _box(15.0, 0.0, height=3.0), _box(40.0, 0.0)   # near: taller than the sensor
+  boxes = [np.concatenate([near, far])] * 2
+  idx, counts = lidar.lidar_bev_counts(poses, boxes, poses[-1], d, 0)
+  np.testing.assert_array_equal(idx, lidar.lidar_bev(poses, boxes, poses[-1], d, 0))
+  assert len(counts) == 2 and all(c.shape == (2,) for c in counts)
+  assert counts[1][0] > 0 and counts[1][1] == 0     # the far box is behind the near one
+  assert counts[1][0] > counts[0][0]                # one metre closer: more returns
 
 
 def test_occlusion_box_behind_box_gets_no_points():

@@ -39,7 +39,8 @@ def road_scene(ego_speed, actors=(), lanes=(1, 1), map_=None):
       valid=np.ones(n, bool), past_xy_m=f32(xy[:, None] + vel[:, None] * tp[None, :, None]),
       past_yaw_rad=f32(np.repeat(yaw[:, None], p, 1)), past_valid=np.ones((n, p), bool),
       future_xy_m=f32(xy[:, None] + vel[:, None] * tf[None, :, None]),
-      future_yaw_rad=f32(np.repeat(yaw[:, None], T, 1)), future_valid=np.ones((n, T), bool))
+      future_yaw_rad=f32(np.repeat(yaw[:, None], T, 1)), future_valid=np.ones((n, T), bool),
+      num_points_last=np.full(n, 50, np.int32), num_points_all=np.full(n, 500, np.int32))
   ego = Ego(length_m=np.float32(4.5), width_m=np.float32(1.9), speed_mps=np.float32(ego_speed),
             past_xy_m=f32(np.stack([tp * ego_speed, 0 * tp], -1)),
             past_yaw_rad=np.zeros(p, np.float32),

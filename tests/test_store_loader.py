@@ -165,7 +165,7 @@ BAD_CASES = {
     "nan_ego": ("ego.past_xy_m", _set("ego.past_xy_m", _nan_first)),
     "index_range": ("lidar_indices", _set("lidar_indices", lambda a: a + 1000)),
     "bad_class": ("actors.class_id", _set("actors.class_id", lambda a: a + 10)),
-    "version": ("format_version", _meta(lambda m: m.update(format_version=2))),
+    "version": ("format_version", _meta(lambda m: m.update(format_version=1))),
     "meta_missing": ("meta.network_id", _meta(lambda m: m.pop("network_id"))),
     "meta_grid": ("lidar_shape", _meta(lambda m: m["grid"].update(cell_m=0.5))),
     "meta_json": ("meta", lambda d: d.update(meta=np.asarray("{not json"))),

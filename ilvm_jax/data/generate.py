@@ -57,6 +57,8 @@ def _manifest(data_config, num_scenes: int) -> dict:
   m = {k: d[k] for k in _MANIFEST_KEYS if k in d}
   m["num_scenes"] = int(num_scenes)
   m["format"] = "ilvm_jax.data.store"
+  from ilvm_jax.data.store import FORMAT_VERSION
+  m["format_version"] = FORMAT_VERSION
   return m
 
 
@@ -122,7 +124,6 @@ def generate_network_scenes(task) -> int:
     for scene_index, window in enumerate(windows):
       if scene_index not in wanted:
         continue
-      actors, ego = scenes.extract_actors(tracks, window, data_config, grid)
       k, e = window.t_index, window.ego
       past = range(k - data_config.lidar.num_sweeps + 1, k + 1)
       poses = np.stack([[tracks.xy_m[s, e, 0], tracks.xy_m[s, e, 1], tracks.yaw_rad[s, e]]
@@ -130,7 +131,10 @@ def generate_network_scenes(task) -> int:
       boxes = [np.concatenate([scenes.vehicle_boxes(tracks, s, exclude=e), building_boxes])
                for s in past]
       lidar_rng = np.random.default_rng([seed, 3, scene_index])
-      indices = lidar.lidar_bev(poses, boxes, poses[-1], data_config, lidar_rng)
+      indices, counts = lidar.lidar_bev_counts(poses, boxes, poses[-1], data_config, lidar_rng)
+      points_last, points_all = scenes.lidar_counts_by_column(tracks, list(past), e, counts)
+      actors, ego = scenes.extract_actors(tracks, window, data_config, grid, points_last,
+                                          points_all)
       map_raster = rasterizer.crop(tracks.xy_m[k, e], tracks.yaw_rad[k, e], grid,
                                    scenes.tls_state_at(tracks, k))
       scene = types.Scene(lidar=None, map=map_raster, actors=actors, ego=ego)

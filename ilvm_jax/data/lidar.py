@@ -166,7 +166,8 @@ def _slab_2d(sensor_xy, az_dir, boxes, max_range_m):
 
 
 def _cull_boxes(sensor_xy, boxes, max_range_m):
-  """Drops boxes entirely beyond `max_range_m` (horizontally) or containing the sensor."""
+  """Indices (K',) of the boxes not entirely beyond `max_range_m` (horizontally) and not
+  containing the sensor."""
   d = sensor_xy[None, :] - boxes[:, :2]
   half_diag = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
   near = np.hypot(d[:, 0], d[:, 1]) - half_diag <= max_range_m
@@ -174,18 +175,21 @@ def _cull_boxes(sensor_xy, boxes, max_range_m):
   ox = c * d[:, 0] + s * d[:, 1]
   oy = -s * d[:, 0] + c * d[:, 1]
   inside = (np.abs(ox) < boxes[:, 3] / 2) & (np.abs(oy) < boxes[:, 4] / 2)
-  return boxes[near & ~inside]
+  return np.flatnonzero(near & ~inside)
 
 
-def first_hit_distances(sensor_xy, sensor_yaw, boxes, params: LidarParams):
-  """Noise-free first-hit horizontal distance of every ray (no range limit applied).
+def first_hits(sensor_xy, sensor_yaw, boxes, params: LidarParams):
+  """Noise-free first hit of every ray (no range limit applied): its distance and its box.
 
   Args:
     sensor_xy: (2,) world, metres; sensor_yaw: rad (azimuth 0 points along it).
     boxes: (K, 7) world boxes. params: LidarParams.
   Returns:
-    (A, B) float64 horizontal distance (m) from the sensor to the first hit of the ray of
-    azimuth a and beam b, inf where the ray hits nothing; and the (A,) azimuths (rad, world).
+    s_best: (A, B) float64 horizontal distance (m) from the sensor to the first hit of the
+      ray of azimuth a and beam b, inf where the ray hits nothing;
+    hit_box: (A, B) int64 index into `boxes` of the box hit first, -1 for the ground or
+      nothing (a box and the ground at exactly the same distance count as the ground);
+    az: (A,) azimuths (rad, world).
   """
   sensor_xy = np.asarray(sensor_xy, np.float64).reshape(2)
   h = params.sensor_height_m
@@ -197,9 +201,12 @@ def first_hit_distances(sensor_xy, sensor_yaw, boxes, params: LidarParams):
   with np.errstate(divide="ignore"):
     s_ground = np.where(tan_e < 0, -h / np.where(tan_e < 0, tan_e, -1.0), np.inf)
   s_best = np.broadcast_to(s_ground, (num_a, params.num_beams)).copy()
-  boxes = _cull_boxes(sensor_xy, check_boxes(boxes), params.max_range_m)
+  hit_box = np.full((num_a, params.num_beams), -1, np.int64)
+  boxes = check_boxes(boxes)
+  kept = _cull_boxes(sensor_xy, boxes, params.max_range_m)
+  boxes = boxes[kept]
   if len(boxes) == 0:
-    return s_best, az
+    return s_best, hit_box, az
   az_dir = np.stack([np.cos(az), np.sin(az)], -1)
   pair_a, pair_k, s0, s1 = _slab_2d(sensor_xy, az_dir, boxes, params.max_range_m)
   # Height interval of each box as an interval of horizontal distance along each beam:
@@ -221,15 +228,34 @@ def first_hit_distances(sensor_xy, sensor_yaw, boxes, params: LidarParams):
     s_enter = np.maximum(s0[sl][:, None], lo)  # enters through a side, the roof or bottom
     s_exit = np.minimum(s1[sl][:, None], hi)
     s_hit = np.where(s_enter <= s_exit, s_enter, np.inf)
-    starts = np.flatnonzero(np.r_[True, a_c[1:] != a_c[:-1]])
+    first = np.r_[True, a_c[1:] != a_c[:-1]]
+    starts = np.flatnonzero(first)
+    group = np.cumsum(first) - 1                                   # (P,) row -> azimuth group
     per_az = np.minimum.reduceat(s_hit, starts, axis=0)  # first hit over boxes per azimuth
+    # The box of that first hit (the last row attaining the minimum wins exact ties).
+    rows, beams = np.nonzero((s_hit == per_az[group]) & np.isfinite(s_hit))
+    per_box = np.full(per_az.shape, -1, np.int64)
+    per_box[group[rows], beams] = kept[k_c[rows]]
     ua = a_c[starts]
-    s_best[ua] = np.minimum(s_best[ua], per_az)
+    closer = per_az < s_best[ua]
+    s_best[ua] = np.where(closer, per_az, s_best[ua])
+    hit_box[ua] = np.where(closer, per_box, hit_box[ua])
+  return s_best, hit_box, az
+
+
+def first_hit_distances(sensor_xy, sensor_yaw, boxes, params: LidarParams):
+  """`first_hits` without the box indices: (s_best (A, B), az (A,))."""
+  s_best, _, az = first_hits(sensor_xy, sensor_yaw, boxes, params)
   return s_best, az
 
 
 def cast_sweep(sensor_xy, sensor_yaw, boxes, lidar_config, rng) -> np.ndarray:
-  """One LiDAR sweep by ray casting with occlusion.
+  """One LiDAR sweep by ray casting with occlusion: the points of `cast_sweep_hits`."""
+  return cast_sweep_hits(sensor_xy, sensor_yaw, boxes, lidar_config, rng)[0]
+
+
+def cast_sweep_hits(sensor_xy, sensor_yaw, boxes, lidar_config, rng):
+  """One LiDAR sweep by ray casting with occlusion, with the box each return lies on.
 
   Args:
     sensor_xy: (2,) sensor position in the world, metres (its height is
@@ -239,12 +265,15 @@ def cast_sweep(sensor_xy, sensor_yaw, boxes, lidar_config, rng) -> np.ndarray:
     lidar_config: `data.lidar` ConfigDict (or LidarParams).
     rng: np.random.Generator or a seed (range noise and dropout).
   Returns:
-    (M, 3) float32 returned points [x_m, y_m, z_m] in the WORLD frame (z above the ground),
-    ordered by azimuth then beam.
+    points: (M, 3) float32 returned points [x_m, y_m, z_m] in the WORLD frame (z above the
+      ground), ordered by azimuth then beam;
+    box_index: (M,) int64 index into `boxes` of the box each return lies on (its ray's
+      first hit), -1 for ground returns. Returns lost to the range limit or to dropout are in
+      neither.
   """
   params = lidar_params(lidar_config)
   rng = np.random.default_rng(rng)
-  s_best, az = first_hit_distances(sensor_xy, sensor_yaw, boxes, params)
+  s_best, hit_box, az = first_hits(sensor_xy, sensor_yaw, boxes, params)
   elev = params.elevations_rad
   cos_e, sin_e = np.cos(elev), np.sin(elev)
   r_best = s_best / cos_e  # 3D range
@@ -257,10 +286,15 @@ def cast_sweep(sensor_xy, sensor_yaw, boxes, lidar_config, rng) -> np.ndarray:
   sx, sy = np.asarray(sensor_xy, np.float64).reshape(2)
   pts = np.stack([sx + horiz * np.cos(az[ai]), sy + horiz * np.sin(az[ai]),
                   params.sensor_height_m + r * sin_e[bi]], -1)
-  return pts.astype(np.float32)
+  return pts.astype(np.float32), hit_box[ai, bi]
 
 
 def simulate_sweeps(sensor_poses, boxes_per_sweep, lidar_config, rng) -> list[np.ndarray]:
+  """Sweeps at the past times: the points of `simulate_sweeps_hits`."""
+  return [p for p, _ in simulate_sweeps_hits(sensor_poses, boxes_per_sweep, lidar_config, rng)]
+
+
+def simulate_sweeps_hits(sensor_poses, boxes_per_sweep, lidar_config, rng):
   """Sweeps at the past times (e.g. 10 at 0.1 s over the past second), oldest first.
 
   Each sweep is an instantaneous snapshot (motion during a sweep is ignored).
@@ -270,7 +304,8 @@ def simulate_sweeps(sensor_poses, boxes_per_sweep, lidar_config, rng) -> list[np
     boxes_per_sweep: S arrays (K_s, 7) of world boxes at each sweep's time.
     lidar_config: `data.lidar` ConfigDict. rng: np.random.Generator or seed.
   Returns:
-    S arrays (M_s, 3) float32 world points.
+    S pairs (points (M_s, 3) float32 world, box_index (M_s,) int64 into boxes_per_sweep[s],
+    -1 for the ground), as `cast_sweep_hits`.
   """
   poses = np.asarray(sensor_poses, np.float64)
   if poses.ndim != 2 or poses.shape[1] != 3 or not np.isfinite(poses).all():
@@ -281,8 +316,14 @@ def simulate_sweeps(sensor_poses, boxes_per_sweep, lidar_config, rng) -> list[np
                           f"want {len(poses)} (one per sensor pose)")
   params = lidar_params(lidar_config)
   rng = np.random.default_rng(rng)
-  return [cast_sweep(p[:2], p[2], check_boxes(b, f"boxes_per_sweep[{s}]"), params, rng)
+  return [cast_sweep_hits(p[:2], p[2], check_boxes(b, f"boxes_per_sweep[{s}]"), params, rng)
           for s, (p, b) in enumerate(zip(poses, boxes_per_sweep))]
+
+
+def box_return_counts(box_index, num_boxes: int) -> np.ndarray:
+  """(M,) box index of each return (-1: ground) -> (num_boxes,) int32 returns per box."""
+  idx = np.asarray(box_index, np.int64).reshape(-1)
+  return np.bincount(idx[idx >= 0], minlength=int(num_boxes)).astype(np.int32)
 
 
 def to_ego_frame(points_world, ego_xy, ego_yaw) -> np.ndarray:
@@ -365,7 +406,13 @@ def densify(indices, nx: int, ny: int, num_channels: int, dtype=np.float32) -> n
 
 def lidar_bev(sensor_poses_world, boxes_per_sweep, ego_pose_at_t, data_config,
               rng) -> np.ndarray:
-  """Sweeps -> ego-motion compensation -> sparse voxels: what the scene builder calls.
+  """The sparse voxels of `lidar_bev_counts` (what most callers need)."""
+  return lidar_bev_counts(sensor_poses_world, boxes_per_sweep, ego_pose_at_t, data_config,
+                          rng)[0]
+
+
+def lidar_bev_counts(sensor_poses_world, boxes_per_sweep, ego_pose_at_t, data_config, rng):
+  """Sweeps -> ego-motion compensation -> sparse voxels, plus returns per box and sweep.
 
   Args:
     sensor_poses_world: (S, 3) [x_m, y_m, yaw_rad] sensor (ego roof) pose at each sweep,
@@ -376,7 +423,9 @@ def lidar_bev(sensor_poses_world, boxes_per_sweep, ego_pose_at_t, data_config,
       height_bin_m).
     rng: np.random.Generator or seed.
   Returns:
-    (V, 3) int16 sparse occupied (i, j, c); see :func:`voxelize`.
+    indices: (V, 3) int16 sparse occupied (i, j, c); see :func:`voxelize`;
+    counts: S arrays (K_s,) int32, the returns on each box of each sweep (after the range
+      limit and dropout; whether they fall inside the BEV region or not).
   """
   lidar_cfg = _config_value(data_config, "lidar", "data")
   num_sweeps = _config_value(lidar_cfg, "num_sweeps", "data.lidar")
@@ -387,10 +436,13 @@ def lidar_bev(sensor_poses_world, boxes_per_sweep, ego_pose_at_t, data_config,
   ego = np.asarray(ego_pose_at_t, np.float64).reshape(-1)
   if ego.shape != (3,) or not np.isfinite(ego).all():
     raise ValidationError(f"field 'ego_pose_at_t': {ego_pose_at_t!r}, want finite (3,)")
-  sweeps = simulate_sweeps(poses, boxes_per_sweep, lidar_cfg, rng)
+  sweeps = simulate_sweeps_hits(poses, boxes_per_sweep, lidar_cfg, rng)
   grid = geometry.BevGrid(float(_config_value(data_config, "length_m", "data")),
                           float(_config_value(data_config, "width_m", "data")),
                           float(_config_value(data_config, "cell_m", "data")))
-  return voxelize([to_ego_frame(p, ego[:2], ego[2]) for p in sweeps], grid,
-                  float(_config_value(data_config, "height_m", "data")),
-                  float(_config_value(data_config, "height_bin_m", "data")))
+  indices = voxelize([to_ego_frame(p, ego[:2], ego[2]) for p, _ in sweeps], grid,
+                     float(_config_value(data_config, "height_m", "data")),
+                     float(_config_value(data_config, "height_bin_m", "data")))
+  counts = [box_return_counts(k, len(check_boxes(b)))
+            for (_, k), b in zip(sweeps, boxes_per_sweep)]
+  return indices, counts

@@ -65,9 +65,14 @@ def candidate_windows(tracks, data_config, rng: np.random.Generator, max_windows
   return windows
 
 
-def extract_actors(tracks, window: Window, data_config, grid: geometry.BevGrid):
+def extract_actors(tracks, window: Window, data_config, grid: geometry.BevGrid,
+                   points_last, points_all):
   """Actors (unpadded) and ego of one scene, in the ego frame at t.
 
+  Args:
+    tracks, window, data_config, grid: the simulation, the scene, `config.data`, the region.
+    points_last, points_all: (V,) int LiDAR returns on each vehicle (track column) in the
+      latest sweep and over all sweeps (`lidar_counts_by_column`).
   Returns:
     (types.Actors with N real actors, types.Ego)
   """
@@ -117,6 +122,8 @@ def extract_actors(tracks, window: Window, data_config, grid: geometry.BevGrid):
       future_xy_m=f_xy.reshape(-1, num_future, 2),
       future_yaw_rad=f_yaw.reshape(-1, num_future),
       future_valid=f_valid.reshape(-1, num_future),
+      num_points_last=np.asarray(points_last, np.int32)[cols],
+      num_points_all=np.asarray(points_all, np.int32)[cols],
   )
   ep_xy, ep_yaw = ego_frame(xy[past_idx, e], yaw[past_idx, e])
   ef_xy, ef_yaw = ego_frame(xy[fut_idx, e], yaw[fut_idx, e])
@@ -131,10 +138,34 @@ def extract_actors(tracks, window: Window, data_config, grid: geometry.BevGrid):
   return actors, ego
 
 
+def vehicle_columns(tracks, step: int, exclude: int) -> np.ndarray:
+  """(K,) track columns of the vehicles present at `step`, `exclude` (the ego) left out, in
+  the order of `vehicle_boxes`."""
+  cols = np.flatnonzero(np.asarray(tracks.present[step]))
+  return cols[cols != exclude]
+
+
+def lidar_counts_by_column(tracks, steps, exclude: int, counts_per_sweep):
+  """Returns per box and sweep (`lidar.lidar_bev_counts`, vehicles first) -> per vehicle.
+
+  Args:
+    steps: the sweep steps, oldest first; counts_per_sweep: one (K_s,) array per sweep whose
+      first entries are the vehicles of `vehicle_boxes(tracks, step, exclude)`.
+  Returns:
+    (points_last, points_all): (V,) int32 returns on each vehicle in the latest sweep and
+    summed over all sweeps.
+  """
+  num_vehicles = np.asarray(tracks.present).shape[1]
+  per = np.zeros((len(steps), num_vehicles), np.int32)
+  for i, (step, counts) in enumerate(zip(steps, counts_per_sweep)):
+    cols = vehicle_columns(tracks, step, exclude)
+    per[i, cols] = np.asarray(counts)[:len(cols)]
+  return per[-1], per.sum(0).astype(np.int32)
+
+
 def vehicle_boxes(tracks, step: int, exclude: int) -> np.ndarray:
   """(K, 7) [x, y, yaw, length, width, z_bottom, height] world boxes of vehicles at `step`."""
-  cols = np.flatnonzero(np.asarray(tracks.present[step]))
-  cols = cols[cols != exclude]
+  cols = vehicle_columns(tracks, step, exclude)
   return np.stack([
       tracks.xy_m[step, cols, 0], tracks.xy_m[step, cols, 1], tracks.yaw_rad[step, cols],
       tracks.length_m[cols], tracks.width_m[cols], np.zeros(cols.shape),

@@ -1,4 +1,4 @@
-"""On-disk scene format (version 1): one compressed `.npz` per scene, validated on read.
+"""On-disk scene format (version 2): one compressed `.npz` per scene, validated on read.
 
 File layout
 -----------
@@ -29,6 +29,8 @@ actors.past_valid      bool          (N, P)
 actors.future_xy_m     float32       (N, T, 2)
 actors.future_yaw_rad  float32       (N, T)
 actors.future_valid    bool          (N, T)
+actors.num_points_last int32         (N,) LiDAR returns on the box in the latest sweep (t)
+actors.num_points_all  int32         (N,) LiDAR returns on the box over all sweeps
 ego.length_m           float32       ()
 ego.width_m            float32       ()
 ego.speed_mps          float32       ()
@@ -52,6 +54,11 @@ of the ego), `grid` (dict: `length_m`, `width_m`, `cell_m`, `height_m`, `height_
 `num_sweeps`). Filled by the writer: `num_actors` (int), `num_map_channels` (int). Any
 other JSON-serialisable key is kept as is (e.g. `map_channels`, `num_past`, sim settings).
 
+Versions: 2 added `actors.num_points_last` / `actors.num_points_all` (the visibility of
+each labelled actor, `Actors.visible`). A file of another version is refused with one error
+that names it and says how to regenerate (the default data directory changes with the
+version, so `python train.py` regenerates instead of reading an old cache).
+
 Consistency checked on read: (nx, ny) == `BevGrid(length_m, width_m, cell_m).shape`,
 C_lidar == num_sweeps * round(height_m / height_bin_m) (the channel layout of
 `Scene.lidar`), C_map == num_map_channels, N == num_actors.
@@ -72,7 +79,7 @@ import numpy as np
 from ilvm_jax.geometry import BevGrid
 from ilvm_jax.types import CLASS_NAMES, Actors, Ego, Scene, ValidationError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 # Fixed timestamp of every zip member (the earliest a zip can hold): reproducible bytes.
 _ZIP_DATE_TIME = (1980, 1, 1, 0, 0, 0)
@@ -101,6 +108,8 @@ ARRAY_SPEC = {
     "actors.future_xy_m": (np.float32, ("N", "T", 2)),
     "actors.future_yaw_rad": (np.float32, ("N", "T")),
     "actors.future_valid": (np.bool_, ("N", "T")),
+    "actors.num_points_last": (np.int32, ("N",)),
+    "actors.num_points_all": (np.int32, ("N",)),
     "ego.length_m": (np.float32, ()),
     "ego.width_m": (np.float32, ()),
     "ego.speed_mps": (np.float32, ()),
@@ -173,7 +182,10 @@ def _check_meta(path, meta: dict):
   if v is None:
     _fail(path, "meta.format_version", "missing")
   if v != FORMAT_VERSION:
-    _fail(path, "meta.format_version", f"version {v!r}, this code reads {FORMAT_VERSION}")
+    _fail(path, "meta.format_version",
+          f"version {v!r}, this code reads {FORMAT_VERSION}; regenerate the dataset into a new "
+          "directory (python -m ilvm_jax.data.generate --out_dir NEW_DIR, or python train.py "
+          "with a data.data_dir that does not exist yet)")
   for key, typ in REQUIRED_META.items():
     if key not in meta:
       _fail(path, f"meta.{key}", "missing")

@@ -84,28 +84,15 @@ def make_synthetic_scene(rng: np.random.Generator, num_actors: int,
   past_yaw = np.broadcast_to(yaw[:, None], (num_actors, p))
   fut_yaw = np.broadcast_to(yaw[:, None], (num_actors, t))
 
-  f32 = lambda a: np.asarray(a, np.float32)
-  actors = Actors(
-      xy_m=f32(xy), yaw_rad=f32(yaw), length_m=f32(sizes[:, 0]), width_m=f32(sizes[:, 1]),
-      speed_mps=f32(speed), class_id=cls.astype(np.int32),
-      track_id=rng.permutation(10 * num_actors + 1)[:num_actors].astype(np.int32),
-      valid=np.ones((num_actors,), bool),
-      past_xy_m=f32(np.where(past_valid[..., None], past_xy, 0)),
-      past_yaw_rad=f32(np.where(past_valid, past_yaw, 0)), past_valid=past_valid,
-      future_xy_m=f32(np.where(future_valid[..., None], fut_xy, 0)),
-      future_yaw_rad=f32(np.where(future_valid, fut_yaw, 0)), future_valid=future_valid)
-  ego = Ego(
-      length_m=np.float32(4.5), width_m=np.float32(1.9), speed_mps=np.float32(ego_speed),
-      past_xy_m=f32(np.stack([past_t * ego_speed, np.zeros(p)], -1)),
-      past_yaw_rad=np.zeros((p,), np.float32),
-      future_xy_m=f32(np.stack([fut_t * ego_speed, np.zeros(t)], -1)),
-      future_yaw_rad=np.zeros((t,), np.float32), future_valid=np.ones((t,), bool))
+  track_id = rng.permutation(10 * num_actors + 1)[:num_actors].astype(np.int32)
 
   # LiDAR: ground returns plus actor boxes per sweep.
   lidar = np.zeros((nx, ny, num_sweeps * num_height_bins), np.float32)
   ground = rng.random((nx, ny, num_sweeps)) < ground_density
   lidar[..., ::num_height_bins] = ground
   centres = grid.cell_centres()  # (nx, ny, 2)
+  # Returns on each actor per sweep: its occupied footprint cells (one per cell).
+  points = np.zeros((num_actors, num_sweeps), np.int32)
   for a in range(num_actors):
     bins = max(1, min(num_height_bins, int(np.ceil(sizes[a, 2] / height_bin_m))))
     for s in range(num_sweeps):
@@ -121,9 +108,27 @@ def make_synthetic_scene(rng: np.random.Generator, num_actors: int,
       local = to_frame(centres[i0:i1, j0:j1], c, yaw[a])
       inside = ((np.abs(local[..., 0]) <= sizes[a, 0] / 2)
                 & (np.abs(local[..., 1]) <= sizes[a, 1] / 2))
+      points[a, s] = int(inside.sum())
       lidar[i0:i1, j0:j1, s * num_height_bins:s * num_height_bins + bins] = np.maximum(
           lidar[i0:i1, j0:j1, s * num_height_bins:s * num_height_bins + bins],
           inside[..., None])
+
+  f32 = lambda a: np.asarray(a, np.float32)
+  actors = Actors(
+      xy_m=f32(xy), yaw_rad=f32(yaw), length_m=f32(sizes[:, 0]), width_m=f32(sizes[:, 1]),
+      speed_mps=f32(speed), class_id=cls.astype(np.int32),
+      track_id=track_id, valid=np.ones((num_actors,), bool),
+      past_xy_m=f32(np.where(past_valid[..., None], past_xy, 0)),
+      past_yaw_rad=f32(np.where(past_valid, past_yaw, 0)), past_valid=past_valid,
+      future_xy_m=f32(np.where(future_valid[..., None], fut_xy, 0)),
+      future_yaw_rad=f32(np.where(future_valid, fut_yaw, 0)), future_valid=future_valid,
+      num_points_last=points[:, -1].copy(), num_points_all=points.sum(1).astype(np.int32))
+  ego = Ego(
+      length_m=np.float32(4.5), width_m=np.float32(1.9), speed_mps=np.float32(ego_speed),
+      past_xy_m=f32(np.stack([past_t * ego_speed, np.zeros(p)], -1)),
+      past_yaw_rad=np.zeros((p,), np.float32),
+      future_xy_m=f32(np.stack([fut_t * ego_speed, np.zeros(t)], -1)),
+      future_yaw_rad=np.zeros((t,), np.float32), future_valid=np.ones((t,), bool))
 
   # Map: drivable surface, lane markings, lane direction (a continuous channel), then
   # smooth noise for any further channels.
