@@ -11,21 +11,28 @@ Pipeline (paper "Experimental Evaluation" and supplementary)
    `data.data_dir`, pool scores and true-positive flags (IoU > 0.5) over its scenes and take
    the highest score threshold reaching `eval.recall_point` (paper: 90%). When the detector
    cannot reach it (an undertrained model), the lowest score is used (every detection kept)
-   and metrics.json reports the recall actually achieved, `recall_point_achieved`.
+   and metrics.json reports the recall actually achieved, `recall_point_achieved`, and the
+   precision there, `recall_point_precision`.
    `eval.score_threshold >= 0` skips the calibration and uses that threshold.
 3. For every scene of the evaluated split: detections (NMS at `model.nms_iou`, score >=
    threshold), greedy matching to ground truth at IoU > 0.5, actor features pooled at the
    DETECTED boxes, S = `eval.num_samples` scene samples from the prior, ego frame.
-   `eval.use_gt_boxes=True` is an oracle mode: forecasts from the ground-truth boxes, every
-   actor a true positive (the forecaster measured without detection errors); metrics.json
-   names the mode ("detections" | "gt_boxes").
+   `eval.use_gt_boxes=True` is an oracle mode: forecasts from the visible ground-truth
+   boxes, every one a true positive (the forecaster measured without detection errors);
+   metrics.json names the mode ("detections" | "gt_boxes").
+   Detection AP at IoU 0.5 / 0.7 over all scenes, and per distance band and return-count
+   band (`metrics.detection.ap_by_distance` / `ap_by_return_count`).
 4. Metrics on the true-positive actors against the matched ground-truth futures (masked by
    the label's future_valid): minSADE / meanSADE / minSFDE / meanSFDE, actor-level minADE /
    minFDE, along / cross-track breakdown, cumulative hit rate (0-5 m, per horizon; false
-   positives and false negatives always miss), SCR_T.
+   positives and false negatives always miss, ignored detections are left out), SCR_T.
 
 Choices where the paper is silent
 ---------------------------------
+* Visibility: detection ground truth (matching, recall, AP, num_gt, num_fn) is the visible
+  actors, `Actors.visible(data.min_points)`; the real actors without enough LiDAR returns are
+  ignored: a detection that takes one in the matching is neither TP nor FP
+  (`metrics.detection`), is not forecast-scored and is counted apart (`num_ignored`).
 * SCR is computed among the true-positive actors of a scene sample (the actors the
   forecasting metrics are defined on): a TP sample collides when its box (detected size,
   heading by finite differences of the waypoints) overlaps another TP's box of the same
@@ -63,7 +70,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ilvm_jax import inference, metrics
-from ilvm_jax.metrics import collision
+from ilvm_jax.metrics import collision, detection
 from ilvm_jax.types import ValidationError
 
 ROW_NAMES = ("ilvm", "ground_truth", "constant_velocity")
@@ -169,6 +176,13 @@ def _gt_boxes(actors) -> np.ndarray:
   return inference.metric_boxes(actors.xy_m, actors.yaw_rad, actors.length_m, actors.width_m)
 
 
+def _gt_record(actors, min_points: int):
+  """(gt_boxes (N, 5), valid (N,), ignore (N,)) of a `metrics.detection_ap` record: every
+  real actor is matched over; the real but invisible ones are ignored."""
+  valid = np.asarray(actors.valid)
+  return _gt_boxes(actors), valid, valid & ~np.asarray(actors.visible(min_points))
+
+
 def _det_boxes(det: dict) -> np.ndarray:
   return inference.metric_boxes(det["xy_m"], det["yaw_rad"], det["length_m"], det["width_m"])
 
@@ -177,48 +191,98 @@ def _unbatch(det: dict) -> dict:
   return {k: np.asarray(v)[0] for k, v in det.items()}
 
 
-def calibrate_threshold(model, params, config, progress: bool = True) -> dict:
-  """The score threshold of the recall operating point on `eval.calibration_split`.
+def detection_records(model, params, config, data_dir: str, split: str, *,
+                      max_scenes: int = -1, progress: bool = True) -> list:
+  """`metrics.detection_ap` records (every detection, score >= 0; visible ground truth with
+  the invisible actors ignored) of the first `max_scenes` (-1: all) scenes of a split.
 
-  Returns:
-    dict(score_threshold, recall_point_achieved, calibration_scenes, calibration_split).
+  Raises:
+    ValidationError naming the directory when the split has no scene.
   """
   from tqdm import tqdm
 
   from ilvm_jax.data import loader
-  e = config.eval
-  split = e.get("calibration_split", "val")
-  try:
-    paths = loader.scenes_for_split(config.data.data_dir, split, config.data)
-  except ValidationError as err:
-    raise ValidationError(f"recall-point calibration on split {split!r} of data.data_dir "
-                          f"(config key 'eval.calibration_split'; or set "
-                          f"'eval.score_threshold' >= 0): {err}") from None
+  paths = loader.scenes_for_split(data_dir, split, config.data)
+  if max_scenes >= 0:
+    paths = paths[:max_scenes]
   ds = loader.SceneDataset(paths, config.data, 1, int(config.seed), shuffle=False)
   records = []
-  for i in tqdm(range(len(ds)), desc=f"calibrate ({split})", unit="scene",
+  for i in tqdm(range(len(ds)), desc=f"detect ({split})", unit="scene",
                 disable=not progress, file=sys.stderr, dynamic_ncols=True):
     scene = ds.scene(i)
     det, _ = inference.perceive(model, params, scene.lidar[None], scene.map[None])
     det = _unbatch(det)
     records.append(((_det_boxes(det), det["score"], det["valid"]),
-                    (_gt_boxes(scene.actors), np.asarray(scene.actors.valid))))
+                    _gt_record(scene.actors, config.data.min_points)))
+  return records
+
+
+def detection_summary(records) -> dict:
+  """AP at IoU 0.5 / 0.7 and the highest recall reached (IoU 0.5) of detection records."""
+  out = {}
+  for iou in (0.5, 0.7):
+    res = _detection_ap(records, iou)
+    out[f"det_ap_iou{10 * iou:02.0f}"] = float(res["ap"])
+    if iou == 0.5:
+      out["det_max_recall_iou05"] = float(res["recall"][-1]) if res["recall"].size else 0.0
+  return out
+
+
+def calibrate_threshold(model, params, config, progress: bool = True) -> dict:
+  """The score threshold of the recall operating point on `eval.calibration_split`.
+
+  Ground truth: the visible actors (see the module docstring).
+  Returns:
+    dict(score_threshold, recall_point_achieved, recall_point_precision (precision of the
+    detections kept at the threshold), calibration_scenes, calibration_split).
+  """
+  e = config.eval
+  split = e.get("calibration_split", "val")
+  try:
+    records = detection_records(model, params, config, config.data.data_dir, split,
+                                progress=progress)
+  except ValidationError as err:
+    raise ValidationError(f"recall-point calibration on split {split!r} of data.data_dir "
+                          f"(config key 'eval.calibration_split'; or set "
+                          f"'eval.score_threshold' >= 0): {err}") from None
   res = _detection_ap(records, MATCH_IOU)
   if res["num_gt"] == 0:
-    thr, achieved = 0.0, 0.0
+    thr, achieved, precision = 0.0, 0.0, 0.0
   else:
     thr, achieved = metrics.score_threshold_at_recall(res["scores"], res["is_tp"],
                                                       res["num_gt"], float(e.recall_point))
+    precision, _ = detection.precision_recall_at(res["scores"], res["is_tp"], res["num_gt"],
+                                                 thr)
   return dict(score_threshold=float(thr), recall_point_achieved=float(achieved),
-              calibration_scenes=len(paths), calibration_split=split)
+              recall_point_precision=float(precision), calibration_scenes=len(records),
+              calibration_split=split)
 
 
 def _detection_ap(records, iou):
-  num_gt = sum(int(np.sum(g[1])) for _, g in records)
+  """`metrics.detection_ap`, with AP 0 (not an error) when there is no visible actor."""
+  num_gt = sum(int(np.sum(np.asarray(g[1]) & ~np.asarray(g[2]))) for _, g in records)
   if num_gt == 0:
+    num_ignored = sum(int(np.sum(np.asarray(d[2]))) for d, _ in records)
     return dict(ap=0.0, precision=np.zeros(0), recall=np.zeros(0), thresholds=np.zeros(0),
-                num_gt=0, num_det=0, scores=np.zeros(0), is_tp=np.zeros(0, bool))
+                num_gt=0, num_det=0, num_ignored=num_ignored, scores=np.zeros(0),
+                is_tp=np.zeros(0, bool))
   return metrics.detection_ap(records, iou)
+
+
+def band_aps(records, gt_num_points) -> dict:
+  """AP by distance band and by return-count band at IoU 0.5 and 0.7.
+
+  Args:
+    records: `metrics.detection_ap` records with the ignore mask (`_gt_record`).
+    gt_num_points: per record (G,) `Actors.num_points_last`.
+  Returns:
+    {"distance" | "return_count": {"iou05" | "iou07": {band: detection_ap dict}}}.
+  """
+  return {
+      "distance": {f"iou{10 * iou:02.0f}": detection.ap_by_distance(records, iou)
+                   for iou in (0.5, 0.7)},
+      "return_count": {f"iou{10 * iou:02.0f}": detection.ap_by_return_count(
+          records, gt_num_points, iou) for iou in (0.5, 0.7)}}
 
 
 # ------------------------------------------------------------------------------ metrics
@@ -421,8 +485,10 @@ def format_table(result: dict) -> str:
   lines.append(
       f"mode={result['mode']} scenes={result['num_scenes']} samples={result['num_samples']} "
       f"tp_actors={result['num_tp_actors']} fp={result['num_fp']} fn={result['num_fn']} "
+      f"ignored={result['num_ignored']} (min_points {result['min_points']}) "
       f"det AP@0.5={result['det_ap_iou05']:.3f} AP@0.7={result['det_ap_iou07']:.3f} "
-      f"recall {result['recall_point']:.2f} (achieved {result['recall_point_achieved']})")
+      f"recall {result['recall_point']:.2f} (achieved {result['recall_point_achieved']}, "
+      f"precision {result['recall_point_precision']})")
   return "\n".join(lines)
 
 
@@ -456,11 +522,11 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
 
   use_gt = bool(e.get("use_gt_boxes", False))
   if use_gt:
-    calib = dict(score_threshold=None, recall_point_achieved=None, calibration_scenes=0,
-                 calibration_split=None)
+    calib = dict(score_threshold=None, recall_point_achieved=None,
+                 recall_point_precision=None, calibration_scenes=0, calibration_split=None)
   elif float(e.get("score_threshold", -1.0)) >= 0:
     calib = dict(score_threshold=float(e.score_threshold), recall_point_achieved=None,
-                 calibration_scenes=0, calibration_split=None)
+                 recall_point_precision=None, calibration_scenes=0, calibration_split=None)
   else:
     calib = calibrate_threshold(model, variables, config, progress)
   thr = calib["score_threshold"]
@@ -472,32 +538,37 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
   fan_s = int(e.get("fan_samples", 50))
   num_fig = int(e.get("num_figures", 3))
   base_key = jax.random.PRNGKey(int(config.seed) + 2)
-  det_records, per_scene, fig_scenes = [], [], []
-  num_tp = num_fp = num_fn = 0
+  min_points = int(config.data.min_points)
+  det_records, det_points, per_scene, fig_scenes = [], [], [], []
+  num_tp = num_fp = num_fn = num_ignored = num_ignored_gt = 0
   for i in tqdm(range(len(ds)), desc=f"evaluate ({e.split}, S={num_s})", unit="scene",
                 disable=not progress, file=sys.stderr, dynamic_ncols=True):
     scene = first if i == 0 else ds.scene(i)
     a = scene.actors
-    gt_valid = np.asarray(a.valid)
-    gt_boxes = _gt_boxes(a)
+    gt_boxes, gt_valid, gt_ignore = _gt_record(a, min_points)
+    visible = gt_valid & ~gt_ignore
     lidar, map_ = scene.lidar[None], scene.map[None]
     det_all, feats = inference.perceive(model, variables, lidar, map_)
     det_all = _unbatch(det_all)
     det_records.append(((_det_boxes(det_all), det_all["score"], det_all["valid"]),
-                        (gt_boxes, gt_valid)))
+                        (gt_boxes, gt_valid, gt_ignore)))
+    det_points.append(np.asarray(a.num_points_last))
     if use_gt:
-      xy, yaw, valid = np.asarray(a.xy_m), np.asarray(a.yaw_rad), gt_valid
+      xy, yaw, valid = np.asarray(a.xy_m), np.asarray(a.yaw_rad), visible
       boxes = gt_boxes
-      tp, matched = gt_valid.copy(), np.where(gt_valid, np.arange(gt_valid.size), -1)
+      tp, matched = visible.copy(), np.where(visible, np.arange(visible.size), -1)
+      ignored = np.zeros_like(visible)
     else:
       det = inference.apply_score_threshold(det_all, thr)
       xy, yaw, valid = det["xy_m"], det["yaw_rad"], det["valid"]
       boxes = _det_boxes(det)
-      tp, matched = metrics.match_detections(boxes, det["score"], valid, gt_boxes, gt_valid,
-                                             MATCH_IOU)
-    n_fp = int(np.sum(valid & ~tp))
-    n_fn = int(np.sum(gt_valid)) - int(np.sum(tp))
+      tp, matched, ignored = metrics.match_detections(boxes, det["score"], valid, gt_boxes,
+                                                      gt_valid, MATCH_IOU, gt_ignore=gt_ignore)
+    n_fp = int(np.sum(valid & ~tp & ~ignored))  # real false positives only
+    n_fn = int(np.sum(visible)) - int(np.sum(tp))
     num_tp, num_fp, num_fn = num_tp + int(np.sum(tp)), num_fp + n_fp, num_fn + n_fn
+    num_ignored += int(np.sum(valid & ignored))
+    num_ignored_gt += int(np.sum(gt_ignore))
     key = jax.random.fold_in(base_key, i)
     x = inference.pool_actor_features(model, variables, feats, xy[None], yaw[None],
                                       valid[None])
@@ -513,6 +584,7 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
             jax.random.fold_in(key, 1), fan_s, chunk))[:, 0]
       fig_scenes.append(dict(path=paths[i], lidar=np.asarray(scene.lidar),
                              map=np.asarray(scene.map), boxes=boxes, valid=valid, tp=tp,
+                             ignored=ignored,
                              gt_boxes=gt_boxes, gt_valid=gt_valid,
                              gt_future=np.asarray(a.future_xy_m),
                              gt_future_valid=np.asarray(a.future_valid), fan=fan,
@@ -520,19 +592,32 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
 
   ap05 = _detection_ap(det_records, 0.5)
   ap07 = _detection_ap(det_records, 0.7)
+  bands = band_aps(det_records, det_points)
   rows = reduce_rows(per_scene, config)
   result: dict[str, Any] = dict(rows["ilvm"])
   result.pop("hit_rate")
+  kept = num_tp + num_fp
   result.update(
       mode="gt_boxes" if use_gt else "detections", checkpoint_step=step, data_dir=data_dir,
       split=e.split, num_scenes=len(paths), num_samples=num_s, num_tp_actors=num_tp,
-      num_fp=num_fp, num_fn=num_fn, num_gt=int(ap05["num_gt"]),
+      num_fp=num_fp, num_fn=num_fn, num_ignored=num_ignored, num_gt=int(ap05["num_gt"]),
+      num_ignored_gt=num_ignored_gt, min_points=min_points,
       det_ap_iou05=float(ap05["ap"]), det_ap_iou07=float(ap07["ap"]),
+      det_num_ignored_iou05=int(ap05["num_ignored"]),
+      det_num_ignored_iou07=int(ap07["num_ignored"]),
+      det_precision=num_tp / kept if kept else None,
+      det_recall=num_tp / (num_tp + num_fn) if num_tp + num_fn else None,
       recall_point=float(e.recall_point), **calib, rows=rows,
       hit_rate=rows["ilvm"]["hit_rate"])
+  for kind, by_iou in bands.items():
+    for iou, per_band in by_iou.items():
+      result[f"det_ap_{iou}_by_{kind}"] = {b: r["ap"] for b, r in per_band.items()}
+    result[f"det_num_gt_by_{kind}"] = {b: int(r["num_gt"])
+                                       for b, r in by_iou["iou05"].items()}
   out_dir = os.path.join(workdir, "eval")
   os.makedirs(out_dir, exist_ok=True)
-  result["figures"] = viz.write_figures(out_dir, fig_scenes, ap05, ap07, result, config)
+  result["figures"] = viz.write_figures(out_dir, fig_scenes, ap05, ap07, result, config,
+                                        band_curves={k: v["iou05"] for k, v in bands.items()})
   with open(os.path.join(out_dir, "metrics.json"), "w") as f:
     json.dump(result, f, indent=1, default=_json_default)
   print(format_table(result), flush=True)

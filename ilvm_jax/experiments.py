@@ -293,11 +293,12 @@ def _e2e_model_and_params(config, workdir: str):
   return model, {"params": params}, step
 
 
-def _gt_arrays(scene) -> dict:
-  """Per-scene ground-truth arrays of the cache (numpy, padded to max_actors)."""
+def _gt_arrays(scene, min_points: int) -> dict:
+  """Per-scene ground-truth arrays of the cache (numpy, padded to max_actors); `valid` marks
+  the visible actors (`Actors.visible`), the ones the heads train and are scored on."""
   from ilvm_jax.model.latent import ego_to_actor
   a = scene.actors
-  valid = np.asarray(a.valid, bool)
+  valid = np.asarray(a.visible(min_points), bool)
   xy = np.where(valid[:, None], np.asarray(a.xy_m, np.float32), 0.0)
   yaw = np.where(valid, np.asarray(a.yaw_rad, np.float32), 0.0)
   tv = np.asarray(a.future_valid, bool) & valid[:, None]
@@ -329,7 +330,7 @@ def build_cache(config, workdir: str, model, variables, split: str,
   rows: dict[str, list] = {}
   for i in range(len(ds)):
     scene = ds.scene(i)
-    g = _gt_arrays(scene)
+    g = _gt_arrays(scene, int(config.data.min_points))
     det_all, feats = inference.perceive(model, variables, scene.lidar[None], scene.map[None])
     g["x"] = np.asarray(inference.pool_actor_features(
         model, variables, feats, g["xy"][None], g["yaw"][None], g["valid"][None]))[0]
@@ -339,9 +340,11 @@ def build_cache(config, workdir: str, model, variables, split: str,
       dxy = np.where(dv[:, None], det["xy_m"], 0.0).astype(np.float32)
       dyaw = np.where(dv, det["yaw_rad"], 0.0).astype(np.float32)
       boxes = eval_lib._det_boxes(det)
-      gt_boxes = eval_lib._gt_boxes(scene.actors)
-      tp, matched = metrics.match_detections(boxes, det["score"], dv, gt_boxes, g["valid"],
-                                             eval_lib.MATCH_IOU)
+      gt_boxes, gt_real, gt_ignore = eval_lib._gt_record(scene.actors,
+                                                         int(config.data.min_points))
+      tp, matched, ignored = metrics.match_detections(boxes, det["score"], dv, gt_boxes,
+                                                      gt_real, eval_lib.MATCH_IOU,
+                                                      gt_ignore=gt_ignore)
       g.update(
           det_x=np.asarray(inference.pool_actor_features(
               model, variables, feats, dxy[None], dyaw[None], dv[None]))[0],
@@ -349,7 +352,7 @@ def build_cache(config, workdir: str, model, variables, split: str,
           det_length=np.where(dv, det["length_m"], 0.0).astype(np.float32),
           det_width=np.where(dv, det["width_m"], 0.0).astype(np.float32),
           det_tp=tp, det_matched=matched.astype(np.int32),
-          det_num_fp=np.int32(np.sum(dv & ~tp)),
+          det_num_fp=np.int32(np.sum(dv & ~tp & ~ignored)),
           det_num_fn=np.int32(np.sum(g["valid"]) - np.sum(tp)))
     for k, v in g.items():
       rows.setdefault(k, []).append(v)

@@ -60,7 +60,7 @@ def perceive(model: ILVM, params, lidar, map, score_threshold=0.0):  # noqa: A00
   """
   m = model.model_config
   feats, logits, box = model.apply(params, lidar, map, method=_backbone_and_head)
-  det = det_lib.detect(logits, box, model.feature_grid(), max_detections=int(m.max_detections),
+  det = det_lib.detect(logits, box, model.detection_grid(), max_detections=int(m.max_detections),
                        nms_iou=float(m.nms_iou), score_threshold=score_threshold)
   return det, feats
 

@@ -1,7 +1,7 @@
 """ILVM training objective (paper, "Learning"; supplementary, "Optimization Details").
 
     L = L_det + lambda * L_forecast (+ w_v * L_velocity)
-    L_det = L_cls + alpha * L_reg
+    L_det = L_cls + alpha * L_reg     (L_cls: BCE with hard negatives, or a heat-map focal loss)
     L_forecast = Huber(Y - Y_gt) + beta * KL(q(Z | X, Y_gt) || p(Z | X))
     L_velocity = smooth-L1(v - v_gt): the auxiliary velocity of the local actor features
       (model/roi.py `LocalFeatures`, our addition; only when the model outputs it)
@@ -14,8 +14,9 @@ positive cell) gives a finite loss of 0 for that term and finite (zero) gradient
 
 Normalisations (the paper writes sums; we divide by counts so that the loss scale does not
 depend on the batch size or traffic density, and document the choice):
-  * L_cls: binary cross-entropy summed over the selected cells (all positives + hard
-    negatives) divided by the number of selected cells in the batch.
+  * L_cls ("bce"): binary cross-entropy summed over the selected cells (all positives + hard
+    negatives) divided by the number of selected cells in the batch; ("focal"): CenterNet's
+    focal loss summed over all non-ignored cells divided by the number of heat-map peaks.
   * L_reg: smooth-L1 summed over the 6 box parameters and over positive cells, divided by the
     number of positive cells in the batch (max 1).
   * Huber: summed over waypoints and (x, y) (as in the paper), averaged over the valid actors
@@ -64,23 +65,54 @@ def hard_negative_mask(neg_loss, negative, num_negatives):
   return negative & (rank < num_negatives[:, None])
 
 
-def detection_loss(logits, box_params, cls_target, box_target, positive, *, alpha: float,
-                   neg_ratio: int = 3, min_negatives: int = 32):
-  """Detection loss with hard negative mining.
+def focal_heatmap_loss(logits, heat, ignore=None, *, gamma: float = 2.0, beta: float = 4.0):
+  """CenterNet's penalty-reduced focal loss on a heat map, normalised by the peak count.
 
-  Per example: all positive cells, and the `neg_ratio` x #positives hardest negatives
-  (largest BCE), at least `min_negatives` of them (so an example with no actor still trains
-  the classifier against false positives), at most all negatives.
+      peak (heat == 1):  -(1 - p)^gamma log p
+      other cells:       -(1 - heat)^beta p^gamma log(1 - p)
+
+  summed over the non-ignored cells of the batch and divided by the number of peaks (max 1).
+  Args: logits, heat (B, M) f32; ignore (B, M) bool or None. Returns: () loss, () #peaks.
+  """
+  p = jax.nn.sigmoid(logits)
+  log_p = -jax.nn.softplus(-logits)
+  log_1mp = -jax.nn.softplus(logits)
+  peak = heat >= 1.0
+  keep = jnp.ones_like(peak) if ignore is None else ~ignore
+  pos = jnp.where(peak, -((1.0 - p) ** gamma) * log_p, 0.0)
+  neg = jnp.where(peak | ~keep, 0.0, -((1.0 - heat) ** beta) * (p ** gamma) * log_1mp)
+  num_peaks = jnp.sum(peak & keep)
+  return jnp.sum(pos + neg) / jnp.maximum(num_peaks, 1), num_peaks
+
+
+def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=None, *,
+                   alpha: float, neg_ratio: int = 3, min_negatives: int = 32,
+                   cls_loss: str = "bce", reg_min_heat: float = 0.0):
+  """Detection loss: classification (focal on the heat map, or BCE with hard negative
+  mining) + alpha x box regression at the positive cells.
+
+  cls_loss "bce" (the paper's): per example, all positive cells, and the `neg_ratio` x
+  #positives hardest negatives (largest BCE), at least `min_negatives` of them (so an example
+  with no actor still trains the classifier against false positives), at most all negatives.
+  cls_loss "focal": `focal_heatmap_loss` on `cls_target` (the heat map), every cell; the box
+  is then regressed at the positive cells whose heat is >= `reg_min_heat` (near the centre,
+  where the score peaks: those are the boxes NMS keeps).
+  Either way ignored cells (invisible actors) never enter the classification loss nor the
+  mining.
 
   Args:
     logits: (B, fx, fy) classification logits.
     box_params: (B, fx, fy, 6) predicted box parameters (PIXOR coding, see model.detection).
-    cls_target: (B, fx, fy) float target in [0, 1].
+    cls_target: (B, fx, fy) heat map in [0, 1] (`detection_targets`; read by "focal").
     box_target: (B, fx, fy, 6) box targets (read only at positive cells).
     positive: (B, fx, fy) bool.
+    ignore: optional (B, fx, fy) bool, cells excluded from the classification loss.
     alpha: box regression weight (paper: 0.1).
     neg_ratio: negatives per positive (paper: 3).
     min_negatives: minimum number of negatives per example.
+    cls_loss: "bce" | "focal" (static; config key train.det_cls_loss).
+    reg_min_heat: with "focal", the heat a positive cell needs to be regressed (static;
+      config key train.det_reg_min_heat).
   Returns:
     (loss, terms): loss = cls + alpha * reg; terms has 'det_cls', 'det_reg',
     'num_positives', 'num_negatives' (batch totals).
@@ -88,16 +120,28 @@ def detection_loss(logits, box_params, cls_target, box_target, positive, *, alph
   b = logits.shape[0]
   positive = positive.reshape(b, -1)
   negative = ~positive
+  if ignore is not None:
+    negative = negative & ~ignore.reshape(b, -1)
   logits = logits.reshape(b, -1).astype(jnp.float32)
-  labels = jnp.clip(cls_target.reshape(b, -1).astype(jnp.float32), 0.0, 1.0)
-  bce = sigmoid_bce(logits, labels)  # (B, M)
-
   num_pos = jnp.sum(positive, -1)  # (B,)
-  num_neg = jnp.minimum(jnp.maximum(neg_ratio * num_pos, min_negatives), jnp.sum(negative, -1))
-  hard_neg = hard_negative_mask(bce, negative, num_neg)
-  selected = positive | hard_neg
-  num_selected = jnp.sum(selected)
-  cls = jnp.sum(jnp.where(selected, bce, 0.0)) / jnp.maximum(num_selected, 1)
+  if cls_loss == "focal":
+    heat = jnp.clip(cls_target.reshape(b, -1).astype(jnp.float32), 0.0, 1.0)
+    cls, _ = focal_heatmap_loss(logits, heat, None if ignore is None
+                                else ignore.reshape(b, -1))
+    hard_neg = jnp.zeros_like(negative)
+    if reg_min_heat > 0:
+      positive = positive & (heat >= reg_min_heat)
+      num_pos = jnp.sum(positive, -1)
+  elif cls_loss == "bce":
+    bce = sigmoid_bce(logits, positive.astype(jnp.float32))  # (B, M)
+    num_neg = jnp.minimum(jnp.maximum(neg_ratio * num_pos, min_negatives),
+                          jnp.sum(negative, -1))
+    hard_neg = hard_negative_mask(bce, negative, num_neg)
+    selected = positive | hard_neg
+    num_selected = jnp.sum(selected)
+    cls = jnp.sum(jnp.where(selected, bce, 0.0)) / jnp.maximum(num_selected, 1)
+  else:
+    raise ValueError(f"config key 'train.det_cls_loss': {cls_loss!r}, want 'bce' or 'focal'")
 
   pos6 = positive[..., None]
   pred = jnp.where(pos6, box_params.reshape(b, -1, box_params.shape[-1]), 0.0)
@@ -163,16 +207,19 @@ def velocity_loss(velocity_mps, target_mps, valid):
   return jnp.sum(jnp.where(m, per, 0.0)) / jnp.maximum(jnp.sum(m), 1)
 
 
-def ilvm_loss(outputs, cls_target, box_target, positive, *, beta, alpha: float, lam: float,
+def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, alpha: float,
+              lam: float,
               huber_delta: float, neg_ratio: int = 3, min_negatives: int = 32,
-              velocity_weight: float = 1.0):
+              velocity_weight: float = 1.0, det_cls_loss: str = "bce",
+              det_reg_min_heat: float = 0.0):
   """The full objective L = L_det + lambda * L_forecast.
 
   Args:
     outputs: the dict returned by `ILVM.apply` ('det_logits', 'det_box_params', 'traj',
       'target', 'target_valid', 'actor_valid', 'prior_mu', 'prior_sigma', 'post_mu',
       'post_sigma'; shapes in `detection_loss` / `forecast_loss`).
-    cls_target, box_target, positive: detection targets on the feature grid.
+    cls_target, box_target, positive, ignore: detection targets on the feature grid
+      (`model.detection.detection_targets`; ignore may be None).
     beta, alpha, lam, huber_delta, neg_ratio, min_negatives, velocity_weight: weights (see
       above); the velocity term is used when `outputs` has 'velocity_mps'.
   Returns:
@@ -180,8 +227,9 @@ def ilvm_loss(outputs, cls_target, box_target, positive, *, beta, alpha: float, 
     'kl', 'beta', ('velocity') and the counts 'num_positives', 'num_negatives', 'num_actors'.
   """
   det, det_terms = detection_loss(outputs["det_logits"], outputs["det_box_params"], cls_target,
-                                  box_target, positive, alpha=alpha, neg_ratio=neg_ratio,
-                                  min_negatives=min_negatives)
+                                  box_target, positive, ignore, alpha=alpha,
+                                  neg_ratio=neg_ratio, min_negatives=min_negatives,
+                                  cls_loss=det_cls_loss, reg_min_heat=det_reg_min_heat)
   fc, fc_terms = forecast_loss(outputs["traj"], outputs["target"], outputs["target_valid"],
                                outputs["actor_valid"], outputs["prior_mu"],
                                outputs["prior_sigma"], outputs["post_mu"], outputs["post_sigma"],
@@ -198,11 +246,14 @@ def ilvm_loss(outputs, cls_target, box_target, positive, *, beta, alpha: float, 
   return loss, terms
 
 
-def ilvm_loss_from_config(outputs, cls_target, box_target, positive, *, beta, train_config):
+def ilvm_loss_from_config(outputs, cls_target, box_target, positive, ignore=None, *, beta,
+                          train_config):
   """`ilvm_loss` with the weights of a `config.train` ConfigDict."""
-  return ilvm_loss(outputs, cls_target, box_target, positive, beta=beta,
+  return ilvm_loss(outputs, cls_target, box_target, positive, ignore, beta=beta,
                    alpha=float(train_config.alpha), lam=float(train_config.lam),
                    huber_delta=float(train_config.huber_delta),
                    neg_ratio=int(train_config.get("hard_negative_ratio", 3)),
                    min_negatives=int(train_config.get("min_hard_negatives", 32)),
-                   velocity_weight=float(train_config.get("velocity_weight", 1.0)))
+                   velocity_weight=float(train_config.get("velocity_weight", 1.0)),
+                   det_cls_loss=str(train_config.det_cls_loss),
+                   det_reg_min_heat=float(train_config.det_reg_min_heat))

@@ -77,20 +77,36 @@ class TrainState:
   rng: jax.Array
 
 
-def make_optimizer(train_config) -> optax.GradientTransformation:
-  """Adam (no weight decay, as in the paper) after global-norm gradient clipping.
+PERCEPTION_MODULES = ("backbone", "det_head")
 
-  Reads train.learning_rate (the peak; paper 1.25e-5 on GPUs) and train.grad_clip_norm
-  (<= 0 disables clipping; the paper is silent on clipping). The learning rate lives in the
-  optimiser state (`optax.inject_hyperparams`); `train_step` sets it to
-  `schedules.make_lr_schedule(train)(step)` before every update (`set_learning_rate`).
+
+def clip_group(params):
+  """The gradient-clipping group of each top-level parameter module: 'perception' for
+  PERCEPTION_MODULES, 'forecast' for the rest (a pytree of labels for optax.multi_transform)."""
+  return {k: jax.tree.map(lambda _, g="perception" if k in PERCEPTION_MODULES else "forecast": g,
+                          v) for k, v in params.items()}
+
+
+def make_optimizer(train_config) -> optax.GradientTransformation:
+  """Adam (no weight decay, as in the paper) after gradient clipping by global norm, the
+  perception modules (backbone, detection head) and the forecasting ones clipped apart.
+
+  Clipped apart because one global norm couples them: the forecasting gradient (Huber on
+  10 waypoints, large spikes early in training) set the norm, so clipping shrank the
+  detector's updates with it (docs/results.md). Reads train.learning_rate (the peak; paper
+  1.25e-5 on GPUs) and train.grad_clip_norm (per group; <= 0 disables clipping; the paper is
+  silent on clipping). The learning rate lives in the optimiser state
+  (`optax.inject_hyperparams`); `train_step` sets it to `schedules.make_lr_schedule(train)(
+  step)` before every update (`set_learning_rate`).
   """
   lr = float(train_config.learning_rate)
   if not lr > 0:
     raise ValueError(f"config key 'train.learning_rate' must be positive, got {lr}")
   clip = float(train_config.grad_clip_norm)
-  return optax.chain(optax.clip_by_global_norm(clip) if clip > 0 else optax.identity(),
-                     optax.inject_hyperparams(optax.adam)(learning_rate=lr))
+  clipping = optax.identity() if clip <= 0 else optax.multi_transform(
+      {"perception": optax.clip_by_global_norm(clip), "forecast": optax.clip_by_global_norm(clip)},
+      clip_group)
+  return optax.chain(clipping, optax.inject_hyperparams(optax.adam)(learning_rate=lr))
 
 
 def set_learning_rate(opt_state, learning_rate: float):
@@ -101,19 +117,21 @@ def set_learning_rate(opt_state, learning_rate: float):
   return (clip_state, adam_state._replace(hyperparams=hp))
 
 
-def feature_grid(data_config) -> BevGrid:
-  """The detection grid: the backbone's output grid for the input BEV grid of `data_config`."""
+def detection_grid(config) -> BevGrid:
+  """The detection grid of a full config (`model.det_stride` over the input BEV grid)."""
   from ilvm_jax.model import backbone
-  return backbone.feature_grid(BevGrid(float(data_config.length_m),
-                                       float(data_config.width_m), float(data_config.cell_m)))
+  d = config.data
+  return backbone.detection_grid(BevGrid(float(d.length_m), float(d.width_m), float(d.cell_m)),
+                                 config.model.det_stride)
 
 
 def compute_loss(params, batch, key, *, model, config, beta):
   """(loss, terms) of the model on a batch, latents sampled with `key`."""
   from ilvm_jax.model.detection import detection_targets
   outputs = model.apply({"params": params}, batch, rngs={"latent": key})
-  cls_t, box_t, pos = detection_targets(batch.actors, feature_grid(config.data))
-  return losses.ilvm_loss_from_config(outputs, cls_t, box_t, pos, beta=beta,
+  cls_t, box_t, pos, ignore = detection_targets(batch.actors, detection_grid(config),
+                                                int(config.data.min_points))
+  return losses.ilvm_loss_from_config(outputs, cls_t, box_t, pos, ignore, beta=beta,
                                       train_config=config.train)
 
 
@@ -319,6 +337,15 @@ def validate_train_config(config) -> None:
     v = t[key]
     if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
       raise ValueError(f"config key 'train.{key}' must be a positive int, got {v!r}")
+  for key in ("det_eval_every", "det_eval_scenes"):
+    v = t[key]
+    if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+      raise ValueError(f"config key 'train.{key}' must be an int >= 0, got {v!r}")
+  if t.det_cls_loss not in ("bce", "focal"):
+    raise ValueError(f"config key 'train.det_cls_loss': {t.det_cls_loss!r}, want 'bce' or "
+                     "'focal'")
+  from ilvm_jax.model.backbone import check_det_stride
+  check_det_stride(config.model.det_stride)
   schedules.make_lr_schedule(t)    # raises naming the train.lr_* key
   schedules.make_beta_schedule(t)  # raises naming the train.beta_* key
   validate_model_noise_config(config.model)
@@ -385,6 +412,19 @@ def evaluate_split(model, config, params, data_dir: str, split: str, mesh: Mesh,
   return {k: v / n for k, v in sums.items()}
 
 
+def validation_detection(model, config, params, data_dir: str, max_scenes: int) -> dict:
+  """Detection AP (IoU 0.5 / 0.7, visible actors) and the highest recall on the first
+  `max_scenes` (-1: all) validation scenes; {} when the split has no scene."""
+  from ilvm_jax import eval_lib
+  from ilvm_jax.types import ValidationError
+  try:
+    records = eval_lib.detection_records(model, {"params": params}, config, data_dir, "val",
+                                         max_scenes=max_scenes, progress=False)
+  except ValidationError:
+    return {}
+  return eval_lib.detection_summary(records)
+
+
 def train_and_evaluate(config, workdir: str) -> dict:
   """Trains `config` in `workdir` (resuming from its checkpoints) and validates.
 
@@ -428,6 +468,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
   log_every = int(config.train.log_every)
   ckpt_every = int(config.train.checkpoint_every)
   metrics_path = os.path.join(workdir, "metrics.jsonl")
+  det_every = int(config.train.det_eval_every)
 
   last: dict = {}
   bar = tqdm(total=num_steps, initial=start, desc="train", unit="step", disable=not is_main,
@@ -458,6 +499,12 @@ def train_and_evaluate(config, workdir: str) -> dict:
         if is_main:
           with open(metrics_path, "a") as f:
             f.write(json.dumps(record) + "\n")
+      if det_every > 0 and done % det_every == 0 and done != num_steps and is_main:
+        record = {"step": done, **{f"val_{k}": v for k, v in validation_detection(
+            model, config, state.params, data_dir,
+            int(config.train.det_eval_scenes)).items()}}
+        with open(metrics_path, "a") as f:
+          f.write(json.dumps(record) + "\n")
       if done % ckpt_every == 0 or done == num_steps:
         mngr.save(done, args=_save_args(state))
   finally:
@@ -469,6 +516,8 @@ def train_and_evaluate(config, workdir: str) -> dict:
   final_step = int(jax.device_get(state.step))
   beta = float(schedules.make_beta_schedule(config.train)(final_step))
   val = evaluate_split(model, config, state.params, data_dir, "val", mesh, beta)
+  if val:
+    val.update(validation_detection(model, config, state.params, data_dir, -1))
   if is_main:
     summary = ", ".join(f"{k}={v:.4g}" for k, v in val.items()
                         if not k.startswith("num_")) or "(empty val split)"

@@ -4,10 +4,11 @@
   pair of samples with the largest mean pairwise Euclidean distance), side by side: the
   map's drivable area (grey), the latest LiDAR sweep (dots), ground-truth boxes (black
   outlines) and futures (dashed), forecast boxes (green: true positive, orange: false
-  positive) and their trajectories.
+  positive, grey: ignored, on an invisible actor) and their trajectories.
 * `fan_K.png`: `eval.fan_samples` (50) samples per actor, waypoints coloured by time with a
   rainbow colour map from red (0 s) to pink (5 s) (paper Fig. 4: `gist_rainbow`).
-* `pr_curves.png`: detection precision-recall at IoU 0.5 and 0.7, with the operating point.
+* `pr_curves.png`: detection precision-recall at IoU 0.5 and 0.7, with the operating point,
+  plus one IoU 0.5 curve per distance band (left panel) and per return-count band (right).
 * `hit_rate.png`: cumulative hit rate over eps 0-5 m at 1 s, 3 s and 5 s for every row.
 * `along_cross.png`: mean absolute along-track / cross-track error per horizon.
 
@@ -81,6 +82,8 @@ def scene_samples_figure(path: str, scene: dict, data_config) -> str:
   """Two most distinct samples (scene['pair'] into scene['fan']) side by side."""
   fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
   colours = np.where(scene["tp"], "tab:green", "tab:orange")
+  if "ignored" in scene:
+    colours = np.where(scene["ignored"], "tab:gray", colours)
   for ax, s in zip(axes, scene["pair"]):
     _background(ax, scene, data_config)
     _gt(ax, scene)
@@ -120,21 +123,35 @@ def fan_figure(path: str, scene: dict, data_config) -> str:
   return path
 
 
-def pr_figure(path: str, ap05: dict, ap07: dict, threshold) -> str:
-  fig, ax = plt.subplots(figsize=(4.5, 4))
-  for res, name, col in ((ap05, "IoU 0.5", "tab:blue"), (ap07, "IoU 0.7", "tab:red")):
-    if len(res["recall"]):
-      ax.plot(res["recall"], res["precision"], color=col, label=f"{name}: AP {res['ap']:.3f}")
-      if threshold is not None:
-        k = np.nonzero(res["thresholds"] >= threshold)[0]
-        if k.size:
-          ax.plot(res["recall"][k[-1]], res["precision"][k[-1]], "o", color=col)
-  ax.set_xlim(0, 1)
-  ax.set_ylim(0, 1.02)
-  ax.set_xlabel("recall")
-  ax.set_ylabel("precision")
-  ax.set_title("detection PR (dot: operating point)", fontsize=9)
-  ax.legend(fontsize=8)
+def _pr_curve(ax, res: dict, label: str, threshold, **style):
+  if not len(res["recall"]):
+    return
+  ax.plot(res["recall"], res["precision"], label=f"{label}: AP {res['ap']:.3f}", **style)
+  if threshold is not None:
+    k = np.nonzero(res["thresholds"] >= threshold)[0]
+    if k.size:
+      ax.plot(res["recall"][k[-1]], res["precision"][k[-1]], "o", color=style.get("color"))
+
+
+def pr_figure(path: str, ap05: dict, ap07: dict, threshold, band_curves=None) -> str:
+  """PR curves at IoU 0.5 and 0.7; with `band_curves` ({"distance" | "return_count":
+  {band: detection_ap dict at IoU 0.5}}) one panel per breakdown, a dashed curve per band."""
+  panels = list(band_curves.items()) if band_curves else [("", {})]
+  fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 4), squeeze=False)
+  colours = ("tab:green", "tab:orange", "tab:purple", "tab:brown")
+  for ax, (kind, per_band) in zip(axes[0], panels):
+    _pr_curve(ax, ap05, "all, IoU 0.5", threshold, color="tab:blue")
+    _pr_curve(ax, ap07, "all, IoU 0.7", threshold, color="tab:red")
+    for (band, res), col in zip(per_band.items(), colours):
+      _pr_curve(ax, res, f"{band}, IoU 0.5 (n={res['num_gt']})", None, color=col, ls="--")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("recall")
+    ax.set_ylabel("precision")
+    by = f", by {kind.replace('_', ' ')}" if kind else ""
+    ax.set_title(f"detection PR{by} (dot: operating point)", fontsize=9)
+    if ax.get_legend_handles_labels()[0]:
+      ax.legend(fontsize=7)
   fig.tight_layout()
   fig.savefig(path, dpi=110)
   plt.close(fig)
@@ -184,15 +201,16 @@ def along_cross_figure(path: str, rows: dict) -> str:
 
 
 def write_figures(out_dir: str, fig_scenes: list, ap05: dict, ap07: dict, result: dict,
-                  config) -> list[str]:
-  """Every figure of the module docstring into `out_dir`; returns the file names."""
+                  config, band_curves=None) -> list[str]:
+  """Every figure of the module docstring into `out_dir`; returns the file names.
+  band_curves: the per-band IoU 0.5 results of `pr_figure` (None: overall curves only)."""
   d = config.data
   files = []
   for k, scene in enumerate(fig_scenes):
     files.append(scene_samples_figure(os.path.join(out_dir, f"scene_samples_{k}.png"), scene, d))
     files.append(fan_figure(os.path.join(out_dir, f"fan_{k}.png"), scene, d))
   files.append(pr_figure(os.path.join(out_dir, "pr_curves.png"), ap05, ap07,
-                         result.get("score_threshold")))
+                         result.get("score_threshold"), band_curves))
   files.append(hit_rate_figure(os.path.join(out_dir, "hit_rate.png"), result["rows"]))
   files.append(along_cross_figure(os.path.join(out_dir, "along_cross.png"), result["rows"]))
   return [os.path.basename(f) for f in files]

@@ -168,8 +168,17 @@ def test_evaluate_detections_mode(setup):
   for key in ("scr_5s", "min_sade", "min_sfde", "mean_sade", "mean_sfde", "min_ade", "min_fde",
               "det_ap_iou05", "det_ap_iou07", "recall_point", "recall_point_achieved",
               "num_scenes", "num_tp_actors", "num_samples", "hit_rate", "min_along_sade",
-              "min_cross_sade", "along_per_step", "rows", "mode"):
+              "min_cross_sade", "along_per_step", "rows", "mode", "num_ignored",
+              "num_ignored_gt", "min_points", "det_num_ignored_iou05", "det_precision",
+              "det_recall", "recall_point_precision", "det_ap_iou05_by_distance",
+              "det_ap_iou07_by_distance", "det_ap_iou05_by_return_count",
+              "det_ap_iou07_by_return_count", "det_num_gt_by_distance",
+              "det_num_gt_by_return_count"):
     assert key in on_disk, key
+  assert set(on_disk["det_ap_iou05_by_distance"]) == {"0-30m", "30-50m", ">50m"}
+  assert set(on_disk["det_ap_iou07_by_return_count"]) == {"1-4", "5-19", ">=20"}
+  assert sum(on_disk["det_num_gt_by_distance"].values()) == on_disk["num_gt"]
+  assert on_disk["min_points"] == config.data.min_points and on_disk["num_ignored"] >= 0
   assert set(on_disk["rows"]) == set(eval_lib.ROW_NAMES)
   assert on_disk["mode"] == "detections"
   assert on_disk["num_scenes"] == len(loader.scenes_for_split(config.data.data_dir, "test",
@@ -177,6 +186,7 @@ def test_evaluate_detections_mode(setup):
   assert 0.0 <= m["det_ap_iou07"] <= m["det_ap_iou05"] <= 1.0
   assert 0.0 <= m["recall_point_achieved"] <= 1.0
   assert m["num_tp_actors"] + m["num_fn"] == m["num_gt"] > 0
+  assert 0.0 <= m["recall_point_precision"] <= 1.0
   _check_rows(m, config.eval.num_samples)
   for f in ("pr_curves.png", "hit_rate.png", "along_cross.png", "scene_samples_0.png",
             "fan_0.png"):

@@ -133,6 +133,65 @@ def test_hard_negative_count_and_hardest_selected():
   assert float(terms["num_negatives"]) == 40
 
 
+def test_ignored_cells_never_enter_the_loss_or_the_mining():
+  """Ignored cells with the largest losses: the loss equals the one of the same batch with
+  those cells removed, and they are never mined as negatives."""
+  rng = np.random.default_rng(3)
+  m = 30
+  logits = jnp.asarray(rng.normal(size=(1, m, 1)), jnp.float32)
+  pos = np.zeros((1, m, 1), bool)
+  pos[0, [2, 5]] = True
+  ign = np.zeros((1, m, 1), bool)
+  ign[0, [7, 8, 9]] = True
+  logits = logits.at[0, [7, 8, 9], 0].set(8.0)   # the hardest "negatives" by far
+  box = jnp.asarray(rng.normal(size=(1, m, 1, 6)), jnp.float32)
+  box_t = jnp.zeros((1, m, 1, 6))
+  args = dict(alpha=0.5, neg_ratio=2, min_negatives=4)
+  loss, terms = losses.detection_loss(logits, box, jnp.asarray(pos, jnp.float32), box_t,
+                                      jnp.asarray(pos), jnp.asarray(ign), **args)
+  keep = np.flatnonzero(~ign[0, :, 0])
+  loss_r, terms_r = losses.detection_loss(
+      logits[:, keep], box[:, keep], jnp.asarray(pos[:, keep], jnp.float32), box_t[:, keep],
+      jnp.asarray(pos[:, keep]), **args)
+  np.testing.assert_allclose(loss, loss_r, rtol=1e-6)
+  assert float(terms["num_negatives"]) == float(terms_r["num_negatives"]) == 4
+  # Without the mask those cells are mined and the loss grows.
+  loss_u, _ = losses.detection_loss(logits, box, jnp.asarray(pos, jnp.float32), box_t,
+                                    jnp.asarray(pos), **args)
+  assert float(loss_u) > float(loss) + 1.0
+  # Gradient: exactly zero at ignored cells.
+  g = jax.grad(lambda l: losses.detection_loss(l, box, jnp.asarray(pos, jnp.float32), box_t,
+                                               jnp.asarray(pos), jnp.asarray(ign), **args)[0])(
+                                                   logits)
+  assert float(jnp.abs(g[0, [7, 8, 9]]).max()) == 0.0
+
+
+def test_focal_heatmap_loss_hand_computed_and_ignore():
+  logits = jnp.array([[0.0, 1.0, -1.0, 2.0]])
+  heat = jnp.array([[1.0, 0.5, 0.0, 0.2]])
+  ignore = jnp.array([[False, False, False, True]])
+  p = 1 / (1 + np.exp(-np.array([0.0, 1.0, -1.0])))
+  want = ((1 - p[0]) ** 2 * np.log(2) + 0.5 ** 4 * p[1] ** 2 * -np.log(1 - p[1])
+          + p[2] ** 2 * -np.log(1 - p[2]))
+  loss, peaks = losses.focal_heatmap_loss(logits, heat, ignore)
+  np.testing.assert_allclose(loss, want, rtol=1e-5)
+  assert int(peaks) == 1
+  # The ignored cell (a large logit at heat 0.2) changes nothing; without the mask it does.
+  loss_u, _ = losses.focal_heatmap_loss(logits, heat)
+  assert float(loss_u) > float(loss) + 0.1
+  # Through detection_loss: same classification term, ignored gradient exactly zero.
+  box = jnp.zeros((1, 4, 6))
+  pos = jnp.array([[True, False, False, False]])
+  _, terms = losses.detection_loss(logits, box, heat, box, pos, ignore, alpha=1.0,
+                                   cls_loss="focal")
+  np.testing.assert_allclose(terms["det_cls"], want, rtol=1e-5)
+  g = jax.grad(lambda l: losses.detection_loss(l, box, heat, box, pos, ignore, alpha=1.0,
+                                               cls_loss="focal")[0])(logits)
+  assert float(g[0, 3]) == 0.0 and float(jnp.abs(g[0, :3]).min()) > 0
+  with pytest.raises(ValueError, match="train.det_cls_loss"):
+    losses.detection_loss(logits, box, heat, box, pos, alpha=1.0, cls_loss="hinge")
+
+
 def test_detection_loss_hand_computed():
   # 4 cells: one positive (logit 0), negatives with logits -2, 1, 3; 1:1 ratio -> picks logit 3.
   logits = jnp.array([0.0, -2.0, 1.0, 3.0]).reshape(1, 4, 1)

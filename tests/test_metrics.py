@@ -343,10 +343,11 @@ def test_match_detections_greedy_masks_and_threshold():
   ])
   scores = np.array([0.5, 0.9, 0.8, 0.99, 0.7])
   valid = np.array([True, True, True, False, True])
-  tp, m = detection.match_detections(dets, scores, valid, gt, gt_valid, 0.5)
+  tp, m, ign = detection.match_detections(dets, scores, valid, gt, gt_valid, 0.5)
+  assert not ign.any()  # no ignore mask: nothing is ignored
   np.testing.assert_array_equal(tp, [False, True, False, False, False])
   np.testing.assert_array_equal(m, [-1, 0, -1, -1, -1])
-  tp, m = detection.match_detections(dets, scores, valid, gt, gt_valid, 0.3)
+  tp, m, _ = detection.match_detections(dets, scores, valid, gt, gt_valid, 0.3)
   np.testing.assert_array_equal(tp, [False, True, False, False, True])
   np.testing.assert_array_equal(m, [-1, 0, -1, -1, 1])
   # Across scenes: a detection cannot match another scene's ground truth.

@@ -46,19 +46,21 @@ def test_backbone_output_shape_test_config():
   model = bb.Backbone(CFG.model)
   params = _init(model, lidar[:, :8, :8], hd[:, :8, :8])   # params do not depend on nx, ny
   apply = jax.jit(model.apply)
-  out = apply(params, lidar, hd)
+  out, det_out = apply(params, lidar, hd)
   assert out.shape == (2,) + bb.feature_grid(grid).shape + (CFG.model.header_filters,)
   assert bool(jnp.all(jnp.isfinite(out)))
+  assert det_out.shape[:3] == (2,) + bb.detection_grid(grid, CFG.model.det_stride).shape
   # Examples in a batch are independent (GroupNorm normalises per example).
-  out0 = apply(params, lidar[:1], hd[:1])
+  out0, det0 = apply(params, lidar[:1], hd[:1])
   np.testing.assert_allclose(out0[0], out[0], atol=1e-4)
+  np.testing.assert_allclose(det0[0], det_out[0], atol=1e-4)
 
 
 def test_backbone_pads_grids_not_divisible_by_8_and_rejects_bad_grids():
   model = bb.Backbone(CFG.model)
   x, m = jnp.zeros((1, 36, 20, 3)), jnp.zeros((1, 36, 20, 2))   # 36, 20: multiples of 4, not 8
   params = jax.eval_shape(model.init, jax.random.key(0), x, m)
-  out = jax.eval_shape(model.apply, params, x, m)
+  out, _ = jax.eval_shape(model.apply, params, x, m)
   assert out.shape == (1, 9, 5, CFG.model.header_filters)
   with pytest.raises(ValueError, match="data.cell_m"):
     jax.eval_shape(model.init, jax.random.key(0), jnp.zeros((1, 34, 20, 3)),
@@ -91,7 +93,7 @@ def test_paper_config_builds():
   lidar = jax.ShapeDtypeStruct((1, nx, ny, _lidar_channels(cfg)), jnp.float32)
   hd = jax.ShapeDtypeStruct((1, nx, ny, 13), jnp.float32)
   params = jax.eval_shape(model.init, jax.random.key(0), lidar, hd)
-  out = jax.eval_shape(model.apply, params, lidar, hd)
+  out, _ = jax.eval_shape(model.apply, params, lidar, hd)
   assert out.shape == (1, 180, 100, 256)
   assert sum(p.size for p in jax.tree.leaves(params)) > 5_000_000
 
@@ -215,9 +217,10 @@ def test_nms_top_k_preselection():
 # -------------------------------------------------------------------------------- targets
 
 
-def _actors(xy, yaw, length, width, valid):
+def _actors(xy, yaw, length, width, valid, points=None):
   b, n = valid.shape
   z = np.zeros((b, n), np.float32)
+  points = np.full((b, n), 10, np.int32) if points is None else np.asarray(points, np.int32)
   return Actors(
       xy_m=np.asarray(xy, np.float32), yaw_rad=np.asarray(yaw, np.float32),
       length_m=np.asarray(length, np.float32), width_m=np.asarray(width, np.float32),
@@ -225,7 +228,37 @@ def _actors(xy, yaw, length, width, valid):
       valid=np.asarray(valid, bool),
       past_xy_m=np.zeros((b, n, 2, 2), np.float32), past_yaw_rad=np.zeros((b, n, 2), np.float32),
       past_valid=np.ones((b, n, 2), bool), future_xy_m=np.zeros((b, n, 3, 2), np.float32),
-      future_yaw_rad=np.zeros((b, n, 3), np.float32), future_valid=np.ones((b, n, 3), bool))
+      future_yaw_rad=np.zeros((b, n, 3), np.float32), future_valid=np.ones((b, n, 3), bool),
+      num_points_last=points, num_points_all=10 * points)
+
+
+def test_detection_targets_ignore_invisible_actors():
+  """An actor without returns is not a positive: its cells are ignored, except where a
+  visible actor claims them; the visible actor's targets are those of the scene without it."""
+  grid = bb.feature_grid(_grid())
+  xy = [[[0.3, 0.7], [20.0, -10.0], [3.0, 0.7]]]
+  yaw, length, width = [[0.0, 0.5, 0.0]], [[12.0, 10.0, 12.0]], [[6.0, 6.0, 6.0]]
+  valid = np.array([[True, True, True]])
+  seen = _actors(xy, yaw, length, width, valid, points=[[5, 0, 0]])
+  cls, box, pos, ign = det.detection_targets(seen, grid, 1)
+  alone = _actors(xy, yaw, length, width, np.array([[True, False, False]]))
+  cls_a, box_a, pos_a, ign_a = det.detection_targets(alone, grid, 1)
+  np.testing.assert_array_equal(np.asarray(pos), np.asarray(pos_a))
+  np.testing.assert_array_equal(np.asarray(box), np.asarray(box_a))
+  assert not bool(jnp.any(ign_a)) and not bool(jnp.any(ign & pos))
+  # Actor 1 (alone in its area) is all ignored; actor 2 overlaps actor 0 and keeps only the
+  # cells actor 0 does not claim.
+  every = _actors(xy, yaw, length, width, valid)
+  _, _, pos_all, _ = det.detection_targets(every, grid, 1)
+  only1 = _actors(xy, yaw, length, width, np.array([[False, True, False]]))
+  only2 = _actors(xy, yaw, length, width, np.array([[False, False, True]]))
+  p1 = np.asarray(det.detection_targets(only1, grid, 1)[2])
+  p2 = np.asarray(det.detection_targets(only2, grid, 1)[2])
+  np.testing.assert_array_equal(np.asarray(ign), (p1 | p2) & ~np.asarray(pos))
+  assert np.asarray(ign).sum() > 0 and (p2 & np.asarray(pos)).sum() > 0
+  # min_points = 0: everyone is visible again.
+  np.testing.assert_array_equal(np.asarray(det.detection_targets(seen, grid, 0)[2]),
+                                np.asarray(pos_all))
 
 
 def test_detection_targets_positive_cells_inside_boxes():
@@ -237,14 +270,24 @@ def test_detection_targets_positive_cells_inside_boxes():
   width = [[6.0, 1.0, 3.0, 2.0], [2.0, 2.0, 2.0, 2.0]]
   valid = np.array([[True, True, True, False], [False, False, False, False]])
   actors = _actors(xy, yaw, length, width, valid)
-  cls, box, pos = jax.jit(det.detection_targets, static_argnums=1)(actors, grid)
-  cls2, _, _ = det.detection_targets(actors, grid)
+  cls, box, pos, ign = jax.jit(det.detection_targets, static_argnums=1)(actors, grid)
+  cls2, _, _, _ = det.detection_targets(actors, grid)
+  assert not bool(jnp.any(ign))    # every actor of this scene is visible
   np.testing.assert_array_equal(np.asarray(cls), np.asarray(cls2))
   fx, fy = grid.shape
   assert cls.shape == (2, fx, fy) and box.shape == (2, fx, fy, 6) and pos.dtype == jnp.bool_
   pos, box = np.asarray(pos), np.asarray(box)
   assert not pos[1].any()                                    # no valid actors, no positives
-  np.testing.assert_array_equal(np.asarray(cls), pos.astype(np.float32))
+  # Heat map: 1 exactly at the valid actors' centre cells, a Gaussian of the distance to the
+  # nearest centre elsewhere, nothing in the scene without actors.
+  heat = np.asarray(cls)
+  centre_ij = np.floor(grid.xy_to_ij(np.asarray(xy[0][:3], np.float32))).astype(int)
+  np.testing.assert_array_equal(np.argwhere(heat[0] == 1.0), centre_ij[np.lexsort(centre_ij.T[::-1])])
+  assert (heat[1] == 0).all() and (heat >= 0).all() and (heat <= 1).all()
+  d2 = np.min(np.sum((grid.cell_centres()[..., None, :] - np.asarray(xy[0][:3])) ** 2, -1), -1)
+  sigma = det.HEATMAP_SIGMA_CELLS * grid.cell_m
+  expect = np.where(heat[0] == 1.0, 1.0, np.exp(-d2 / (2 * sigma ** 2)))
+  np.testing.assert_allclose(heat[0], expect, rtol=1e-4, atol=1e-6)
   assert np.isfinite(box).all()
   centres = grid.cell_centres()
   dxy, dyaw, dl, dw = (np.asarray(a) for a in det.decode_boxes(jnp.asarray(box), grid))

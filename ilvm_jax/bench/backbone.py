@@ -49,7 +49,8 @@ def bench_config(name: str, iters: int) -> dict:
   fwd = jax.jit(model.apply)
 
   def loss(p, x, m):
-    return jnp.mean(jnp.square(model.apply(p, x, m)))
+    feats, det = model.apply(p, x, m)
+    return jnp.mean(jnp.square(feats)) + jnp.mean(jnp.square(det))
 
   fwd_bwd = jax.jit(jax.value_and_grad(loss))
   out = {"config": name, "grid": [nx, ny], "cell_m": d.cell_m, "lidar_channels": c_lidar,
@@ -61,7 +62,8 @@ def bench_config(name: str, iters: int) -> dict:
                 "min_s": round(best, 4),
                 "gflop": None if flops is None else round(flops / 1e9, 2),
                 "gflops_per_s": None if flops is None else round(flops / best / 1e9, 1)}
-  out["feature_shape"] = list(jax.eval_shape(model.apply, params, x, m).shape)
+  feats, det = jax.eval_shape(model.apply, params, x, m)
+  out["feature_shape"], out["detection_shape"] = list(feats.shape), list(det.shape)
   return out
 
 

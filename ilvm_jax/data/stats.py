@@ -15,10 +15,36 @@ import shapely
 
 from ilvm_jax.data import loader, store
 from ilvm_jax.geometry import box_corners
+from ilvm_jax.metrics.detection import DISTANCE_BANDS_M, RETURN_COUNT_BANDS, in_band
 from ilvm_jax.types import CLASS_NAMES
 
 MOVING_SPEED_MPS = 0.5
 OVERLAP_IOU = 1e-3
+# Latest-sweep return counts: no return, then the detection metrics' bands.
+POINTS_BANDS = {"0": (0, 1), **RETURN_COUNT_BANDS}
+
+
+def visibility_shares(num_points_last, dist_m) -> dict:
+  """Shares of actors per latest-sweep return-count band, overall and per distance band.
+
+  Args:
+    num_points_last: (A,) returns on each labelled actor at t. dist_m: (A,) distance of its
+      box centre from the ego.
+  Returns:
+    dict(points_last_shares {band: share}, points_last_shares_by_distance {distance band:
+    {band: share} or None without actors}, actors_by_distance {distance band: count}).
+  """
+  pts = np.asarray(num_points_last)
+  dist = np.asarray(dist_m)
+
+  def shares(p):
+    return ({b: float(in_band(p, r).mean()) for b, r in POINTS_BANDS.items()} if p.size
+            else None)
+
+  by_dist = {name: in_band(dist, band) for name, band in DISTANCE_BANDS_M.items()}
+  return dict(points_last_shares=shares(pts),
+              points_last_shares_by_distance={k: shares(pts[m]) for k, m in by_dist.items()},
+              actors_by_distance={k: int(m.sum()) for k, m in by_dist.items()})
 
 
 def future_overlap_counts(future_xy_m, future_yaw_rad, length_m, width_m, future_valid,
@@ -62,8 +88,11 @@ def future_overlap_counts(future_xy_m, future_yaw_rad, length_m, width_m, future
   return int((overlap & valid).sum()), num_valid
 
 
-def dataset_stats(data_dir: str) -> dict:
+def dataset_stats(data_dir: str, min_points: int | None = None) -> dict:
   """Statistics of all scenes in `data_dir` (every file is validated).
+
+  min_points: the visibility rule (`Actors.visible`); None: `data.min_points` of
+  configs/default.py.
 
   Returns:
     dict with num_scenes, num_networks, network_families {family: scenes}, mean_actors,
@@ -71,13 +100,20 @@ def dataset_stats(data_dir: str) -> dict:
     speed > 0.5 m/s), gt_overlap_rate (see `future_overlap_counts`; 0 when no valid
     waypoint), class_histogram {name: actors}, mean_lidar_occupancy (occupied voxels /
     all voxels, mean over scenes), map_coverage (per channel, fraction of cells > 0),
-    past_valid_fraction, future_valid_fraction, mean_ego_speed_mps.
+    past_valid_fraction, future_valid_fraction, mean_ego_speed_mps, the visibility
+    distribution of the labelled actors (`visibility_shares`: points_last_shares,
+    points_last_shares_by_distance, actors_by_distance), visible_fraction (share with >=
+    visible_min_points returns at t), visible_min_points.
   """
+  if min_points is None:
+    from configs import default
+    min_points = int(default.get_config().data.min_points)
   paths = loader.list_scenes(data_dir)
   counts, networks, families = [], set(), collections.Counter()
   speeds, classes, occupancy, coverage = [], [], [], []
   overlap, waypoints = 0, 0
   past_v, fut_v, ego_speed = [], [], []
+  points_last, dist, visible = [], [], []
   for path in paths:
     a, meta = store.read_arrays(path)
     scene = store.scene_from_arrays(a)
@@ -96,12 +132,19 @@ def dataset_stats(data_dir: str) -> dict:
     past_v.append(a["actors.past_valid"].ravel())
     fut_v.append(a["actors.future_valid"].ravel())
     ego_speed.append(float(a["ego.speed_mps"]))
+    v = np.asarray(scene.actors.valid)
+    points_last.append(np.asarray(scene.actors.num_points_last)[v])
+    dist.append(np.hypot(*np.asarray(scene.actors.xy_m, np.float64)[v].T))
+    visible.append(np.asarray(scene.actors.visible(min_points))[v])
   counts = np.asarray(counts, np.float64)
   speeds = np.concatenate(speeds)
   classes = np.concatenate(classes)
   hist = np.bincount(classes, minlength=len(CLASS_NAMES))
   past_v, fut_v = np.concatenate(past_v), np.concatenate(fut_v)
   same_channels = len({len(c) for c in coverage}) == 1
+  visible = np.concatenate(visible) if visible else np.zeros(0, bool)
+  vis = visibility_shares(np.concatenate(points_last) if points_last else np.zeros(0, int),
+                          np.concatenate(dist) if dist else np.zeros(0))
   return {
       "num_scenes": len(paths),
       "num_networks": len(networks),
@@ -121,6 +164,9 @@ def dataset_stats(data_dir: str) -> dict:
       "past_valid_fraction": float(past_v.mean()) if past_v.size else 0.0,
       "future_valid_fraction": float(fut_v.mean()) if fut_v.size else 0.0,
       "mean_ego_speed_mps": float(np.mean(ego_speed)),
+      **vis,
+      "visible_fraction": float(visible.mean()) if visible.size else 0.0,
+      "visible_min_points": int(min_points),
   }
 
 
@@ -129,6 +175,12 @@ def format_summary(s: dict) -> str:
   fam = ", ".join(f"{k}: {v}" for k, v in s["network_families"].items())
   cls = ", ".join(f"{k}: {v}" for k, v in s["class_histogram"].items())
   cov = s["map_coverage"]
+
+  def shares(d):
+    return ", ".join(f"{k}: {100 * v:.1f} %" for k, v in d.items()) if d else "no actors"
+
+  by_dist = [f"  {k:<15} {shares(v)} ({s['actors_by_distance'][k]} actors)"
+             for k, v in s["points_last_shares_by_distance"].items()]
   return "\n".join([
       f"scenes            {s['num_scenes']} on {s['num_networks']} networks ({fam})",
       f"actors / scene    mean {s['mean_actors']:.1f}, p10 {s['p10_actors']:.1f}, "
@@ -142,6 +194,10 @@ def format_summary(s: dict) -> str:
       f"LiDAR occupancy   {100 * s['mean_lidar_occupancy']:.3f} % of voxels",
       "map coverage      " + (" ".join(f"{v:.2f}" for v in cov) if cov else "channels differ"),
       f"ego speed         mean {s['mean_ego_speed_mps']:.2f} m/s",
+      f"returns at t      {shares(s['points_last_shares'])}",
+      *by_dist,
+      f"visible           {100 * s['visible_fraction']:.1f} % of actors "
+      f"(>= {s['visible_min_points']} returns at t)",
   ])
 
 
@@ -149,8 +205,10 @@ def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("data_dir")
   parser.add_argument("--json", action="store_true", help="print one JSON line last")
+  parser.add_argument("--min_points", type=int, default=None,
+                      help="visibility rule (default: data.min_points of configs/default.py)")
   args = parser.parse_args(argv)
-  s = dataset_stats(args.data_dir)
+  s = dataset_stats(args.data_dir, args.min_points)
   print(format_summary(s))
   if args.json:
     print(json.dumps(s, sort_keys=True))

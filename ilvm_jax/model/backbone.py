@@ -22,6 +22,12 @@ Architecture (choices where the paper is silent are marked *):
 * GroupNorm everywhere, with `num_groups(config.groups, C)` groups: the largest number of
   groups <= `config.groups` that divides `C`.
 
+* Detection neck (*, ours; `config.det_stride`): the detection head may read a finer map than
+  the 4x features. With det_stride = 2 (1 m cells at 0.5 m input) the header output is
+  up-sampled to that stride and concatenated with both streams' block outputs at it, then
+  fused by one 3x3 conv + GroupNorm + ReLU of `config.det_neck_filters`. det_stride = 4
+  is the paper's head on the 4x features (no neck).
+
 Grid sizes: the output is on `BevGrid.downsampled(FEATURE_STRIDE)` (see
 `feature_grid`), so nx and ny must be multiples of 4 (a clear `ValueError` names the
 `data.length_m / data.width_m / data.cell_m` config keys otherwise). When they are not
@@ -54,6 +60,19 @@ def num_groups(groups: int, channels: int) -> int:
 def feature_grid(grid: BevGrid) -> BevGrid:
   """The BEV grid of the backbone's output features for input grid `grid`."""
   return grid.downsampled(FEATURE_STRIDE)
+
+
+def check_det_stride(det_stride) -> int:
+  """`config.model.det_stride` as an int; raises ValueError naming the key unless 1, 2 or 4."""
+  if det_stride not in (1, 2, FEATURE_STRIDE) or isinstance(det_stride, bool):
+    raise ValueError(f"config key 'model.det_stride': {det_stride!r}, want 1, 2 or "
+                     f"{FEATURE_STRIDE}")
+  return int(det_stride)
+
+
+def detection_grid(grid: BevGrid, det_stride: int) -> BevGrid:
+  """The BEV grid of the detection map (`config.model.det_stride`) for input grid `grid`."""
+  return grid.downsampled(check_det_stride(det_stride))
 
 
 def check_grid_shape(nx: int, ny: int) -> None:
@@ -132,7 +151,8 @@ class Stream(nn.Module):
   """One residual stream with its multi-resolution concatenation.
 
   (B, H, W, C) with H, W multiples of the total stride ->
-  (B, H / FEATURE_STRIDE, W / FEATURE_STRIDE, sum(filters)).
+  ((B, H / FEATURE_STRIDE, W / FEATURE_STRIDE, sum(filters)), the blocks' outputs by their
+  cumulative stride {stride: (B, H / stride, W / stride, filters)}).
   """
   layers: Sequence[int]
   filters: Sequence[int]
@@ -145,12 +165,13 @@ class Stream(nn.Module):
       raise ValueError(
           "backbone: config.model.{lidar,map}_layers, *_filters and strides must have the same "
           f"length, got {tuple(self.layers)}, {tuple(self.filters)}, {tuple(self.strides)}")
-    outs, cum = [], 1
+    outs, blocks, cum = [], {}, 1
     for k, (l, f, s) in enumerate(zip(self.layers, self.filters, self.strides)):
       x = ResidualBlock(f, l, s, self.groups, name=f"block{k}")(x)
       cum *= s
+      blocks[cum] = x
       outs.append(resample(x, cum_factor(cum)))
-    return jnp.concatenate(outs, axis=-1)
+    return jnp.concatenate(outs, axis=-1), blocks
 
 
 def cum_factor(cum_stride: int) -> float:
@@ -167,10 +188,12 @@ class Backbone(nn.Module):
   Attributes:
     config: the model ConfigDict (`config.model`, or a FrozenConfigDict of it); uses
       lidar_layers, lidar_filters, map_layers, map_filters, strides, header_layers,
-      header_filters, groups.
+      header_filters, groups, det_stride, det_neck_filters.
 
   __call__(lidar (B, nx, ny, C_lidar) f32, map (B, nx, ny, C_map) f32)
-    -> (B, nx / 4, ny / 4, header_filters) f32 features on `feature_grid(grid)`.
+    -> (features (B, nx / 4, ny / 4, header_filters) f32 on `feature_grid(grid)`,
+        det_features (B, nx / d, ny / d, C) on `detection_grid(grid, d)`, d = det_stride:
+        the features themselves when d = 4, else the neck's output).
   """
   config: object
 
@@ -187,12 +210,21 @@ class Backbone(nn.Module):
     if px or py:
       pad = ((0, 0), (0, px), (0, py), (0, 0))
       lidar, map = jnp.pad(lidar, pad), jnp.pad(map, pad)
-    a = Stream(tuple(cfg.lidar_layers), tuple(cfg.lidar_filters), tuple(cfg.strides),
-               cfg.groups, name="lidar")(lidar)
-    b = Stream(tuple(cfg.map_layers), tuple(cfg.map_filters), tuple(cfg.strides),
-               cfg.groups, name="map")(map)
+    a, a_blocks = Stream(tuple(cfg.lidar_layers), tuple(cfg.lidar_filters),
+                         tuple(cfg.strides), cfg.groups, name="lidar")(lidar)
+    b, b_blocks = Stream(tuple(cfg.map_layers), tuple(cfg.map_filters), tuple(cfg.strides),
+                         cfg.groups, name="map")(map)
     x = jnp.concatenate([a, b], axis=-1)
     x = x[:, :nx // FEATURE_STRIDE, :ny // FEATURE_STRIDE]
     for k in range(cfg.header_layers):
       x = ConvGN(cfg.header_filters, cfg.groups, name=f"header{k}")(x)
-    return x
+    d = check_det_stride(cfg.det_stride)
+    if d == FEATURE_STRIDE:
+      return x, x
+    if d not in a_blocks or d not in b_blocks:
+      raise ValueError(f"config key 'model.det_stride': {d} is not a block stride of "
+                       f"model.strides = {tuple(cfg.strides)}")
+    crop = lambda y: y[:, :nx // d, :ny // d]
+    y = jnp.concatenate([resample(x, FEATURE_STRIDE / d), crop(a_blocks[d]), crop(b_blocks[d])],
+                        axis=-1)
+    return x, ConvGN(int(cfg.det_neck_filters), cfg.groups, name="det_neck")(y)

@@ -2,7 +2,9 @@
 
 Paper ("Object Detection", supplementary): two conv layers output a confidence score and a
 box per location of the 4x down-sampled feature map, with PIXOR's parameterisation; NMS at
-IoU 0.1, then a score threshold chosen for a common recall.
+IoU 0.1, then a score threshold chosen for a common recall. Ours (config `model.det_stride`,
+`train.det_cls_loss`): the head may read a finer map (a neck, model/backbone.py), and the
+score may be trained on a CenterPoint-style heat map with a focal loss (`detection_targets`).
 
 Box parameterisation (per feature cell, 6 numbers, PIXOR-style):
 
@@ -33,10 +35,20 @@ LOG_SIZE_CLIP = 6.0
 # Prior probability of the initial classification bias (RetinaNet-style; the paper is silent):
 # the head starts predicting ~1% positives, which keeps the early BCE loss from exploding.
 PRIOR_PROBABILITY = 0.01
+# Initial box sizes of the regression output (a mid-sized car, metres): an untrained head
+# starts from plausible boxes instead of 1 x 1 m ones (log size 0), so the regression does
+# not spend its first steps learning the mean size.
+PRIOR_LENGTH_M = 4.5
+PRIOR_WIDTH_M = 1.9
+# Std of the heat-map Gaussian around each actor centre, in detection cells: CenterPoint's
+# minimum Gaussian radius r = 2 cells, sigma = (2 r + 1) / 6.
+HEATMAP_SIGMA_CELLS = 5.0 / 6.0
 
 
 class DetectionHead(nn.Module):
-  """Two conv layers: 3x3 conv (`det_hidden`) + GroupNorm + ReLU, then a 1x1 conv to 7 outputs.
+  """Two conv layers: 3x3 conv (`det_hidden`) + GroupNorm + ReLU, then a 1x1 conv to 7 outputs
+  (the logit, then the 6 box parameters; biases start at the prior probability and the prior
+  box size).
 
   Attributes:
     hidden: hidden width (config.model.det_hidden).
@@ -55,7 +67,8 @@ class DetectionHead(nn.Module):
 
     def bias_init(key, shape, dtype=jnp.float32):
       del key
-      return jnp.zeros(shape, dtype).at[0].set(bias0)
+      return (jnp.zeros(shape, dtype).at[0].set(bias0).at[3].set(np.log(PRIOR_LENGTH_M))
+              .at[4].set(np.log(PRIOR_WIDTH_M)))
 
     out = nn.Conv(7, (1, 1), bias_init=bias_init, name="out")(x)
     return out[..., 0], out[..., 1:]
@@ -102,25 +115,37 @@ def pack_boxes(xy_m, yaw_rad, length_m, width_m):
 # ---------------------------------------------------------------------------------- targets
 
 
-def detection_targets(actors, feature_grid: BevGrid):
+def detection_targets(actors, feature_grid: BevGrid, min_points: int = 1):
   """Classification and box targets on the feature grid (jittable).
 
-  A cell is positive when its centre lies inside a valid actor's box (the full box, no
-  shrinking), or when it is the cell containing a valid actor's centre (so that even a car
-  smaller than a feature cell gets one positive). A cell claimed by several actors takes the
-  one whose centre is nearest (in metres) to the cell centre; its box target encodes that
-  actor (`encode_boxes` relative to the cell centre).
+  Only visible actors (`Actors.visible(min_points)`, config key `data.min_points`) are
+  positives. A cell is positive when its centre lies inside a visible actor's box (the full
+  box, no shrinking), or when it is the cell containing a visible actor's centre (so that
+  even a car smaller than a feature cell gets one positive). A cell claimed by several actors
+  takes the one whose centre is nearest (in metres) to the cell centre; its box target
+  encodes that actor (`encode_boxes` relative to the cell centre). Cells claimed the same way
+  by a real but invisible actor, and by no visible one, are *ignored*: neither positive nor
+  negative (the sensor never saw that car, so the classifier must not be taught either way).
+
+  The classification target is a heat map (CenterNet / CenterPoint, our choice where the
+  paper uses PIXOR's inside-box labels): 1 at the cell holding a visible actor's centre, a
+  Gaussian of the distance to the nearest visible centre elsewhere (std `HEATMAP_SIGMA_CELLS`
+  cells, CenterPoint's minimum radius of 2 cells); `losses.detection_loss` reads either it
+  (focal loss) or `positive` (BCE with hard negative mining).
 
   Args:
     actors: `ilvm_jax.types.Actors` with leading batch shape (B,), N padded actors
-      (uses xy_m, yaw_rad, length_m, width_m, valid).
+      (uses xy_m, yaw_rad, length_m, width_m, valid, num_points_last).
     feature_grid: the detection grid (fx, fy).
+    min_points: the visibility rule (static).
   Returns:
-    cls_target (B, fx, fy) f32 in {0, 1}, box_target (B, fx, fy, 6) f32 (zeros at negatives),
-    positive (B, fx, fy) bool.
+    heat (B, fx, fy) f32 in [0, 1] (exactly 1 at visible actors' centre cells),
+    box_target (B, fx, fy, 6) f32 (zeros at negatives), positive (B, fx, fy) bool (cells
+    that regress a box), ignore (B, fx, fy) bool (never positive, never a heat peak).
   """
   fx, fy = feature_grid.shape
   valid = jnp.asarray(actors.valid)
+  visible = jnp.asarray(actors.visible(min_points))
   # Sanitise padding (which may hold anything) before any arithmetic.
   xy = jnp.where(valid[..., None], actors.xy_m, 0.0).astype(jnp.float32)     # (B, N, 2)
   yaw = jnp.where(valid, actors.yaw_rad, 0.0).astype(jnp.float32)
@@ -138,18 +163,24 @@ def detection_targets(actors, feature_grid: BevGrid):
   in_grid = (ij[..., 0] >= 0) & (ij[..., 0] < fx) & (ij[..., 1] >= 0) & (ij[..., 1] < fy)
   centre_cell = jnp.where(in_grid, ij[..., 0] * fy + ij[..., 1], -1)           # (B, N)
   is_centre = jnp.arange(fx * fy)[None, :, None] == centre_cell[:, None, :]    # (B, F, N)
-  claim = (inside | is_centre) & valid[:, None, :]
+  covers = inside | is_centre
+  claim = covers & visible[:, None, :]
   dist2 = jnp.where(claim, jnp.sum(d * d, -1), jnp.inf)
   best = jnp.argmin(dist2, axis=-1)                                            # (B, F)
   positive = jnp.any(claim, axis=-1)
+  ignore = jnp.any(covers & (valid & ~visible)[:, None, :], axis=-1) & ~positive
+  sigma_m = HEATMAP_SIGMA_CELLS * feature_grid.cell_m
+  gauss = jnp.exp(-jnp.sum(d * d, -1) / (2.0 * sigma_m * sigma_m))             # (B, F, N)
+  gauss = jnp.where(is_centre, 1.0, gauss)
+  heat = jnp.max(jnp.where(visible[:, None, :], gauss, 0.0), axis=-1)         # (B, F)
   take = lambda a: jnp.take_along_axis(a, best, axis=1)                        # (B, N) -> (B, F)
   bxy = jnp.stack([take(xy[..., 0]), take(xy[..., 1])], -1)
   box = encode_boxes(bxy, take(yaw), take(length), take(width), centres[None],
                      cell_m=feature_grid.cell_m)
   box = jnp.where(positive[..., None], box, 0.0)
   b = xy.shape[0]
-  return (positive.astype(jnp.float32).reshape(b, fx, fy), box.reshape(b, fx, fy, 6),
-          positive.reshape(b, fx, fy))
+  return (heat.reshape(b, fx, fy), box.reshape(b, fx, fy, 6), positive.reshape(b, fx, fy),
+          ignore.reshape(b, fx, fy))
 
 
 # ------------------------------------------------------------------------------ rotated IoU

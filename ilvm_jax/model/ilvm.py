@@ -75,8 +75,13 @@ class ILVM(nn.Module):
     self.decoder = Decoder(m, int(self.data_config.num_future))
 
   def feature_grid(self) -> BevGrid:
-    """The grid of the backbone features / detection outputs."""
+    """The grid of the backbone features (what the RoIs read)."""
     return backbone_lib.feature_grid(bev_grid(self.data_config))
+
+  def detection_grid(self) -> BevGrid:
+    """The grid of the detection outputs (`model.det_stride`)."""
+    return backbone_lib.detection_grid(bev_grid(self.data_config),
+                                       self.model_config.det_stride)
 
   def actor_features(self, lidar, map, xy_m, yaw_rad, valid):  # noqa: A002
     """Perception: backbone, detection head, and actor features pooled at given boxes.
@@ -102,14 +107,15 @@ class ILVM(nn.Module):
     return x, v, det
 
   def perceive(self, lidar, map):  # noqa: A002
-    """Backbone and detection head: (feats, (det_logits, det_box_params)).
+    """Backbone and detection head: (feats, (det_logits, det_box_params) on
+    `detection_grid()`).
 
     feats is what `pool` reads: the backbone features (B, fx, fy, F), or with the motion
     stream (model.motion_roi_size > 0) the dict {'bev': those, 'lidar': the input LiDAR}.
     """
     lidar = jnp.asarray(lidar, jnp.float32)
-    bev = self.backbone(lidar, jnp.asarray(map, jnp.float32))
-    det = self.det_head(bev)
+    bev, det_bev = self.backbone(lidar, jnp.asarray(map, jnp.float32))
+    det = self.det_head(det_bev)
     if int(self.model_config.get("motion_roi_size", 0)) > 0:
       return {"bev": bev, "lidar": lidar}, det
     return bev, det
@@ -118,7 +124,9 @@ class ILVM(nn.Module):
            augment: bool = False):
     """Actor features from backbone features at given boxes.
 
-    x_n = ActorCNN(RRoI(feats, box_n))            (paper: 80 x 80 m context region)
+    x_n = ActorCNN(RRoI(feats, box_n))            (paper: 80 x 80 m context region; the
+                                                   backbone gets model.roi_grad_scale of
+                                                   its gradient)
         + LocalFeatures(RRoI_local(feats, box_n))  (only if model.local_roi_size > 0)
         + MotionFeatures(RRoI_motion(lidar, box_n)) (only if model.motion_roi_size > 0)
 
@@ -141,15 +149,14 @@ class ILVM(nn.Module):
     lidar = None
     if isinstance(feats, dict):
       feats, lidar = feats["bev"], feats["lidar"]
-    roi = rotated_roi_align(feats, grid, xy_m, yaw_rad, valid=valid,
-                            behind_m=float(m.roi_behind_m), ahead_m=float(m.roi_ahead_m),
-                            side_m=float(m.roi_side_m), size=int(m.roi_size))
+    roi = rotated_roi_align(scale_gradient(feats, float(m.roi_grad_scale)), grid, xy_m,
+                            yaw_rad, valid=valid, behind_m=float(m.roi_behind_m),
+                            ahead_m=float(m.roi_ahead_m), side_m=float(m.roi_side_m),
+                            size=int(m.roi_size))
     x = self.actor_cnn(roi)
     v = None
     if int(m.get("local_roi_size", 0)) > 0:
-      g = float(m.get("local_grad_scale", 1.0))
-      feats_local = feats if g == 1.0 else (
-          g * feats + (1.0 - g) * jax.lax.stop_gradient(feats))
+      feats_local = scale_gradient(feats, float(m.local_grad_scale))
       local = rotated_roi_align(feats_local, grid, xy_m, yaw_rad, valid=valid,
                                 behind_m=float(m.local_roi_behind_m),
                                 ahead_m=float(m.local_roi_ahead_m),
@@ -208,7 +215,9 @@ class ILVM(nn.Module):
       velocity_valid (B, N) bool (`past_velocity`).
     """
     a = scene.actors
-    valid = jnp.asarray(a.valid, bool)
+    # The forecasting graph holds the visible actors only, as inference (which can only
+    # detect what the sensor saw) does.
+    valid = jnp.asarray(a.visible(int(self.data_config.min_points)), bool)
     # Padding may hold anything: sanitise poses before any arithmetic.
     xy = jnp.where(valid[..., None], jnp.asarray(a.xy_m, jnp.float32), 0.0)
     yaw = jnp.where(valid, jnp.asarray(a.yaw_rad, jnp.float32), 0.0)
@@ -344,6 +353,19 @@ class ILVM(nn.Module):
     xy = jnp.where(add[..., None], new_xy, xy)
     yaw = jnp.where(add, new_yaw, yaw)
     return xy, yaw, loss_valid | add, loss_valid
+
+
+def scale_gradient(x, scale: float):
+  """x in the forward pass; its gradient multiplied by `scale` (static) in the backward pass.
+
+  The forecasting path reads the shared backbone through it (`model.roi_grad_scale`,
+  `model.local_grad_scale`): with the full share the forecasting gradient, orders of
+  magnitude larger than the detection loss's early in training, dominates the backbone and
+  the detector stalls (docs/results.md).
+  """
+  if scale == 1.0:
+    return x
+  return scale * x + (1.0 - scale) * jax.lax.stop_gradient(x)
 
 
 def _past_dt_s(data_config) -> float:
