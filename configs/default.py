@@ -76,7 +76,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.local_roi_ahead_m = 8.0
   m.local_roi_side_m = 4.0
   m.local_grad_scale = 0.1     # share of the local features' gradient reaching the backbone
-  m.roi_grad_scale = 1.0       # share of the context RoI's (forecasting) gradient reaching it
+  m.roi_grad_scale = 0.1       # share of the context RoI's (forecasting) gradient reaching it
   m.motion_roi_size = 24        # raw-LiDAR velocity stream at each box (model/motion.py); 0: off
   m.motion_roi_behind_m = 16.0
   m.motion_roi_ahead_m = 8.0
@@ -113,7 +113,7 @@ def get_config() -> ml_collections.ConfigDict:
   # ---------------------------------------------------------------- train
   t = c.train = ml_collections.ConfigDict()
   t.batch_size = 2
-  t.num_steps = 2300           # sized so plain `python train.py` fits in 30 min on 2 cores
+  t.num_steps = 2000           # sized so plain `python train.py` fits in 30 min on 2 cores
   t.learning_rate = 1e-3       # peak of the schedule (schedules.warmup_cosine_lr)
   t.lr_warmup_steps = 50
   t.lr_decay_steps = -1        # cosine decay ends here; -1: train.num_steps; 0: constant rate
