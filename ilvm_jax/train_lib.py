@@ -169,7 +169,8 @@ def train_step(state: TrainState, batch, *, model, config):
 STEP_TRAIN_KEYS = ("alpha", "lam", "beta", "beta_cycle_steps", "beta_warmup_steps",
                    "beta_ramp_fraction", "huber_delta", "hard_negative_ratio",
                    "min_hard_negatives", "grad_clip_norm", "learning_rate",
-                   "lr_warmup_steps", "lr_final_fraction", "velocity_weight")
+                   "lr_warmup_steps", "lr_final_fraction", "velocity_weight", "det_cls_loss",
+                   "det_reg_min_heat")
 
 
 def step_config(config) -> ml_collections.FrozenConfigDict:
@@ -180,7 +181,8 @@ def step_config(config) -> ml_collections.FrozenConfigDict:
   """
   d = config.data
   return ml_collections.FrozenConfigDict({
-      "data": {k: d[k] for k in ("length_m", "width_m", "cell_m")},
+      "data": {k: d[k] for k in ("length_m", "width_m", "cell_m", "min_points")},
+      "model": {"det_stride": config.model.det_stride},
       "train": dict({k: config.train[k] for k in STEP_TRAIN_KEYS if k in config.train},
                     lr_decay_steps=schedules.lr_decay_steps(config.train))})
 
