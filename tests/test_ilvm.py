@@ -96,7 +96,8 @@ def step0():
 
 def test_training_outputs_shapes_and_finite_grads(step0):
   (loss, out), grads = step0
-  fx, fy = MODEL.feature_grid().shape
+  fx, fy = MODEL.detection_grid().shape
+  assert (fx, fy) == tuple(4 // CFG.model.det_stride * n for n in MODEL.feature_grid().shape)
   d = CFG.model.latent_dim
   want = {"det_logits": (B, fx, fy), "det_box_params": (B, fx, fy, 6), "traj": (B, N, T, 2),
           "target": (B, N, T, 2), "target_valid": (B, N, T), "prior_mu": (B, N, d),
@@ -441,3 +442,21 @@ def test_without_training_noise_is_the_clean_forward_pass():
   assert noisy.model_config.graph_drop_prob == 0.5
   np.testing.assert_allclose(np.asarray(clean["traj"]), np.asarray(base["traj"]), atol=1e-6)
   assert not np.allclose(np.asarray(a["target"]), np.asarray(base["target"]), atol=1e-3)
+
+
+def test_invisible_actors_are_not_forecasting_nodes():
+  """An actor without LiDAR returns (data.min_points = 1) leaves the forecasting graph and
+  the losses: the outputs of the other actors equal those of the scene without it."""
+  seen = np.asarray(SCENE.actors.num_points_last).copy()
+  seen[0, 1] = 0                                     # actor 1 of scene 0: real, unseen
+  hidden = SCENE.replace(actors=SCENE.actors.replace(num_points_last=seen))
+  out = MODEL.apply(VARS, hidden, rngs={"latent": jax.random.PRNGKey(5)})
+  want = np.asarray(SCENE.actors.valid).copy()
+  want[0, 1] = False
+  np.testing.assert_array_equal(np.asarray(out["actor_valid"]), want)
+  assert not np.asarray(out["target_valid"])[0, 1].any()
+  dropped = SCENE.replace(actors=SCENE.actors.replace(valid=jnp.asarray(want)))
+  ref = MODEL.apply(VARS, dropped, rngs={"latent": jax.random.PRNGKey(5)})
+  m = want[..., None, None]
+  np.testing.assert_allclose(np.where(m, out["traj"], 0), np.where(m, ref["traj"], 0),
+                             atol=1e-5)
