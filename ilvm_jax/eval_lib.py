@@ -70,13 +70,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ilvm_jax import inference, metrics
-from ilvm_jax.metrics import collision, detection
+from ilvm_jax.eval_detection import (MATCH_IOU, band_aps, calibrate_threshold, det_boxes,
+                                     detection_ap, gt_record, unbatch)
+from ilvm_jax.metrics import collision
 from ilvm_jax.types import ValidationError
 
 ROW_NAMES = ("ilvm", "ground_truth", "constant_velocity")
 TABLE_COLUMNS = ("scr_5s", "min_sade", "mean_sade", "min_sfde", "mean_sfde", "min_ade",
                  "min_fde")
-MATCH_IOU = 0.5
 
 
 class CheckpointMismatchError(ValueError):
@@ -170,119 +171,6 @@ def eval_paths(config) -> tuple[str, list[str]]:
 
 def _batch1(scene):
   return jax.tree.map(lambda a: np.asarray(a)[None], scene)
-
-
-def _gt_boxes(actors) -> np.ndarray:
-  return inference.metric_boxes(actors.xy_m, actors.yaw_rad, actors.length_m, actors.width_m)
-
-
-def _gt_record(actors, min_points: int):
-  """(gt_boxes (N, 5), valid (N,), ignore (N,)) of a `metrics.detection_ap` record: every
-  real actor is matched over; the real but invisible ones are ignored."""
-  valid = np.asarray(actors.valid)
-  return _gt_boxes(actors), valid, valid & ~np.asarray(actors.visible(min_points))
-
-
-def _det_boxes(det: dict) -> np.ndarray:
-  return inference.metric_boxes(det["xy_m"], det["yaw_rad"], det["length_m"], det["width_m"])
-
-
-def _unbatch(det: dict) -> dict:
-  return {k: np.asarray(v)[0] for k, v in det.items()}
-
-
-def detection_records(model, params, config, data_dir: str, split: str, *,
-                      max_scenes: int = -1, progress: bool = True) -> list:
-  """`metrics.detection_ap` records (every detection, score >= 0; visible ground truth with
-  the invisible actors ignored) of the first `max_scenes` (-1: all) scenes of a split.
-
-  Raises:
-    ValidationError naming the directory when the split has no scene.
-  """
-  from tqdm import tqdm
-
-  from ilvm_jax.data import loader
-  paths = loader.scenes_for_split(data_dir, split, config.data)
-  if max_scenes >= 0:
-    paths = paths[:max_scenes]
-  ds = loader.SceneDataset(paths, config.data, 1, int(config.seed), shuffle=False)
-  records = []
-  for i in tqdm(range(len(ds)), desc=f"detect ({split})", unit="scene",
-                disable=not progress, file=sys.stderr, dynamic_ncols=True):
-    scene = ds.scene(i)
-    det, _ = inference.perceive(model, params, scene.lidar[None], scene.map[None])
-    det = _unbatch(det)
-    records.append(((_det_boxes(det), det["score"], det["valid"]),
-                    _gt_record(scene.actors, config.data.min_points)))
-  return records
-
-
-def detection_summary(records) -> dict:
-  """AP at IoU 0.5 / 0.7 and the highest recall reached (IoU 0.5) of detection records."""
-  out = {}
-  for iou in (0.5, 0.7):
-    res = _detection_ap(records, iou)
-    out[f"det_ap_iou{10 * iou:02.0f}"] = float(res["ap"])
-    if iou == 0.5:
-      out["det_max_recall_iou05"] = float(res["recall"][-1]) if res["recall"].size else 0.0
-  return out
-
-
-def calibrate_threshold(model, params, config, progress: bool = True) -> dict:
-  """The score threshold of the recall operating point on `eval.calibration_split`.
-
-  Ground truth: the visible actors (see the module docstring).
-  Returns:
-    dict(score_threshold, recall_point_achieved, recall_point_precision (precision of the
-    detections kept at the threshold), calibration_scenes, calibration_split).
-  """
-  e = config.eval
-  split = e.get("calibration_split", "val")
-  try:
-    records = detection_records(model, params, config, config.data.data_dir, split,
-                                progress=progress)
-  except ValidationError as err:
-    raise ValidationError(f"recall-point calibration on split {split!r} of data.data_dir "
-                          f"(config key 'eval.calibration_split'; or set "
-                          f"'eval.score_threshold' >= 0): {err}") from None
-  res = _detection_ap(records, MATCH_IOU)
-  if res["num_gt"] == 0:
-    thr, achieved, precision = 0.0, 0.0, 0.0
-  else:
-    thr, achieved = metrics.score_threshold_at_recall(res["scores"], res["is_tp"],
-                                                      res["num_gt"], float(e.recall_point))
-    precision, _ = detection.precision_recall_at(res["scores"], res["is_tp"], res["num_gt"],
-                                                 thr)
-  return dict(score_threshold=float(thr), recall_point_achieved=float(achieved),
-              recall_point_precision=float(precision), calibration_scenes=len(records),
-              calibration_split=split)
-
-
-def _detection_ap(records, iou):
-  """`metrics.detection_ap`, with AP 0 (not an error) when there is no visible actor."""
-  num_gt = sum(int(np.sum(np.asarray(g[1]) & ~np.asarray(g[2]))) for _, g in records)
-  if num_gt == 0:
-    num_ignored = sum(int(np.sum(np.asarray(d[2]))) for d, _ in records)
-    return dict(ap=0.0, precision=np.zeros(0), recall=np.zeros(0), thresholds=np.zeros(0),
-                num_gt=0, num_det=0, num_ignored=num_ignored, scores=np.zeros(0),
-                is_tp=np.zeros(0, bool))
-  return metrics.detection_ap(records, iou)
-
-
-def band_aps(records, gt_num_points) -> dict:
-  """AP by distance band and by return-count band at IoU 0.5 and 0.7.
-
-  Args:
-    records: `metrics.detection_ap` records with the ignore mask (`_gt_record`).
-    gt_num_points: per record (G,) `Actors.num_points_last`.
-  Returns:
-    {"distance" | "return_count": {"iou05" | "iou07": {band: detection_ap dict}}}.
-  """
-  return {
-      "distance": {f"iou{10 * iou:02.0f}": detection.ap_by_distance(records, iou)
-                   for iou in (0.5, 0.7)},
-      "return_count": {f"iou{10 * iou:02.0f}": detection.ap_by_return_count(
-          records, gt_num_points, iou) for iou in (0.5, 0.7)}}
 
 
 # ------------------------------------------------------------------------------ metrics
@@ -545,12 +433,12 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
                 disable=not progress, file=sys.stderr, dynamic_ncols=True):
     scene = first if i == 0 else ds.scene(i)
     a = scene.actors
-    gt_boxes, gt_valid, gt_ignore = _gt_record(a, min_points)
+    gt_boxes, gt_valid, gt_ignore = gt_record(a, min_points)
     visible = gt_valid & ~gt_ignore
     lidar, map_ = scene.lidar[None], scene.map[None]
     det_all, feats = inference.perceive(model, variables, lidar, map_)
-    det_all = _unbatch(det_all)
-    det_records.append(((_det_boxes(det_all), det_all["score"], det_all["valid"]),
+    det_all = unbatch(det_all)
+    det_records.append(((det_boxes(det_all), det_all["score"], det_all["valid"]),
                         (gt_boxes, gt_valid, gt_ignore)))
     det_points.append(np.asarray(a.num_points_last))
     if use_gt:
@@ -561,7 +449,7 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
     else:
       det = inference.apply_score_threshold(det_all, thr)
       xy, yaw, valid = det["xy_m"], det["yaw_rad"], det["valid"]
-      boxes = _det_boxes(det)
+      boxes = det_boxes(det)
       tp, matched, ignored = metrics.match_detections(boxes, det["score"], valid, gt_boxes,
                                                       gt_valid, MATCH_IOU, gt_ignore=gt_ignore)
     n_fp = int(np.sum(valid & ~tp & ~ignored))  # real false positives only
@@ -590,8 +478,8 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
                              gt_future_valid=np.asarray(a.future_valid), fan=fan,
                              pair=most_distinct_pair(fan, valid)))
 
-  ap05 = _detection_ap(det_records, 0.5)
-  ap07 = _detection_ap(det_records, 0.7)
+  ap05 = detection_ap(det_records, 0.5)
+  ap07 = detection_ap(det_records, 0.7)
   bands = band_aps(det_records, det_points)
   rows = reduce_rows(per_scene, config)
   result: dict[str, Any] = dict(rows["ilvm"])

@@ -23,7 +23,7 @@ an existing W needs its downstream records and outputs removed (they are not inv
              W/cache/{split}.npz: at the GROUND-TRUTH boxes for train / val / test (x, poses,
              actor-frame targets and masks, sizes, pasts for the constant-velocity row), and
              for test ALSO at the DETECTIONS thresholded at `eval.recall_point` (threshold
-             calibrated on val, `eval_lib.calibrate_threshold`), with the greedy IoU > 0.5
+             calibrated on val, `eval_detection.calibrate_threshold`), with the greedy IoU > 0.5
              matching to ground truth (`metrics.match_detections`).
 4. heads:    every forecasting head (`ilvm_jax.heads.make_head`) is trained on the train
              cache: Adam (`experiments.head_learning_rate`, clipped at
@@ -323,7 +323,7 @@ def build_cache(config, workdir: str, model, variables, split: str,
     with `score_threshold`: det_x (M, D, F), det_xy, det_yaw, det_valid, det_length,
     det_width, det_tp, det_matched (M, D), det_num_fp, det_num_fn (M,).
   """
-  from ilvm_jax import eval_lib, inference, metrics
+  from ilvm_jax import eval_detection, inference, metrics
   from ilvm_jax.data import loader
   paths = loader.scenes_for_split(config.data.data_dir, split, config.data)
   ds = loader.SceneDataset(paths, config.data, 1, 0, shuffle=False, cache_bytes=0)
@@ -335,15 +335,15 @@ def build_cache(config, workdir: str, model, variables, split: str,
     g["x"] = np.asarray(inference.pool_actor_features(
         model, variables, feats, g["xy"][None], g["yaw"][None], g["valid"][None]))[0]
     if score_threshold is not None:
-      det = inference.apply_score_threshold(eval_lib._unbatch(det_all), score_threshold)
+      det = inference.apply_score_threshold(eval_detection.unbatch(det_all), score_threshold)
       dv = det["valid"]
       dxy = np.where(dv[:, None], det["xy_m"], 0.0).astype(np.float32)
       dyaw = np.where(dv, det["yaw_rad"], 0.0).astype(np.float32)
-      boxes = eval_lib._det_boxes(det)
-      gt_boxes, gt_real, gt_ignore = eval_lib._gt_record(scene.actors,
+      boxes = eval_detection.det_boxes(det)
+      gt_boxes, gt_real, gt_ignore = eval_detection.gt_record(scene.actors,
                                                          int(config.data.min_points))
       tp, matched, ignored = metrics.match_detections(boxes, det["score"], dv, gt_boxes,
-                                                      gt_real, eval_lib.MATCH_IOU,
+                                                      gt_real, eval_detection.MATCH_IOU,
                                                       gt_ignore=gt_ignore)
       g.update(
           det_x=np.asarray(inference.pool_actor_features(
@@ -362,13 +362,13 @@ def build_cache(config, workdir: str, model, variables, split: str,
 
 
 def stage_cache(config, workdir: str) -> dict:
-  from ilvm_jax import eval_lib
+  from ilvm_jax import eval_detection
   model, variables, step = _e2e_model_and_params(config, workdir)
   c = e2e_config(config)
   if float(c.eval.get("score_threshold", -1.0)) >= 0:
     calib = dict(score_threshold=float(c.eval.score_threshold), recall_point_achieved=None)
   else:
-    calib = eval_lib.calibrate_threshold(model, variables, c, progress=False)
+    calib = eval_detection.calibrate_threshold(model, variables, c, progress=False)
   info = dict(checkpoint_step=step, calibration=calib, splits={})
   for split in ("train", "val", "test"):
     path = cache_path(workdir, split)
@@ -799,7 +799,7 @@ def suite_markdown(config, suite: str, evals: dict) -> str:
 
 def write_figure(config, workdir: str, run: str, cache: dict) -> str | None:
   """W/results/samples_RUN.png: the two most distinct samples of the figure scene."""
-  from ilvm_jax import eval_lib, viz
+  from ilvm_jax import eval_detection, eval_lib, viz
   from ilvm_jax.data import loader
   fig_path = os.path.join(workdir, "eval", f"{run}_figure.npz")
   if not os.path.exists(fig_path):
@@ -813,7 +813,8 @@ def write_figure(config, workdir: str, run: str, cache: dict) -> str | None:
   fan = f["samples"]
   sc = dict(path=f"{run}: {os.path.basename(path)}", lidar=np.asarray(scene.lidar),
             map=np.asarray(scene.map), boxes=m["boxes"], valid=valid, tp=m["tp"],
-            gt_boxes=eval_lib._gt_boxes(scene.actors), gt_valid=np.asarray(scene.actors.valid),
+            gt_boxes=eval_detection.gt_boxes(scene.actors),
+            gt_valid=np.asarray(scene.actors.valid),
             gt_future=np.asarray(scene.actors.future_xy_m),
             gt_future_valid=np.asarray(scene.actors.future_valid), fan=fan,
             pair=eval_lib.most_distinct_pair(fan, valid))

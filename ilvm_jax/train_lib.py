@@ -417,14 +417,14 @@ def evaluate_split(model, config, params, data_dir: str, split: str, mesh: Mesh,
 def validation_detection(model, config, params, data_dir: str, max_scenes: int) -> dict:
   """Detection AP (IoU 0.5 / 0.7, visible actors) and the highest recall on the first
   `max_scenes` (-1: all) validation scenes; {} when the split has no scene."""
-  from ilvm_jax import eval_lib
+  from ilvm_jax import eval_detection
   from ilvm_jax.types import ValidationError
   try:
-    records = eval_lib.detection_records(model, {"params": params}, config, data_dir, "val",
-                                         max_scenes=max_scenes, progress=False)
+    records = eval_detection.detection_records(model, {"params": params}, config, data_dir,
+                                               "val", max_scenes=max_scenes, progress=False)
   except ValidationError:
     return {}
-  return eval_lib.detection_summary(records)
+  return eval_detection.detection_summary(records)
 
 
 def train_and_evaluate(config, workdir: str) -> dict:

@@ -1,12 +1,12 @@
 """The visibility rule on the evaluation side: ignored ground truth in detection matching and
-AP, AP by distance / return-count band, eval_lib's ground-truth records and the dataset
+AP, AP by distance / return-count band, eval_detection's ground-truth records and the dataset
 statistics' visibility shares."""
 import os
 
 import numpy as np
 import pytest
 
-from ilvm_jax import eval_lib
+from ilvm_jax import eval_detection
 from ilvm_jax.data import stats, store
 from ilvm_jax.data.synthetic import make_synthetic_meta, make_synthetic_scene
 from ilvm_jax.metrics import detection
@@ -94,16 +94,16 @@ def test_eval_gt_record_and_band_aps():
   actors = make_synthetic_scene(rng, 4, (32, 16)).actors.replace(
       num_points_last=np.array([0, 2, 7, 30], np.int32),
       num_points_all=np.array([1, 4, 9, 60], np.int32))
-  boxes, valid, ignore = eval_lib._gt_record(actors, 1)
+  boxes, valid, ignore = eval_detection.gt_record(actors, 1)
   np.testing.assert_array_equal(valid, [True] * 4)
   np.testing.assert_array_equal(ignore, [True, False, False, False])
-  np.testing.assert_array_equal(eval_lib._gt_record(actors, 5)[2], [True, True, False, False])
-  assert not eval_lib._gt_record(actors, 0)[2].any()
+  np.testing.assert_array_equal(eval_detection.gt_record(actors, 5)[2], [True, True, False, False])
+  assert not eval_detection.gt_record(actors, 0)[2].any()
   # Perfect detections of every actor: the invisible one is ignored, the rest are TPs.
   rec = ((boxes, np.linspace(0.9, 0.6, 4), np.ones(4, bool)), (boxes, valid, ignore))
-  res = eval_lib._detection_ap([rec], 0.5)
+  res = eval_detection.detection_ap([rec], 0.5)
   assert res["ap"] == pytest.approx(1.0) and res["num_gt"] == 3 and res["num_ignored"] == 1
-  bands = eval_lib.band_aps([rec], [actors.num_points_last])
+  bands = eval_detection.band_aps([rec], [actors.num_points_last])
   assert set(bands) == {"distance", "return_count"}
   assert set(bands["distance"]) == {"iou05", "iou07"}
   for band in ("1-4", "5-19", ">=20"):
@@ -111,7 +111,7 @@ def test_eval_gt_record_and_band_aps():
   assert bands["distance"]["iou05"]["0-30m"]["ap"] == pytest.approx(1.0)  # a 32 x 16 m grid
   # No visible actor at all: AP 0, not an error.
   none = ((boxes, np.ones(4), np.ones(4, bool)), (boxes, valid, valid))
-  assert eval_lib._detection_ap([none], 0.5)["num_gt"] == 0
+  assert eval_detection.detection_ap([none], 0.5)["num_gt"] == 0
 
 
 def _write_scene(path, xy, num_points_last, seed=0):

@@ -1,0 +1,132 @@
+"""Detection evaluation against the visible actors: records, AP, the recall operating point.
+
+Ground truth is the visible actors (`Actors.visible(data.min_points)`); real actors without
+enough returns are ignored: a detection that takes one in the matching is neither a true
+nor a false positive (`ilvm_jax.metrics.detection`). Used by `eval_lib.evaluate`, the
+training loop's validation AP (`train_lib`) and the experiments' feature cache.
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from ilvm_jax import inference, metrics
+from ilvm_jax.metrics import detection
+from ilvm_jax.types import ValidationError
+
+# A detection matches a ground-truth box at IoU > 0.5 (the paper's forecasting protocol).
+MATCH_IOU = 0.5
+
+
+def gt_boxes(actors) -> np.ndarray:
+  return inference.metric_boxes(actors.xy_m, actors.yaw_rad, actors.length_m, actors.width_m)
+
+
+def gt_record(actors, min_points: int):
+  """(gt_boxes (N, 5), valid (N,), ignore (N,)) of a `metrics.detection_ap` record: every
+  real actor is matched over; the real but invisible ones are ignored."""
+  valid = np.asarray(actors.valid)
+  return gt_boxes(actors), valid, valid & ~np.asarray(actors.visible(min_points))
+
+
+def det_boxes(det: dict) -> np.ndarray:
+  return inference.metric_boxes(det["xy_m"], det["yaw_rad"], det["length_m"], det["width_m"])
+
+
+def unbatch(det: dict) -> dict:
+  return {k: np.asarray(v)[0] for k, v in det.items()}
+
+
+def detection_records(model, params, config, data_dir: str, split: str, *,
+                      max_scenes: int = -1, progress: bool = True) -> list:
+  """`metrics.detection_ap` records (every detection, score >= 0; visible ground truth with
+  the invisible actors ignored) of the first `max_scenes` (-1: all) scenes of a split.
+
+  Raises:
+    ValidationError naming the directory when the split has no scene.
+  """
+  from tqdm import tqdm
+
+  from ilvm_jax.data import loader
+  paths = loader.scenes_for_split(data_dir, split, config.data)
+  if max_scenes >= 0:
+    paths = paths[:max_scenes]
+  ds = loader.SceneDataset(paths, config.data, 1, int(config.seed), shuffle=False)
+  records = []
+  for i in tqdm(range(len(ds)), desc=f"detect ({split})", unit="scene",
+                disable=not progress, file=sys.stderr, dynamic_ncols=True):
+    scene = ds.scene(i)
+    det, _ = inference.perceive(model, params, scene.lidar[None], scene.map[None])
+    det = unbatch(det)
+    records.append(((det_boxes(det), det["score"], det["valid"]),
+                    gt_record(scene.actors, config.data.min_points)))
+  return records
+
+
+def detection_summary(records) -> dict:
+  """AP at IoU 0.5 / 0.7 and the highest recall reached (IoU 0.5) of detection records."""
+  out = {}
+  for iou in (0.5, 0.7):
+    res = detection_ap(records, iou)
+    out[f"det_ap_iou{10 * iou:02.0f}"] = float(res["ap"])
+    if iou == 0.5:
+      out["det_max_recall_iou05"] = float(res["recall"][-1]) if res["recall"].size else 0.0
+  return out
+
+
+def calibrate_threshold(model, params, config, progress: bool = True) -> dict:
+  """The score threshold of the recall operating point on `eval.calibration_split`.
+
+  Ground truth: the visible actors (see the module docstring).
+  Returns:
+    dict(score_threshold, recall_point_achieved, recall_point_precision (precision of the
+    detections kept at the threshold), calibration_scenes, calibration_split).
+  """
+  e = config.eval
+  split = e.get("calibration_split", "val")
+  try:
+    records = detection_records(model, params, config, config.data.data_dir, split,
+                                progress=progress)
+  except ValidationError as err:
+    raise ValidationError(f"recall-point calibration on split {split!r} of data.data_dir "
+                          f"(config key 'eval.calibration_split'; or set "
+                          f"'eval.score_threshold' >= 0): {err}") from None
+  res = detection_ap(records, MATCH_IOU)
+  if res["num_gt"] == 0:
+    thr, achieved, precision = 0.0, 0.0, 0.0
+  else:
+    thr, achieved = metrics.score_threshold_at_recall(res["scores"], res["is_tp"],
+                                                      res["num_gt"], float(e.recall_point))
+    precision, _ = detection.precision_recall_at(res["scores"], res["is_tp"], res["num_gt"],
+                                                 thr)
+  return dict(score_threshold=float(thr), recall_point_achieved=float(achieved),
+              recall_point_precision=float(precision), calibration_scenes=len(records),
+              calibration_split=split)
+
+
+def detection_ap(records, iou):
+  """`metrics.detection_ap`, with AP 0 (not an error) when there is no visible actor."""
+  num_gt = sum(int(np.sum(np.asarray(g[1]) & ~np.asarray(g[2]))) for _, g in records)
+  if num_gt == 0:
+    num_ignored = sum(int(np.sum(np.asarray(d[2]))) for d, _ in records)
+    return dict(ap=0.0, precision=np.zeros(0), recall=np.zeros(0), thresholds=np.zeros(0),
+                num_gt=0, num_det=0, num_ignored=num_ignored, scores=np.zeros(0),
+                is_tp=np.zeros(0, bool))
+  return metrics.detection_ap(records, iou)
+
+
+def band_aps(records, gt_num_points) -> dict:
+  """AP by distance band and by return-count band at IoU 0.5 and 0.7.
+
+  Args:
+    records: `metrics.detection_ap` records with the ignore mask (`gt_record`).
+    gt_num_points: per record (G,) `Actors.num_points_last`.
+  Returns:
+    {"distance" | "return_count": {"iou05" | "iou07": {band: detection_ap dict}}}.
+  """
+  return {
+      "distance": {f"iou{10 * iou:02.0f}": detection.ap_by_distance(records, iou)
+                   for iou in (0.5, 0.7)},
+      "return_count": {f"iou{10 * iou:02.0f}": detection.ap_by_return_count(
+          records, gt_num_points, iou) for iou in (0.5, 0.7)}}
