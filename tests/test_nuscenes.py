@@ -1,0 +1,590 @@
+"""The nuScenes adapter (ilvm_jax.data.nuscenes) and the SUMO benchmark in nuScenes format
+(ilvm_jax.data.export_nuscenes), on nuScenes-format data written here (nuScenes itself
+cannot be downloaded on these machines).
+
+Tests marked by the `devkit` fixture need the official nuscenes-devkit and are SKIPPED
+without it (pytest prints the reason): it cannot be part of `pip install -e ".[test]"`
+because it pins numpy<2 while jax needs numpy>=2; install it with
+`pip install -e ".[nuscenes]" && pip install --no-deps nuscenes-devkit==1.2.0`.
+
+* Conventions on a hand-made dataset (`handmade`): a turning ego at 20 Hz sweeps / 2 Hz
+  keyframes, a LiDAR rotated and offset in the ego frame, static poles that must land in
+  one voxel column in every sweep, box yaw from quaternions, an annotation chain with a
+  gap, an instance that leaves the region and whose chain ends, non-vehicle categories,
+  keyframes without 10 prior sweeps or 0.9 s of ego history (skipped, counted), and a map
+  with every layer the adapter reads.
+* Bad input: missing dataroot / table / map / .pcd.bin name the path; what was converted
+  stays and a rerun completes it.
+* Round trip: the session's tiny SUMO dataset -> export -> NuScenes / NuScenesMap load it ->
+  adapter -> the original scene files, within the tolerances stated in ROUND_TRIP below.
+* train.py / evaluate.py with configs/nuscenes.py:test on the converted export.
+"""
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import shapely
+
+from ilvm_jax import geometry
+from ilvm_jax.data import hdmap, loader, store
+from ilvm_jax.data import nuscenes as nu
+from ilvm_jax.data import nuscenes_writer as nw
+from ilvm_jax.types import CLASS_NAMES, ValidationError
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SKIP_REASON = ("nuscenes-devkit is not installed; these tests need it: pip install --no-deps "
+               "nuscenes-devkit==1.2.0 (after pip install -e '.[nuscenes]'), see README")
+
+
+@pytest.fixture(scope="module")
+def devkit():
+  return pytest.importorskip("nuscenes", reason=SKIP_REASON)
+
+
+@pytest.fixture(scope="module")
+def data_config():
+  from configs import nuscenes as nuscenes_config
+  return nuscenes_config.get_config("test").data
+
+
+# ------------------------------------------------------------------------------ pure parts
+
+
+def test_turn_divider_and_interpolation_rules():
+  arc = [(10 * math.sin(a), 10 * (1 - math.cos(a)), a) for a in np.linspace(0, math.pi / 2, 20)]
+  assert nu.turn_of(arc) == "left"
+  assert nu.turn_of([(x, -y, -a) for x, y, a in arc]) == "right"
+  assert nu.turn_of([(0, 0, 0.1), (5, 0.3, 0.2), (10, 0.5, 0.3)]) == "straight"  # 11 deg
+  # A U-turn across +-pi is a 180 deg left turn, not 0.
+  u = [(0, 0, 0.0), (1, 1, math.pi / 2), (0, 2, math.pi - 0.01), (-1, 2, -math.pi + 0.01)]
+  assert nu.signed_turn_rad(u) == pytest.approx(math.pi, abs=0.02)
+  assert nu.divider_channel("DOUBLE_DASHED_WHITE") == "divider_crossable"
+  for t in ("SINGLE_SOLID_WHITE", "DOUBLE_SOLID_WHITE", "SINGLE_SOLID_YELLOW"):
+    assert nu.divider_channel(t) == "divider_not_crossable"
+  for t in ("NIL", "SINGLE_ZIGZAG_WHITE"):
+    assert nu.divider_channel(t) == "divider_might_cross"
+  times, xy, yaw = [-1.0, -0.5, 0.0], np.array([[0.0, 0], [1, 0], [2, 0]]), [3.0, -3.0, -3.0]
+  p, a = nu._interp_pose(times, xy, yaw, [True, True, False], -0.75)
+  np.testing.assert_allclose(p, [0.5, 0])
+  assert abs(geometry.wrap_angle(a - math.pi)) < 1e-6  # 3.0 -> -3.0 through pi, not 0
+  assert nu._interp_pose(times, xy, yaw, [False, True, False], -0.75) is None  # chain gap
+  assert nu._interp_pose(times, xy, yaw, [False, True, False], -1.0) is not None  # on a keyframe
+  assert nu._interp_pose(times, xy, yaw, [True, True, False], -1.2) is None
+
+
+def test_writer_links_chains_and_sweeps(tmp_path):
+  w = nw.NuScenesWriter(str(tmp_path), "v1.0-x")
+  log = w.add_log("log", "boston-seaport")
+  cs = w.add_calibrated_sensor([0, 0, 2], nw.quaternion_from_yaw(0.0))
+  sc = w.add_scene("a", log)
+  s0, s1 = w.add_sample(sc, 1_000_000), w.add_sample(sc, 1_500_000)
+  sd = [w.add_lidar(sc, t, [0, 0, 0], [1, 0, 0, 0], cs, np.zeros((1, 3)),
+                    sample_token={1_000_000: s0, 1_500_000: s1}.get(t))
+        for t in (1_000_000, 1_250_000, 1_500_000, 1_600_000)]
+  inst = w.add_instance("vehicle.car")
+  a0 = w.add_annotation(s0, inst, [0, 0, 0], [2, 4, 1.5], [1, 0, 0, 0], 3)
+  a1 = w.add_annotation(s1, inst, [1, 0, 0], [2, 4, 1.5], [1, 0, 0, 0], 3)
+  with pytest.raises(ValueError, match="category"):
+    w.add_instance("vehicle.spaceship")
+  w.close()
+  t = {n: json.load(open(tmp_path / "v1.0-x" / f"{n}.json")) for n in nw.TABLES}
+  sds = {r["token"]: r for r in t["sample_data"]}
+  assert [sds[x]["prev"] for x in sd] == ["", sd[0], sd[1], sd[2]]
+  assert [sds[x]["sample_token"] for x in sd] == [s0, s1, s1, s1]  # sweeps -> next keyframe
+  assert [sds[x]["is_key_frame"] for x in sd] == [True, False, True, False]
+  anns = {r["token"]: r for r in t["sample_annotation"]}
+  assert anns[a0]["next"] == a1 and anns[a1]["prev"] == a0
+  assert t["instance"][0]["nbr_annotations"] == 2
+  assert t["scene"][0]["nbr_samples"] == 2 and t["map"][0]["log_tokens"] == [log]
+  assert len(t["category"]) == 23
+  pts = np.fromfile(tmp_path / sds[sd[0]]["filename"], np.float32)
+  assert pts.shape == (5,)
+
+
+# ------------------------------------------------------------------------------ hand-made
+
+V, W0, YAW0 = 8.0, 0.2, 1.0      # ego speed (m/s), yaw rate (rad/s), initial yaw
+X0, Y0 = 300.0, 400.0
+SWEEP_US, KEY_EVERY, NUM_SWEEPS_TOTAL = 50_000, 10, 81   # 20 Hz sweeps, 2 Hz keyframes, 4 s
+T0_US = 1_535_000_000_000_000
+SENSOR_T = np.array([0.94, 0.0, 1.84])                  # nuScenes-like LIDAR_TOP mount
+SENSOR_ROT = (-math.pi / 2, math.radians(2.0))           # yaw, then pitch about y
+KEY = 4                          # the keyframe most checks look at (t = 2.0 s)
+POLES = np.array([[10.5, 5.5], [-20.5, -10.5], [30.5, 22.5], [-60.5, 30.5]])
+
+
+def ego_pose(t):
+  yaw = YAW0 + W0 * t
+  x = X0 + V / W0 * (math.sin(yaw) - math.sin(YAW0))
+  y = Y0 - V / W0 * (math.cos(yaw) - math.cos(YAW0))
+  return np.array([x, y]), yaw
+
+
+def _rot(yaw, pitch):
+  cz, sz, cy, sy = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+  rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+  ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+  return rz @ ry
+
+
+def _quat(r):
+  from scipy.spatial.transform import Rotation
+  x, y, z, w = Rotation.from_matrix(r).as_quat()
+  return [w, x, y, z]
+
+
+def key_frame_xy(xy_ego):
+  """Ego frame of keyframe KEY -> world."""
+  p, yaw = ego_pose(KEY * 0.5)
+  return geometry.from_frame(np.asarray(xy_ego, np.float64), p, yaw)
+
+
+def _world_to_sensor(points_w, t):
+  p, yaw = ego_pose(t)
+  ego = np.concatenate([geometry.to_frame(points_w[:, :2], p, yaw), points_w[:, 2:]], 1)
+  return (ego - SENSOR_T) @ _rot(*SENSOR_ROT)   # R^T (x - t) per row
+
+
+def _handmade_map() -> dict:
+  """Layers in the ego frame of keyframe KEY (moved to the world), see test_map_channels."""
+  m = nw.MapBuilder("handmade")
+
+  def poly(g):
+    return shapely.Polygon(key_frame_xy(np.asarray(g.exterior.coords)),
+                           [key_frame_xy(np.asarray(r.coords)) for r in g.interiors])
+
+  def line(xy):
+    return key_frame_xy(np.asarray(xy, np.float64))
+
+  m.add_drivable_area(poly(shapely.box(-60, -30, 60, 30).difference(shapely.box(20, 10, 30, 20))))
+  m.add_road_segment(poly(shapely.box(0, -12, 20, 10)), is_intersection=True)
+  m.add_road_segment(poly(shapely.box(-60, -12, 0, 10)), is_intersection=False)
+  arc = [(10 * math.sin(a), 10 * (1 - math.cos(a))) for a in np.linspace(0, math.pi / 2, 12)]
+  l1 = m.add_lane(poly(shapely.box(-50, -2, 0, 2)), line([(-50, 0), (0, 0)]))
+  cl = m.add_lane_connector(poly(shapely.LineString(arc).buffer(1.5, cap_style="flat")), line(arc))
+  l2 = m.add_lane(poly(shapely.box(8, 10, 12, 30)), line([(10, 10), (10, 30)]))
+  l3 = m.add_lane(poly(shapely.box(-50, -8, 0, -4)), line([(-50, -6), (0, -6)]))
+  cs = m.add_lane_connector(poly(shapely.box(0, -8, 20, -4)), line([(0, -6), (20, -6)]))
+  rarc = [(10 * math.sin(a), -6 - 10 * (1 - math.cos(a))) for a in np.linspace(0, math.pi / 2, 12)]
+  cr = m.add_lane_connector(poly(shapely.LineString(rarc).buffer(1.5, cap_style="flat")),
+                            line(rarc))
+  l5 = m.add_lane(poly(shapely.box(8, -40, 12, -16)), line([(10, -16), (10, -40)]))
+  l6 = m.add_lane(poly(shapely.box(20, -8, 50, -4)), line([(20, -6), (50, -6)]))
+  m.add_lane(poly(shapely.box(-50, 4, 0, 8)), line([(-50, 6), (0, 6)]), lane_type="BUS")
+  for a, b in ((l1, cl), (cl, l2), (l3, cs), (cs, l6), (l3, cr), (cr, l5)):
+    m.connect(a, b)
+  m.add_ped_crossing(poly(shapely.box(-10, -12, -7, 10)))
+  m.add_walkway(poly(shapely.box(-50, 32, 0, 36)))
+  lt, nodes = m.line(line([(-50, 2), (-25, 2), (0, 2)]))
+  m.layers["lane_divider"].append({"token": "divider-two-types", "line_token": lt,
+                                   "lane_divider_segments": [
+                                       {"node_token": nodes[0], "segment_type": "DOUBLE_DASHED_WHITE"},
+                                       {"node_token": nodes[1], "segment_type": "SINGLE_SOLID_WHITE"}]})
+  m.add_road_divider(line([(-50, -3), (0, -3)]))
+  m.add_lane_divider(line([(-50, -10), (0, -10)]), "NIL")
+  return m.to_json()
+
+
+def _vehicle_states(t):
+  """World (xy, yaw) per instance name at time t (the instance plan of `handmade`)."""
+  def ego_rel(dx, dy):
+    return key_frame_xy([dx, dy])
+  return {
+      "A": (ego_rel(15 + 10 * (t - 2.0), 3.0), 2.5 + 0.1 * t),          # large yaw, moving
+      "B": (ego_rel(-15 + 5 * (t - 2.0), -6.0), -2.9),                  # gap at keyframe 5
+      "C": (ego_rel(20.0, 30 + 25 * (t - 2.0)), 1.0),                   # leaves, chain ends at 5
+      "D": (ego_rel(5.0, -5.0), 0.0),                                   # pedestrian
+      "E": (ego_rel(100.0, 0.0), 0.0),                                  # outside the region
+      "F": (ego_rel(-5.0, 8.0), 0.0),                                   # police: not labelled
+  }
+
+
+INSTANCES = {"A": ("vehicle.car", range(0, 9)), "B": ("vehicle.truck", [0, 1, 2, 3, 4, 6, 7, 8]),
+             "C": ("vehicle.bus.rigid", range(0, 6)), "D": ("human.pedestrian.adult", range(9)),
+             "E": ("vehicle.car", range(9)), "F": ("vehicle.emergency.police", range(9))}
+SIZE = {"A": (1.9, 4.6, 1.6), "B": (2.5, 8.0, 3.2), "C": (2.6, 12.0, 3.2), "D": (0.6, 0.6, 1.8),
+        "E": (1.9, 4.6, 1.6), "F": (1.9, 4.8, 1.6)}
+
+
+def write_handmade(root: str, version: str = "v1.0-handmade") -> None:
+  w = nw.NuScenesWriter(root, version, token_prefix="handmade")
+  log = w.add_log("n000-handmade", "singapore-onenorth", vehicle="n000")
+  cs = w.add_calibrated_sensor(SENSOR_T, _quat(_rot(*SENSOR_ROT)))
+  sc = w.add_scene("scene-handmade", log)
+  samples = {}
+  for i in range(NUM_SWEEPS_TOTAL):
+    if i % KEY_EVERY == 0:
+      samples[i // KEY_EVERY] = w.add_sample(sc, T0_US + i * SWEEP_US)
+  poles = np.array([[*key_frame_xy(p), z] for p in POLES for z in (0.5, 1.5, 2.5)])
+  for i in range(NUM_SWEEPS_TOTAL):
+    t = i * SWEEP_US * 1e-6
+    pts = [_world_to_sensor(poles, t), np.array([[0.3, -0.4, 0.1]])]  # a return within 1 m
+    if i == (KEY - 1) * KEY_EVERY + 1:  # the oldest of keyframe KEY's 10 sweeps only
+      pts.append(_world_to_sensor(np.array([[*key_frame_xy([40.5, -20.5]), 3.5]]), t))
+    p, yaw = ego_pose(t)
+    w.add_lidar(sc, T0_US + i * SWEEP_US, [p[0], p[1], 0.0], nw.quaternion_from_yaw(yaw), cs,
+                np.concatenate(pts), sample_token=samples.get(i // KEY_EVERY)
+                if i % KEY_EVERY == 0 else None)
+  for name, (cat, keys) in INSTANCES.items():
+    inst = w.add_instance(cat)
+    for k in keys:
+      xy, yaw = _vehicle_states(k * 0.5)[name]
+      wd, ln, ht = SIZE[name]
+      w.add_annotation(samples[k], inst, [xy[0], xy[1], ht / 2], [wd, ln, ht],
+                       nw.quaternion_from_yaw(yaw), num_lidar_pts=10 + k,
+                       attribute_names=("vehicle.moving",) if cat.startswith("vehicle") else ())
+  w.set_map("singapore-onenorth", _handmade_map())
+  w.close()
+
+
+@pytest.fixture(scope="module")
+def handmade(tmp_path_factory, devkit):
+  root = str(tmp_path_factory.mktemp("handmade_nuscenes"))
+  write_handmade(root)
+  return root
+
+
+@pytest.fixture(scope="module")
+def handmade_converted(handmade, data_config, tmp_path_factory):
+  out = str(tmp_path_factory.mktemp("handmade_scenes"))
+  summary = nu.convert_dataset(handmade, "v1.0-handmade", out, data_config, progress=False)
+  return out, summary
+
+
+def _read(out, k):
+  return store.read_arrays(nu.scene_file(out, "scene-handmade", k))
+
+
+def test_skipped_keyframes_are_counted(handmade_converted):
+  out, summary = handmade_converted
+  assert summary["keyframes"] == 9
+  # keyframe 0: no earlier sweep; keyframe 1: 10 sweeps but 0.5 s of ego poses (< 0.9 s).
+  assert summary["skipped"] == {"too_few_sweeps": 1, "short_ego_history": 1}
+  assert summary["converted"] == 7
+  assert not os.path.exists(nu.scene_file(out, "scene-handmade", 0))
+  assert os.path.exists(nu.scene_file(out, "scene-handmade", 2))
+
+
+def test_sensor_ego_global_chain_and_ego_motion_compensation(handmade_converted, data_config):
+  """Static poles land in one voxel column in each of the 10 sweeps; a point seen only in
+  the oldest sweep lands in sweep 0's channels; the point within 1 m of the sensor is
+  dropped. Nothing else is occupied."""
+  out, _ = handmade_converted
+  a, meta = _read(out, KEY)
+  grid = geometry.BevGrid(data_config.length_m, data_config.width_m, data_config.cell_m)
+  bins = store.num_height_bins(meta["grid"])
+  want = set()
+  for p in POLES:
+    i, j = np.floor(grid.xy_to_ij(p)).astype(int)
+    want |= {(i, j, s * bins + hb) for s in range(10) for hb in (0, 1, 2)}
+  i, j = np.floor(grid.xy_to_ij(np.array([40.5, -20.5]))).astype(int)
+  want.add((i, j, 0 * bins + 3))
+  assert set(map(tuple, a["lidar_indices"].tolist())) == want
+  np.testing.assert_allclose(meta["sweep_offsets_s"], -0.05 * np.arange(9, -1, -1), atol=1e-6)
+  # Ego: at the origin, its past on the circle it drives, speed V.
+  np.testing.assert_allclose(a["ego.past_xy_m"][-1], 0.0, atol=1e-6)
+  for k, tau in enumerate(-0.1 * np.arange(9, -1, -1)):
+    p, yaw = ego_pose(KEY * 0.5 + tau)
+    ref, ref_yaw = ego_pose(KEY * 0.5)
+    np.testing.assert_allclose(a["ego.past_xy_m"][k], geometry.to_frame(p, ref, ref_yaw), atol=0.01)
+  assert float(a["ego.speed_mps"]) == pytest.approx(V, rel=1e-3)
+  assert a["ego.future_valid"].sum() == 8 - KEY    # the scene ends at keyframe 8
+
+
+def _actor(a, xy):
+  d = np.linalg.norm(a["actors.xy_m"] - np.asarray(xy, np.float32), axis=-1)
+  assert d.min() < 1e-3, (d.min(), a["actors.xy_m"])
+  return int(d.argmin())
+
+
+def test_actors_classes_yaw_gap_and_leaving_instance(handmade_converted):
+  out, _ = handmade_converted
+  a, meta = _read(out, KEY)
+  assert meta["network_family"] == "nuscenes:singapore-onenorth"
+  assert a["actors.xy_m"].shape[0] == 3           # A, B, C (not D, E, F)
+  ref, ref_yaw = ego_pose(KEY * 0.5)
+  states = _vehicle_states(KEY * 0.5)
+  ia, ib, ic = (_actor(a, geometry.to_frame(states[n][0], ref, ref_yaw)) for n in "ABC")
+  assert [CLASS_NAMES[c] for c in a["actors.class_id"][[ia, ib, ic]]] == ["car", "truck", "bus"]
+  # Quaternion -> yaw (2.5 + 0.1 t rad: beyond pi / 2, where sign errors show).
+  assert geometry.wrap_angle(a["actors.yaw_rad"][ia] - (states["A"][1] - ref_yaw)) == \
+      pytest.approx(0.0, abs=1e-5)
+  np.testing.assert_allclose([a["actors.width_m"][ia], a["actors.length_m"][ia]], SIZE["A"][:2])
+  assert a["actors.num_points_last"][ia] == 10 + KEY
+  assert a["actors.speed_mps"][ia] == pytest.approx(10.0, rel=1e-3)
+  # Waypoints of A: the following keyframes until the scene ends (keyframe 8).
+  fv = a["actors.future_valid"]
+  assert fv[ia].tolist() == [True] * (8 - KEY) + [False] * (10 - 8 + KEY)
+  for j in range(1, 8 - KEY + 1):
+    xy, _ = _vehicle_states((KEY + j) * 0.5)["A"]
+    np.testing.assert_allclose(a["actors.future_xy_m"][ia, j - 1],
+                               geometry.to_frame(xy, ref, ref_yaw), atol=1e-3)
+  # B has no annotation at keyframe 5: waypoint 1 invalid, the others valid.
+  assert fv[ib].tolist() == [False, True, True, True] + [False] * 6
+  # C leaves the region (still labelled: the region applies at t) and its chain ends at 5.
+  assert fv[ic].tolist() == [True] + [False] * 9
+  xy5, _ = _vehicle_states(2.5)["C"]
+  assert not geometry.BevGrid(144.0, 80.0, 1.0).contains(
+      geometry.to_frame(xy5, ref, ref_yaw)[None])[0]
+  # Past: interpolated between keyframes KEY-2, KEY-1, KEY (every step bracketed).
+  assert a["actors.past_valid"][ia].all()
+  for k, tau in enumerate(-0.1 * np.arange(9, -1, -1)):
+    xy, _ = _vehicle_states(KEY * 0.5 + tau)["A"]   # A moves linearly: interpolation exact
+    np.testing.assert_allclose(a["actors.past_xy_m"][ia, k], geometry.to_frame(xy, ref, ref_yaw),
+                               atol=1e-3)
+
+
+def test_past_across_a_chain_gap_is_invalid(handmade_converted):
+  out, _ = handmade_converted
+  a, _ = _read(out, 6)  # B is missing at keyframe 5 = t - 0.5 s
+  ref, ref_yaw = ego_pose(3.0)
+  ib = _actor(a, geometry.to_frame(_vehicle_states(3.0)["B"][0], ref, ref_yaw))
+  assert a["actors.past_valid"][ib].tolist() == [False] * 9 + [True]
+
+
+def test_label_radius_keeps_only_near_actors(handmade, data_config, tmp_path):
+  out = str(tmp_path / "r")
+  nu.convert_dataset(handmade, "v1.0-handmade", out, data_config, label_radius_m=18.0,
+                     progress=False)
+  a, meta = _read(out, KEY)
+  assert meta["label_radius_m"] == 18.0
+  assert (np.linalg.norm(a["actors.xy_m"], axis=-1) <= 18.0).all()
+  assert a["actors.xy_m"].shape[0] == 2          # A (~15.3 m) and B (~16.2 m); C is ~36 m
+  with pytest.raises(ValidationError, match="label_radius_m"):  # same dir, other settings
+    nu.convert_dataset(handmade, "v1.0-handmade", out, data_config, progress=False)
+
+
+def test_map_channels(handmade_converted, data_config):
+  out, _ = handmade_converted
+  a, meta = _read(out, KEY)
+  m = a["map_u8"] > 127
+  grid = geometry.BevGrid(data_config.length_m, data_config.width_m, data_config.cell_m)
+
+  def at(name, x, y):
+    i, j = np.floor(grid.xy_to_ij(np.array([x, y], np.float64))).astype(int)
+    return bool(m[i, j, hdmap.CH[name]])
+
+  def near(name, x, y):  # a line on a cell boundary may be drawn on either side
+    i, j = np.floor(grid.xy_to_ij(np.array([x, y], np.float64))).astype(int)
+    return bool(m[i - 1:i + 2, j - 1:j + 2, hdmap.CH[name]].any())
+
+  assert at("drivable", -40.5, -20.5) and not at("drivable", 25.5, 15.5)   # the hole
+  assert not at("drivable", 65.5, 0.5)
+  assert at("intersection", 10.5, 0.5) and not at("intersection", -30.5, 0.5)
+  assert at("road", -30.5, 34.5) and not at("drivable", -30.5, 34.5)       # walkway
+  assert at("ped_crossing", -8.5, -11.5)
+  assert at("lane_left", -30.5, 0.5) and not at("lane_straight", -30.5, 0.5)  # only turns left
+  assert at("lane_left", 7.1, 2.9)                                         # the left connector
+  assert at("lane_straight", -30.5, -6.5)      # l3: a straight and a right connector
+  assert at("lane_straight", 14.5, -5.5) and at("lane_right", 7.1, -8.9)
+  assert at("lane_straight", 10.5, 25.5)       # l2 has no outgoing connector
+  assert at("lane_bus", -30.5, 6.5) and at("lane_straight", -30.5, 6.5)
+  assert near("centerline", -30, 0) and near("centerline", 10, 25)
+  assert not near("centerline", -30, 3.5)
+  assert near("divider_crossable", -40, 2) and not near("divider_not_crossable", -40, 2)
+  assert near("divider_not_crossable", -10, 2) and not near("divider_crossable", -10, 2)
+  assert near("divider_not_crossable", -30, -3)                            # road_divider
+  assert near("divider_might_cross", -30, -10)                             # NIL
+  assert not near("divider_might_cross", -30, -3)
+  assert not m[..., [hdmap.CH[c] for c in hdmap.TL_CHANNELS]].any()
+  assert meta["map_channels_absent"] == ["lane_bike", "tl_red", "tl_yellow", "tl_green"]
+
+
+def test_splits(handmade, data_config, tmp_path):
+  with pytest.raises(ValidationError, match="split 'mini_train'"):
+    nu.convert_dataset(handmade, "v1.0-handmade", str(tmp_path / "s"), data_config,
+                       split="mini_train", progress=False)
+  assert nu.official_splits_of("scene-0061") == ["mini_train", "train", "train_detect"]
+  assert nu.official_splits_of("scene-handmade") == []
+
+
+def test_bad_input_names_the_path_and_resumes(handmade, data_config, tmp_path):
+  with pytest.raises(ValidationError, match="nowhere.*dataroot"):
+    nu.convert_dataset(str(tmp_path / "nowhere"), "v1.0-handmade", str(tmp_path / "o"),
+                       data_config, progress=False)
+  with pytest.raises(ValidationError, match="v1.0-mini.*versions there: \\['v1.0-handmade'\\]"):
+    nu.convert_dataset(handmade, "v1.0-mini", str(tmp_path / "o"), data_config, progress=False)
+  root = str(tmp_path / "copy")
+  shutil.copytree(handmade, root)
+  table = os.path.join(root, "v1.0-handmade", "ego_pose.json")
+  os.rename(table, table + ".away")
+  with pytest.raises(ValidationError, match=f"{table}.*missing nuScenes table 'ego_pose'"):
+    nu.convert_dataset(root, "v1.0-handmade", str(tmp_path / "o"), data_config, progress=False)
+  os.rename(table + ".away", table)
+  expansion = os.path.join(root, "maps", "expansion", "singapore-onenorth.json")
+  os.rename(expansion, expansion + ".away")
+  with pytest.raises(ValidationError, match=f"{expansion}.*missing map expansion"):
+    nu.convert_dataset(root, "v1.0-handmade", str(tmp_path / "o"), data_config, progress=False)
+  os.rename(expansion + ".away", expansion)
+  # A missing sweep of keyframe 6: keyframes 2..5 are written, then one error naming it.
+  sds = json.load(open(os.path.join(root, "v1.0-handmade", "sample_data.json")))
+  lost = os.path.join(root, sorted(sds, key=lambda r: r["timestamp"])[6 * KEY_EVERY - 1]["filename"])
+  os.rename(lost, lost + ".away")
+  out = str(tmp_path / "o")
+  with pytest.raises(ValidationError, match=f"{lost}.*missing LiDAR file"):
+    nu.convert_dataset(root, "v1.0-handmade", out, data_config, progress=False)
+  done = sorted(f for f in os.listdir(out) if f.endswith(".npz"))
+  assert done == [f"scene-handmade_{k:03d}.npz" for k in (2, 3, 4, 5)]
+  mtimes = {f: os.stat(os.path.join(out, f)).st_mtime_ns for f in done}
+  os.rename(lost + ".away", lost)
+  summary = nu.convert_dataset(root, "v1.0-handmade", out, data_config, progress=False)
+  assert summary["converted"] == 7
+  assert {f: os.stat(os.path.join(out, f)).st_mtime_ns for f in done} == mtimes  # kept
+  again = nu.convert_dataset(root, "v1.0-handmade", out, data_config, progress=False)
+  assert again["resumed_scenes"] == 1 and again["converted"] == 7
+
+
+# ------------------------------------------------------------------------------ round trip
+
+# Tolerances of the round trip SUMO scene file -> nuScenes -> scene file (keyframe at t):
+ROUND_TRIP = dict(
+    box_m=0.01, yaw_rad=0.01,         # boxes and future waypoints (exact up to float32)
+    speed_max_mps=2.5,                # box_velocity: centred difference over +-0.5 s
+    speed_mean_mps=0.3,               # (braking at 4.5 m/s^2 changes speed 2.25 m/s in 0.5 s)
+    ego_speed_mps=2.5,                # the last two ego poses (SUMO's speed is along the lane)
+    past_interp_m=0.5,                # past between keyframes: linear interpolation
+    # map: cells that differ and are not within one cell of the original channel's
+    # boundary (both rasterisers are half-cell accurate; lanes may change turn class)
+    map_far_fraction=0.02,
+)
+# Not preserved (documented): class van (nuScenes files vans as vehicle.car), the
+# traffic-light channels (no states in nuScenes), the ego size (not in nuScenes),
+# num_points_all (SUMO counts rays that hit the box; nuScenes-style counting takes the
+# points inside the box, and range noise puts about half the surface returns outside),
+# past steps where the instance was not in the simulation at a bracketing keyframe.
+TRIP_CHANNELS = [c for c in hdmap.MAP_CHANNELS if c not in hdmap.TL_CHANNELS]
+
+
+@pytest.fixture(scope="module")
+def round_trip(tiny_dataset, devkit, data_config, tmp_path_factory):
+  from ilvm_jax.data import export_nuscenes
+  root = str(tmp_path_factory.mktemp("sumo_as_nuscenes"))
+  exported = export_nuscenes.export_dataset(tiny_dataset, root, workers=2, progress=False)
+  out = str(tmp_path_factory.mktemp("sumo_roundtrip_scenes"))
+  summary = nu.convert_dataset(root, "v1.0-sumo", out, data_config, workers=2, progress=False)
+  return root, out, exported, summary
+
+
+def test_export_loads_in_the_devkit(round_trip, tiny_dataset):
+  from nuscenes.map_expansion.map_api import NuScenesMap
+  from nuscenes.nuscenes import NuScenes
+  from nuscenes.utils.data_classes import LidarPointCloud
+  from nuscenes.utils.splits import get_scenes_of_split
+  root, _, exported, _ = round_trip
+  nusc = NuScenes("v1.0-sumo", root, verbose=False)
+  assert len(nusc.scene) == len(loader.list_scenes(tiny_dataset)) == exported["scenes"]
+  assert {c["name"] for c in nusc.category} >= {"vehicle.car", "vehicle.truck",
+                                                "vehicle.bus.rigid"}
+  sample = nusc.get("sample", nusc.scene[0]["first_sample_token"])
+  pc = LidarPointCloud.from_file(nusc.get_sample_data_path(sample["data"]["LIDAR_TOP"]))
+  assert pc.points.shape[0] == 4 and pc.points.shape[1] > 100
+  nmap = NuScenesMap(root, "boston-seaport")
+  assert len(nmap.lane) and len(nmap.lane_connector) and len(nmap.drivable_area)
+  assert all(nmap.get_arcline_path(l["token"]) for l in nmap.lane[:20])
+  names = set(get_scenes_of_split("sumo_train", nusc)) | set(get_scenes_of_split("sumo_val", nusc)) \
+      | set(get_scenes_of_split("sumo_test", nusc))
+  assert names == {s["name"] for s in nusc.scene}
+  # The semantic prior PNG: the ego drives on it (MapMask's row / y flip included).
+  pose = nusc.get("ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"])
+  assert nusc.map[0]["mask"].is_on_mask(pose["translation"][0], pose["translation"][1])[0]
+
+
+def _boundary_near(x):
+  from scipy import ndimage
+  edge = ndimage.binary_dilation(x) & ~ndimage.binary_erosion(x, border_value=1)
+  return ndimage.binary_dilation(edge)
+
+
+def test_round_trip_equals_the_sumo_scenes(round_trip, tiny_dataset):
+  root, out, _, summary = round_trip
+  info = json.load(open(os.path.join(root, "ilvm_export.json")))
+  assert summary["skipped"].get("too_few_sweeps", 0) > 0  # keyframes at t - 1 s, t - 0.5 s
+  far = {c: [0, 0] for c in TRIP_CHANNELS}
+  n_actors, speed_err = 0, []
+  for name, s in sorted(info["scenes"].items()):
+    a, ma = store.read_arrays(os.path.join(tiny_dataset, s["source"]))
+    b, mb = store.read_arrays(nu.scene_file(out, name, s["keyframe_at_t"]))
+    assert mb["network_id"] == ma["network_id"] and mb["grid"] == ma["grid"]
+    # LiDAR: identical voxels, or differing only at cell boundaries (float32 sensor frame).
+    va, vb = (set(map(tuple, x["lidar_indices"].tolist())) for x in (a, b))
+    assert len(va ^ vb) <= 0.001 * len(va), name
+    for i, j, c in va ^ vb:
+      assert any((i + di, j + dj, c) in (vb if (i, j, c) in va else va)
+                 for di in (-1, 0, 1) for dj in (-1, 0, 1)), (name, i, j, c)
+    # Actors: the same set, matched by position.
+    n = a["actors.xy_m"].shape[0]
+    assert b["actors.xy_m"].shape[0] == n, name
+    n_actors += n
+    if n:
+      d = np.linalg.norm(a["actors.xy_m"][:, None] - b["actors.xy_m"][None], axis=-1)
+      j = d.argmin(1)
+      assert d.min(1).max() < ROUND_TRIP["box_m"] and len(set(j.tolist())) == n
+      for key in ("length_m", "width_m"):
+        np.testing.assert_allclose(b[f"actors.{key}"][j], a[f"actors.{key}"], atol=ROUND_TRIP["box_m"])
+      assert np.abs(geometry.wrap_angle(b["actors.yaw_rad"][j] - a["actors.yaw_rad"])).max() \
+          < ROUND_TRIP["yaw_rad"]
+      speed_err.append(np.abs(b["actors.speed_mps"][j] - a["actors.speed_mps"]))
+      van = CLASS_NAMES.index("van")
+      want_cls = np.where(a["actors.class_id"] == van, CLASS_NAMES.index("car"), a["actors.class_id"])
+      np.testing.assert_array_equal(b["actors.class_id"][j], want_cls)
+      np.testing.assert_array_equal(b["actors.num_points_last"][j], a["actors.num_points_last"])
+      fv = a["actors.future_valid"]
+      np.testing.assert_array_equal(b["actors.future_valid"][j], fv)
+      err = np.linalg.norm(b["actors.future_xy_m"][j] - a["actors.future_xy_m"], axis=-1)
+      assert err[fv].max(initial=0) < ROUND_TRIP["box_m"]
+      yerr = np.abs(geometry.wrap_angle(b["actors.future_yaw_rad"][j] - a["actors.future_yaw_rad"]))
+      assert yerr[fv].max(initial=0) < ROUND_TRIP["yaw_rad"]
+      pa, pb = a["actors.past_valid"], b["actors.past_valid"][j]
+      assert not (pb & ~pa).any()                         # never invents a past step
+      assert (pb[:, [-1, -6]] == pa[:, [-1, -6]]).all()   # t and t - 0.5 s (keyframes)
+      perr = np.linalg.norm(b["actors.past_xy_m"][j] - a["actors.past_xy_m"], axis=-1)
+      assert perr[:, [-1, -6]][pb[:, [-1, -6]]].max(initial=0) < ROUND_TRIP["box_m"]
+      assert perr[pb].max(initial=0) < ROUND_TRIP["past_interp_m"]
+    for key in ("past_xy_m", "future_xy_m"):
+      np.testing.assert_allclose(b[f"ego.{key}"], a[f"ego.{key}"], atol=ROUND_TRIP["box_m"])
+    assert abs(float(b["ego.speed_mps"]) - float(a["ego.speed_mps"])) < ROUND_TRIP["ego_speed_mps"]
+    np.testing.assert_array_equal(b["ego.future_valid"], a["ego.future_valid"])
+    # Map channels that nuScenes (with our lane types) carries.
+    for c in TRIP_CHANNELS:
+      k = hdmap.CH[c]
+      x, y = a["map_u8"][..., k] > 127, b["map_u8"][..., k] > 127
+      far[c][0] += int(((x ^ y) & ~_boundary_near(x)).sum())
+      far[c][1] += int(x.sum())
+  assert n_actors > 20
+  speed_err = np.concatenate(speed_err)
+  assert speed_err.max() < ROUND_TRIP["speed_max_mps"]
+  assert speed_err.mean() < ROUND_TRIP["speed_mean_mps"], speed_err.mean()
+  for c, (bad, total) in far.items():
+    assert bad <= ROUND_TRIP["map_far_fraction"] * max(total, 1), (c, bad, total)
+
+
+def test_train_and_evaluate_on_the_export(round_trip, tmp_path):
+  """train.py and evaluate.py with configs/nuscenes.py:test on the converted export."""
+  _, out, _, _ = round_trip
+  env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""),
+             JAX_PLATFORMS="cpu")
+  cache = os.path.expanduser(os.environ.get("ILVM_TEST_JAX_CACHE",
+                                            "~/.cache/ilvm_jax/jax_cache_tests"))
+  work = str(tmp_path / "run")
+  common = ["--config=configs/nuscenes.py:test", f"--config.data.data_dir={out}",
+            f"--workdir={work}", f"--config.train.compilation_cache_dir={cache}"]
+  res = subprocess.run([sys.executable, "train.py", *common, "--config.train.num_steps=2",
+                        "--config.train.checkpoint_every=2", "--config.train.log_every=1",
+                        "--config.train.det_eval_every=0", "--config.train.val_batches=2"],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+  assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
+  assert "validation at step 2" in res.stdout + res.stderr
+  lines = [json.loads(l) for l in open(os.path.join(work, "metrics.jsonl"))]
+  assert all(np.isfinite(r["loss"]) for r in lines if "loss" in r)
+  res = subprocess.run([sys.executable, "evaluate.py", *common, "--config.eval.max_scenes=2",
+                        "--config.eval.use_gt_boxes=True", "--config.eval.num_figures=0"],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+  assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
+  metrics = json.load(open(os.path.join(work, "eval", "metrics.json")))
+  assert metrics["num_scenes"] == 2 and metrics["num_tp_actors"] > 0
+  assert metrics["recall_point"] == 0.8
