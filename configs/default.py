@@ -61,12 +61,15 @@ def get_config() -> ml_collections.ConfigDict:
   m.map_layers = (1, 1, 1, 1)
   m.map_filters = (8, 16, 32, 48)
   m.strides = (1, 2, 2, 2)
-  m.header_layers = 2
+  m.input_patch = 1            # LiDAR/map space-to-depth before the streams (backbone.PatchStem)
+  m.header_kernels = (3, 3)    # one conv per entry: its kernel size
   m.header_filters = 96
   m.groups = 8                 # GroupNorm groups
   m.det_hidden = 64
   m.det_stride = 2             # detection map stride (input cells): 4 = the features' grid;
   m.det_neck_filters = 64      # 2 or 1: a neck up-samples to it (model/backbone.py)
+  m.det_neck_kernel = 3
+  m.det_head_kernel = 3        # the detection head's first conv (model/detection.py)
   m.roi_behind_m = 10.0
   m.roi_ahead_m = 70.0
   m.roi_side_m = 40.0

@@ -23,7 +23,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.lidar_filters = (32, 64, 128, 256)
   m.map_layers = (2, 2, 3, 3)
   m.map_filters = (16, 32, 64, 128)
-  m.header_layers = 4
+  m.header_kernels = (3, 3, 3, 3)
   m.header_filters = 256
   m.groups = 32
   m.det_hidden = 256

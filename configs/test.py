@@ -27,7 +27,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.lidar_filters = (8, 8, 16, 16)
   m.map_layers = (1, 1, 1, 1)
   m.map_filters = (4, 4, 8, 8)
-  m.header_layers = 1
+  m.header_kernels = (3,)
   m.header_filters = 16
   m.groups = 4
   m.det_hidden = 16

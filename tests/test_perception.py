@@ -67,6 +67,47 @@ def test_backbone_pads_grids_not_divisible_by_8_and_rejects_bad_grids():
                    jnp.zeros((1, 34, 20, 2)))
 
 
+@settings(max_examples=10, deadline=None)
+@given(k=st.sampled_from([2, 4]), c=st.integers(1, 5), seed=st.integers(0, 1000))
+def test_patch_stem_is_a_conv_with_kernel_equal_to_stride(k, c, seed):
+  """PatchStem's space-to-depth + matmul is a (k, k) conv with stride k (VALID), the same
+  weights reshaped, before the GroupNorm."""
+  x = jax.random.normal(jax.random.PRNGKey(seed), (2, 4 * k, 2 * k, c))
+  w = jax.random.normal(jax.random.PRNGKey(seed + 1), (k, k, c, 6))
+  ref = jax.lax.conv_general_dilated(x, w, (k, k), "VALID",
+                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+  ours = bb.space_to_depth(x, k) @ w.reshape(k * k * c, 6)
+  np.testing.assert_allclose(ours, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_backbone_with_patch_stem_shapes_and_key_errors():
+  """input_patch = 2: the streams start on the 2x grid, the outputs keep their grids; a bad
+  input_patch or a det_stride finer than the patch is refused naming the key."""
+  cfg = test_config.get_config()
+  cfg.model.input_patch = 2
+  cfg.model.lidar_layers, cfg.model.lidar_filters = (1, 1, 1), (8, 8, 8)
+  cfg.model.map_layers, cfg.model.map_filters = (1, 1, 1), (4, 8, 8)
+  cfg.model.strides = (1, 2, 2)
+  cfg.model.header_kernels = (1, 3)
+  cfg.model.det_stride = 2
+  cfg.model.det_neck_kernel = 1
+  x, m = jnp.zeros((1, 40, 24, 3)), jnp.zeros((1, 40, 24, 2))   # 40, 24: multiples of 8
+  model = bb.Backbone(cfg.model)
+  params = jax.eval_shape(model.init, jax.random.key(0), x, m)
+  assert "stem" in params["params"]["lidar"] and "block0" in params["params"]["lidar"]
+  assert params["params"]["lidar"]["stem"]["Dense_0"]["kernel"].shape == (12, 8)
+  assert params["params"]["header0"]["Conv_0"]["kernel"].shape[:2] == (1, 1)
+  out, det_out = jax.eval_shape(model.apply, params, x, m)
+  assert out.shape == (1, 10, 6, cfg.model.header_filters)
+  assert det_out.shape == (1, 20, 12, cfg.model.det_neck_filters)
+  cfg.model.det_stride = 1
+  with pytest.raises(ValueError, match="model.det_stride"):
+    jax.eval_shape(bb.Backbone(cfg.model).init, jax.random.key(0), x, m)
+  cfg.model.det_stride, cfg.model.input_patch = 2, 3
+  with pytest.raises(ValueError, match="model.input_patch"):
+    jax.eval_shape(bb.Backbone(cfg.model).init, jax.random.key(0), x, m)
+
+
 @settings(max_examples=20, deadline=None)
 @given(h=st.integers(4, 13), w=st.integers(4, 13), k=st.sampled_from([2, 4]),
        seed=st.integers(0, 1000))

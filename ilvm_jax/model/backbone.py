@@ -17,15 +17,23 @@ Architecture (choices where the paper is silent are marked *):
   2x bilinearly with `jax.image.resize` (parameter-free both ways). The code derives these
   factors from `config.strides`, so other stride patterns work as long as their cumulative
   strides are powers of two.
-* The two streams' outputs are concatenated feature-wise and fused by a header of
-  `config.header_layers` 3x3 convs with `config.header_filters` filters, GroupNorm and ReLU.
+* The two streams' outputs are concatenated feature-wise and fused by a header of one conv
+  per entry of `config.header_kernels` (its kernel size; the paper: 3x3 each) with
+  `config.header_filters` filters, GroupNorm and ReLU.
+* Patch stem (*, ours; `config.input_patch` = p > 1): each stream first maps every p x p
+  patch of input cells to `*_filters[0]` channels by one linear map (space-to-depth and a
+  matmul, + GroupNorm + ReLU), and its blocks start on that p-times coarser grid (the
+  cumulative strides are p * prod(strides[:k+1])). No convolution then runs at the input
+  resolution, where XLA:CPU's weight-gradient convolutions of wide, shallow layers are slow.
+  p = 1 is the paper's stream.
 * GroupNorm everywhere, with `num_groups(config.groups, C)` groups: the largest number of
   groups <= `config.groups` that divides `C`.
 
 * Detection neck (*, ours; `config.det_stride`): the detection head may read a finer map than
   the 4x features. With det_stride = 2 (1 m cells at 0.5 m input) the header output is
   up-sampled to that stride and concatenated with both streams' block outputs at it, then
-  fused by one 3x3 conv + GroupNorm + ReLU of `config.det_neck_filters`. det_stride = 4
+  fused by one conv (`config.det_neck_kernel`) + GroupNorm + ReLU of
+  `config.det_neck_filters`. det_stride = 4
   is the paper's head on the 4x features (no neck).
 
 Grid sizes: the output is on `BevGrid.downsampled(FEATURE_STRIDE)` (see
@@ -129,6 +137,30 @@ class ResidualBlock(nn.Module):
     return nn.relu(y + shortcut)
 
 
+def space_to_depth(x, k: int):
+  """(B, H, W, C) -> (B, H / k, W / k, k * k * C): each k x k patch's cells on the channel axis."""
+  b, h, w, c = x.shape
+  x = x.reshape(b, h // k, k, w // k, k, c).transpose(0, 1, 3, 2, 4, 5)
+  return x.reshape(b, h // k, w // k, k * k * c)
+
+
+class PatchStem(nn.Module):
+  """Patch embedding: space-to-depth by `patch`, a linear map to `features`, GroupNorm, ReLU.
+
+  (B, H, W, C) -> (B, H / patch, W / patch, features). The same function as a conv with
+  kernel = stride = patch, written as a reshape and a matmul because XLA:CPU runs the
+  weight gradient of a matmul near its peak and that of a wide, shallow conv far below it.
+  """
+  features: int
+  patch: int
+  groups: int
+
+  @nn.compact
+  def __call__(self, x):
+    x = nn.Dense(self.features, use_bias=False)(space_to_depth(x, self.patch))
+    return nn.relu(nn.GroupNorm(num_groups=num_groups(self.groups, self.features))(x))
+
+
 def resample(x, factor: float):
   """Resamples (B, H, W, C) by `factor` (< 1: average pooling by 1/factor, > 1: bilinear
   up-sampling with jax.image.resize, 1: identity)."""
@@ -158,6 +190,7 @@ class Stream(nn.Module):
   filters: Sequence[int]
   strides: Sequence[int]
   groups: int
+  patch: int = 1
 
   @nn.compact
   def __call__(self, x):
@@ -165,13 +198,23 @@ class Stream(nn.Module):
       raise ValueError(
           "backbone: config.model.{lidar,map}_layers, *_filters and strides must have the same "
           f"length, got {tuple(self.layers)}, {tuple(self.filters)}, {tuple(self.strides)}")
-    outs, blocks, cum = [], {}, 1
+    cum = check_input_patch(self.patch)
+    if cum > 1:
+      x = PatchStem(self.filters[0], cum, self.groups, name="stem")(x)
+    outs, blocks = [], {}
     for k, (l, f, s) in enumerate(zip(self.layers, self.filters, self.strides)):
       x = ResidualBlock(f, l, s, self.groups, name=f"block{k}")(x)
       cum *= s
       blocks[cum] = x
       outs.append(resample(x, cum_factor(cum)))
     return jnp.concatenate(outs, axis=-1), blocks
+
+
+def check_input_patch(patch) -> int:
+  """`config.model.input_patch` as an int; raises ValueError naming the key unless 1, 2 or 4."""
+  if patch not in (1, 2, FEATURE_STRIDE) or isinstance(patch, bool):
+    raise ValueError(f"config key 'model.input_patch': {patch!r}, want 1, 2 or {FEATURE_STRIDE}")
+  return int(patch)
 
 
 def cum_factor(cum_stride: int) -> float:
@@ -187,8 +230,8 @@ class Backbone(nn.Module):
 
   Attributes:
     config: the model ConfigDict (`config.model`, or a FrozenConfigDict of it); uses
-      lidar_layers, lidar_filters, map_layers, map_filters, strides, header_layers,
-      header_filters, groups, det_stride, det_neck_filters.
+      lidar_layers, lidar_filters, map_layers, map_filters, strides, input_patch, header_kernels,
+      header_filters, groups, det_stride, det_neck_filters, det_neck_kernel.
 
   __call__(lidar (B, nx, ny, C_lidar) f32, map (B, nx, ny, C_map) f32)
     -> (features (B, nx / 4, ny / 4, header_filters) f32 on `feature_grid(grid)`,
@@ -205,19 +248,20 @@ class Backbone(nn.Module):
                        f"{map.shape[:-1]}")
     _, nx, ny, _ = lidar.shape
     check_grid_shape(nx, ny)
-    total = math.prod(cfg.strides)
+    patch = check_input_patch(cfg.input_patch)
+    total = patch * math.prod(cfg.strides)
     px, py = -nx % total, -ny % total
     if px or py:
       pad = ((0, 0), (0, px), (0, py), (0, 0))
       lidar, map = jnp.pad(lidar, pad), jnp.pad(map, pad)
     a, a_blocks = Stream(tuple(cfg.lidar_layers), tuple(cfg.lidar_filters),
-                         tuple(cfg.strides), cfg.groups, name="lidar")(lidar)
+                         tuple(cfg.strides), cfg.groups, patch, name="lidar")(lidar)
     b, b_blocks = Stream(tuple(cfg.map_layers), tuple(cfg.map_filters), tuple(cfg.strides),
-                         cfg.groups, name="map")(map)
+                         cfg.groups, patch, name="map")(map)
     x = jnp.concatenate([a, b], axis=-1)
     x = x[:, :nx // FEATURE_STRIDE, :ny // FEATURE_STRIDE]
-    for k in range(cfg.header_layers):
-      x = ConvGN(cfg.header_filters, cfg.groups, name=f"header{k}")(x)
+    for k, kernel in enumerate(cfg.header_kernels):
+      x = ConvGN(cfg.header_filters, cfg.groups, kernel=int(kernel), name=f"header{k}")(x)
     d = check_det_stride(cfg.det_stride)
     if d == FEATURE_STRIDE:
       return x, x
@@ -227,4 +271,5 @@ class Backbone(nn.Module):
     crop = lambda y: y[:, :nx // d, :ny // d]
     y = jnp.concatenate([resample(x, FEATURE_STRIDE / d), crop(a_blocks[d]), crop(b_blocks[d])],
                         axis=-1)
-    return x, ConvGN(int(cfg.det_neck_filters), cfg.groups, name="det_neck")(y)
+    return x, ConvGN(int(cfg.det_neck_filters), cfg.groups, kernel=int(cfg.det_neck_kernel),
+                  name="det_neck")(y)

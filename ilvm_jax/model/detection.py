@@ -53,15 +53,18 @@ class DetectionHead(nn.Module):
   Attributes:
     hidden: hidden width (config.model.det_hidden).
     groups: GroupNorm groups (config.model.groups).
+    kernel: the first conv's kernel size (config.model.det_head_kernel).
 
   __call__(features (B, fx, fy, C)) -> (logits (B, fx, fy), box_params (B, fx, fy, 6)).
   """
   hidden: int
   groups: int = 8
+  kernel: int = 3
 
   @nn.compact
   def __call__(self, features):
-    x = nn.Conv(self.hidden, (3, 3), padding="SAME", use_bias=False)(features)
+    k = self.kernel
+    x = nn.Conv(self.hidden, (k, k), padding="SAME", use_bias=False)(features)
     x = nn.relu(nn.GroupNorm(num_groups=num_groups(self.groups, self.hidden))(x))
     bias0 = float(-np.log((1 - PRIOR_PROBABILITY) / PRIOR_PROBABILITY))
 
