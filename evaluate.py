@@ -7,12 +7,11 @@
 
 Restores the latest checkpoint of WORKDIR/checkpoints, evaluates `eval.split` (default the
 test split of `data.data_dir`, or of `eval.data_dir`), writes WORKDIR/eval/metrics.json and
-the figures WORKDIR/eval/*.png, and prints the metrics table. A missing checkpoint, a data
-directory without scenes and a config that does not match the checkpoint each end the run
-with one line naming the problem.
+the figures WORKDIR/eval/*.png, and prints the metrics table. A missing or unreadable
+checkpoint, a data directory without scenes, a bad scene file and a config that does not
+match the checkpoint each end the run with one line `evaluate.py: error: <what>, <where>`
+and exit status 2 (`--verbosity=1`: with the traceback).
 """
-import sys
-
 from absl import app, flags, logging
 from ml_collections import config_flags
 
@@ -30,12 +29,8 @@ def main(argv):
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   logging.set_verbosity(logging.WARNING)  # orbax logs every restore at INFO
   from ilvm_jax import eval_lib
-  from ilvm_jax.types import ValidationError
-  try:
-    eval_lib.evaluate(FLAGS.config, FLAGS.workdir)
-  except (FileNotFoundError, ValidationError, eval_lib.CheckpointMismatchError) as err:
-    sys.exit(f"evaluate.py: {type(err).__name__}: {err}")
+  eval_lib.evaluate(FLAGS.config, FLAGS.workdir)
 
 
 if __name__ == "__main__":
-  app.run(main, flags_parser=cli.parse_flags)
+  app.run(cli.absl_main(main, "evaluate.py"), flags_parser=cli.parse_flags)

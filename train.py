@@ -5,9 +5,10 @@
     python train.py --config configs/default.py --config.train.batch_size=8 --workdir runs/b8
 
 A killed run resumes from the latest checkpoint in WORKDIR/checkpoints when restarted with the
-same command. `--config.train.distributed=True` initialises multi-host JAX first. Unknown
-config keys and values of the wrong type are refused by ml_collections' config_flags, naming
-the key.
+same command. `--config.train.distributed=True` initialises multi-host JAX first. Bad input
+(an unknown config key, a value of the wrong type, a bad scene file, a busy workdir, no
+readable checkpoint) ends with one line `train.py: error: <what>, <where>` and exit status 2;
+`--verbosity=1` shows the traceback.
 """
 from absl import app, flags, logging
 from ml_collections import config_flags
@@ -31,4 +32,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main, flags_parser=cli.parse_flags)
+  app.run(cli.absl_main(main, "train.py"), flags_parser=cli.parse_flags)

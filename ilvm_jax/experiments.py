@@ -105,6 +105,8 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from ilvm_jax import workdir_lock
+
 SUITES = ("table1", "ablations", "beta", "planning", "all")
 STAGES = ("data", "e2e", "cache", "heads", "eval", "planning", "report")
 E2E_RUN = "ilvm_e2e"
@@ -1208,8 +1210,10 @@ def planning_report(config, workdir: str, runs, cache_info: dict) -> dict:
 # ------------------------------------------------------------------------------ main
 
 
+@workdir_lock.exclusive_workdir("running experiments", validate=validate_experiments_config)
 def run_experiments(config, workdir: str, suite: str = "all") -> dict:
-  """Runs (or resumes) every stage of `suite` in `workdir`; returns summary.json's dict."""
+  """Runs (or resumes) every stage of `suite` in `workdir` (holding WORKDIR/LOCK: one run
+  per workdir); returns summary.json's dict."""
   from ilvm_jax import train_lib
   validate_experiments_config(config)
   runs = suite_runs(config, suite)
@@ -1274,7 +1278,9 @@ def main(argv=None) -> int:
     for t in s["tables"]:
       with open(os.path.join(FLAGS.workdir, "results", t)) as fh:
         print(fh.read())
-  app.run(_main, argv=argv)
+  from ilvm_jax import cli
+  app.run(cli.absl_main(_main, "ilvm_jax.experiments"), argv=argv,
+          flags_parser=cli.parse_flags)
   return 0
 
 

@@ -13,6 +13,13 @@ Loop (`train_and_evaluate`)
   checkpoint exists the latest one is restored (against the abstract state, so optax states
   come back as their named tuples) and the run continues from its step: a killed run resumes
   by itself and ends with the same parameters, bitwise on CPU, as an uninterrupted one.
+  A newest checkpoint that cannot be read (truncated by a crash or a full disk) is moved
+  aside with one warning line and the run resumes from the newest intact one
+  (`ilvm_jax.checkpoints`).
+* One writer per workdir: WORKDIR/LOCK (`ilvm_jax.workdir_lock`) makes a second run on a
+  workdir that a live process is training fail at once, naming the owner's pid; a lock left
+  by a killed run is taken over. Every scene file of the train and val splits is checked
+  (headers and meta, `ilvm_jax.data.preflight`) before step 1.
 * Logging: every `train.log_every` steps one JSON object per line to `WORKDIR/metrics.jsonl`
   (step, loss, every loss term, beta, KL, gradient / parameter / update norms, steps_per_s),
   and a tqdm progress bar on stderr.
@@ -54,7 +61,7 @@ import optax
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from ilvm_jax import losses, schedules
+from ilvm_jax import checkpoints, losses, schedules, workdir_lock
 from ilvm_jax.geometry import BevGrid
 
 class NonFiniteError(FloatingPointError):
@@ -304,33 +311,18 @@ def init_state(model, config, example_batch) -> TrainState:
 
 
 def checkpoint_manager(workdir: str, train_config):
-  import orbax.checkpoint as ocp
-  options = ocp.CheckpointManagerOptions(max_to_keep=int(train_config.keep_checkpoints),
-                                         create=True)
-  return ocp.CheckpointManager(os.path.abspath(os.path.join(workdir, "checkpoints")),
-                               options=options)
+  return checkpoints.manager(workdir, train_config)
 
 
 def restore_or_init(mngr, state: TrainState) -> TrainState:
-  """The latest checkpoint restored into `state`'s structure / shardings, or `state`."""
-  import orbax.checkpoint as ocp
-  step = mngr.latest_step()
-  if step is None:
-    return state
-  abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
-  return mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+  """The newest intact checkpoint restored into `state`'s structure / shardings, or `state`
+  (`checkpoints.restore_or_init`: unreadable newer steps are moved aside)."""
+  return checkpoints.restore_or_init(mngr, state)
 
 
 def load_params(workdir: str, config, step: int | None = None):
   """Parameters of a checkpoint in WORKDIR/checkpoints (latest when `step` is None)."""
-  import orbax.checkpoint as ocp
-  mngr = checkpoint_manager(workdir, config.train)
-  step = mngr.latest_step() if step is None else step
-  if step is None:
-    raise FileNotFoundError(f"no checkpoint under {os.path.join(workdir, 'checkpoints')}")
-  restored = mngr.restore(step, args=ocp.args.StandardRestore())
-  mngr.close()
-  return restored["params"]
+  return checkpoints.load_params(workdir, config.train, step)
 
 
 def validate_train_config(config) -> None:
@@ -427,6 +419,7 @@ def validation_detection(model, config, params, data_dir: str, max_scenes: int) 
   return eval_detection.detection_summary(records)
 
 
+@workdir_lock.exclusive_workdir("training", validate=validate_train_config)
 def train_and_evaluate(config, workdir: str) -> dict:
   """Trains `config` in `workdir` (resuming from its checkpoints) and validates.
 
@@ -435,7 +428,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
   """
   from tqdm import tqdm
 
-  from ilvm_jax.data import loader
+  from ilvm_jax.data import loader, preflight
 
   if config.train.get("distributed", False):
     jax.distributed.initialize()
@@ -450,6 +443,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
   train_paths = loader.scenes_for_split(data_dir, "train", config.data)
   if not train_paths:
     raise ValueError(f"no training scenes in {data_dir} (config key 'data.data_dir')")
+  preflight.check_split(data_dir, "val", config.data)  # read after the last step: check now
   ds = loader.SceneDataset(train_paths, config.data, int(config.train.batch_size),
                            int(config.seed), shuffle=True)
 

@@ -259,5 +259,5 @@ def test_evaluate_py_end_to_end(setup, tmp_path):
   assert m["num_samples"] == 2 and m["num_scenes"] == 1
   bad = subprocess.run(base + [f"--workdir={tmp_path / 'none'}"], cwd=REPO, env=env,
                        capture_output=True, text=True, timeout=120)
-  assert bad.returncode == 1
-  assert "FileNotFoundError" in bad.stderr and "Traceback" not in bad.stderr
+  assert bad.returncode == 2
+  assert bad.stderr.startswith("evaluate.py: error: no checkpoint") and "Traceback" not in bad.stderr

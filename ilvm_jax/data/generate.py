@@ -14,10 +14,18 @@ records how many collision-free windows it offered, when fewer than asked); file
 (`store.write_scene`), so a killed run never leaves a half-written scene under its final
 name. A `manifest.json` records the generating configuration; generating into a directory
 whose manifest disagrees is refused with the differing key named.
+
+Killed at any moment (SIGKILL included) and run again with the same command, generation
+gives a directory byte-identical to an uninterrupted run (files and manifest): one
+generator per directory holds OUT_DIR/LOCK (`ilvm_jax.workdir_lock`; a second one is
+refused naming the owner's pid, a dead owner's lock is taken over), the partial `*.tmp`
+files a killed run leaves are removed under that lock before anything is written, and
+worker processes die with the generator (`PR_SET_PDEATHSIG`), so no orphan of a killed run
+writes next to its successor. Bad input ends the command line with one line
+`ilvm_jax.data.generate: error: <what>, <where>` and exit status 2.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing
 import os
@@ -64,6 +72,7 @@ def _manifest(data_config, num_scenes: int) -> dict:
 
 def check_manifest(out_dir: str, data_config, num_scenes: int) -> None:
   """Writes the manifest, or refuses if an existing one disagrees (naming the key)."""
+  from ilvm_jax.types import ValidationError
   want = _manifest(data_config, num_scenes)
   path = os.path.join(out_dir, MANIFEST)
   if os.path.exists(path):
@@ -71,14 +80,16 @@ def check_manifest(out_dir: str, data_config, num_scenes: int) -> None:
       with open(path) as f:
         have = json.load(f)
     except (OSError, json.JSONDecodeError) as err:
-      raise ValueError(f"{path}: unreadable manifest ({err})") from err
+      raise ValidationError(f"{path}: field 'manifest': unreadable ({err}); remove it, or "
+                            "use another data_dir") from None
     for key in sorted(set(want) | set(have)):
       if key == "num_scenes":
         continue
       if json.dumps(have.get(key), sort_keys=True) != json.dumps(want.get(key), sort_keys=True):
-        raise ValueError(
-            f"{path}: existing dataset was generated with data.{key}={have.get(key)!r}, "
-            f"the config asks for {want.get(key)!r}; use another data_dir")
+        raise ValidationError(
+            f"{path}: field 'data.{key}': existing dataset was generated with "
+            f"data.{key}={have.get(key)!r}, the config asks for {want.get(key)!r}; use another "
+            "data_dir")
   tmp = path + ".tmp"
   with open(tmp, "w") as f:
     json.dump(want, f, indent=1, sort_keys=True)
@@ -157,13 +168,42 @@ def generate_network_scenes(task) -> int:
   return written
 
 
+def _die_with_parent(parent_pid: int) -> None:
+  """Pool initializer: the worker gets SIGKILL when the generator dies (Linux prctl), so a
+  killed generator leaves no orphan writing into its directory."""
+  import ctypes
+  import signal
+  try:
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+  except (OSError, AttributeError):  # not Linux: workers end at their next task instead
+    pass
+  if os.getppid() != parent_pid:   # the parent died before prctl took effect
+    os._exit(1)
+
+
+def _remove_partial_files(out_dir: str) -> None:
+  """Removes the `*.tmp` files a killed generator left (called under the directory's lock)."""
+  for name in os.listdir(out_dir):
+    if name.endswith(".tmp") and (name.startswith("net") or name == MANIFEST + ".tmp"):
+      os.unlink(os.path.join(out_dir, name))
+
+
 def generate_dataset(out_dir: str, num_scenes: int, data_config, *, workers: int = 1,
                      progress: bool = True) -> str:
   """Generates (or completes) `num_scenes` scenes under `out_dir`. Returns out_dir."""
   if num_scenes <= 0:
     raise ValueError(f"config key 'data.num_scenes' must be positive, got {num_scenes}")
   network_family(data_config.network, 0)  # validates the family early
-  os.makedirs(out_dir, exist_ok=True)
+  from ilvm_jax import workdir_lock
+  with workdir_lock.WorkdirLock(out_dir, "generating a dataset"):
+    _remove_partial_files(out_dir)
+    _generate_locked(out_dir, num_scenes, data_config, workers, progress)
+  return out_dir
+
+
+def _generate_locked(out_dir: str, num_scenes: int, data_config, workers: int,
+                     progress: bool) -> None:
   check_manifest(out_dir, data_config, num_scenes)
   per = int(data_config.scenes_per_network)
   num_nets = -(-num_scenes // per)
@@ -176,11 +216,11 @@ def generate_dataset(out_dir: str, num_scenes: int, data_config, *, workers: int
       bar.update(1)
   else:
     ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(workers, maxtasksperchild=1) as pool:
+    with ctx.Pool(workers, maxtasksperchild=1, initializer=_die_with_parent,
+                  initargs=(os.getpid(),)) as pool:
       for _ in pool.imap_unordered(generate_network_scenes, tasks):
         bar.update(1)
   bar.close()
-  return out_dir
 
 
 def ensure_dataset(data_config) -> str:
@@ -191,8 +231,8 @@ def ensure_dataset(data_config) -> str:
 
 
 def main(argv=None) -> int:
-  from configs import default
-  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  from ilvm_jax import cli
+  p = cli.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("--out_dir", required=True)
   p.add_argument("--num_scenes", type=int, default=100)
   p.add_argument("--seed", type=int, default=0)
@@ -201,14 +241,20 @@ def main(argv=None) -> int:
   p.add_argument("--scenes_per_network", type=int, default=None)
   p.add_argument("--config", default=None,
                  help="a configs/*.py file whose data section is used (default: configs/default.py)")
-  args = p.parse_args(argv)
+  return cli.argparse_main("ilvm_jax.data.generate", p, argv, _main)
+
+
+def _main(args) -> int:
   if args.config:
     import importlib.util
+    if not os.path.isfile(args.config):
+      raise FileNotFoundError(2, "no such config file (--config)", args.config)
     spec = importlib.util.spec_from_file_location("cfg", args.config)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     config = mod.get_config()
   else:
+    from configs import default
     config = default.get_config()
   d = config.data
   d.network = args.network

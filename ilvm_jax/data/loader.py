@@ -21,7 +21,7 @@ from typing import Iterator, Sequence
 import jax
 import numpy as np
 
-from ilvm_jax.data import store
+from ilvm_jax.data import preflight, store
 from ilvm_jax.types import Actors, Scene, ValidationError
 
 SPLITS = ("train", "val", "test")
@@ -92,13 +92,15 @@ def split_networks(network_ids, val_fraction: float, test_fraction: float,
           "train": set(order[n_test + n_val:])}
 
 
-def scenes_for_split(data_dir: str, split: str, data_config) -> list[str]:
+def scenes_for_split(data_dir: str, split: str, data_config,
+                     allow_empty: bool = False) -> list[str]:
   """Sorted scene paths of `split` ("train" | "val" | "test") of `data_dir`.
 
   Networks are read from each file's meta (`store.read_meta`, cheap) and split with
   `split_networks(ids, data_config.val_fraction, data_config.test_fraction)`.
   Raises:
-    ValidationError naming the directory if the split has no scene.
+    ValidationError naming the directory if the split has no scene (unless `allow_empty`:
+    then []).
   """
   if split not in SPLITS:
     raise ValueError(f"split {split!r}, want one of {SPLITS}")
@@ -107,7 +109,7 @@ def scenes_for_split(data_dir: str, split: str, data_config) -> list[str]:
   splits = split_networks(nets.values(), float(_cfg(data_config, "val_fraction", 0.1)),
                           float(_cfg(data_config, "test_fraction", 0.1)))
   out = [p for p in paths if nets[p] in splits[split]]
-  if not out:
+  if not out and not allow_empty:
     key = f"data.{split}_fraction" if split != "train" else "data.val_fraction + test_fraction"
     raise ValidationError(
         f"{data_dir}: field '{key}': split {split!r} has no network "
@@ -164,13 +166,17 @@ class SceneDataset:
     shuffle: False keeps file order every epoch.
     cache_bytes: bound of an LRU cache of *compact* decoded scenes (sparse LiDAR, uint8
       map: a few hundred kB each); 0 disables it. Dense grids are rebuilt per batch.
+    check_files: check every file's headers and meta against the config now
+      (`preflight.check_files`, ~1 ms a file), so a bad file is named before the first batch.
   """
 
   def __init__(self, paths: Sequence[str], data_config, batch_size: int, seed: int,
-               shuffle: bool = True, cache_bytes: int = 256 * 2**20):
+               shuffle: bool = True, cache_bytes: int = 256 * 2**20, check_files: bool = True):
     self.paths = [os.fspath(p) for p in paths]
     if not self.paths:
       raise ValidationError("field 'paths': SceneDataset needs at least one scene file")
+    if check_files:
+      preflight.check_files(self.paths, data_config)
     if batch_size < 1:
       raise ValueError(f"batch_size {batch_size}, want >= 1")
     self.data_config = data_config
@@ -208,18 +214,9 @@ class SceneDataset:
     return [int(self._permutation(k // n)[k % n]) for k in ks]
 
   def _check_config(self, path: str, arrays: dict, meta: dict) -> None:
-    c = self.data_config
-    p = arrays["ego.past_yaw_rad"].shape[0]
-    t = arrays["ego.future_valid"].shape[0]
-    for key, got in (("num_past", p), ("num_future", t)):
-      want = _cfg(c, key)
-      if want is not None and int(want) != got:
-        raise ValidationError(f"{path}: field '{key}': file has {got}, config data.{key}={want}")
-    for key in ("length_m", "width_m", "cell_m"):
-      want = _cfg(c, key)
-      if want is not None and abs(float(want) - float(meta["grid"][key])) > 1e-6:
-        raise ValidationError(f"{path}: field 'meta.grid.{key}': file has "
-                              f"{meta['grid'][key]}, config data.{key}={want}")
+    preflight.check_config(path, arrays["ego.past_yaw_rad"].shape[0],
+                           arrays["ego.future_valid"].shape[0], arrays["actors.xy_m"].shape[0],
+                           meta, self.data_config)
 
   def _compact(self, path: str) -> dict:
     hit = self._cache.get(path)

@@ -6,7 +6,6 @@ channels) in grey, a few map channels tinted, actor boxes (colour by class) and 
 """
 from __future__ import annotations
 
-import argparse
 import sys
 
 import matplotlib
@@ -16,6 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
+from ilvm_jax import cli  # noqa: E402
 from ilvm_jax.data import store  # noqa: E402
 from ilvm_jax.geometry import box_corners  # noqa: E402
 from ilvm_jax.types import CLASS_NAMES, Scene  # noqa: E402
@@ -113,17 +113,26 @@ def show_scene(path: str, out: str, map_channels=(0, 1, 2), dpi: int = 150) -> s
   return out
 
 
+def _channels(text: str) -> tuple[int, ...]:
+  try:
+    return tuple(int(c) for c in text.split(",") if c.strip())
+  except ValueError:
+    raise ValueError(f"--map_channels {text!r}: want comma-separated integers") from None
+
+
 def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  """A bad scene file ends with one line `ilvm_jax.data.show: error: <what>, <file>`."""
+  parser = cli.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("scene")
   parser.add_argument("--out", default="scene.png")
-  parser.add_argument("--map_channels", default="0,1,2",
+  parser.add_argument("--map_channels", default="0,1,2", type=_channels,
                       help="comma-separated map channels to tint (at most 4 tints)")
   parser.add_argument("--dpi", type=int, default=150)
-  args = parser.parse_args(argv)
-  chans = tuple(int(c) for c in args.map_channels.split(",") if c.strip())
-  print(show_scene(args.scene, args.out, chans, args.dpi))
-  return 0
+
+  def body(args):
+    print(show_scene(args.scene, args.out, args.map_channels, args.dpi))
+    return 0
+  return cli.argparse_main("ilvm_jax.data.show", parser, argv, body)
 
 
 if __name__ == "__main__":

@@ -1,11 +1,18 @@
-"""Dataset statistics: `python -m ilvm_jax.data.stats DIR [--json]`.
+"""Dataset statistics: `python -m ilvm_jax.data.stats DIR [--json] [--check]`.
 
 Reads (and validates) every scene of DIR and prints a human summary; with `--json` the
-LAST line is one JSON object (see `dataset_stats` for the keys).
+LAST line is one JSON object (see `dataset_stats` for the keys). A bad file (or a DIR
+without scenes) ends the command with one line `ilvm_jax.data.stats: error: <what>, <file>`
+and exit status 2.
+
+`--check` is the full validation pass instead of the summary: every file is read in full
+(`store.read_scene`: CRCs, dtypes, shapes, ranges, finiteness, meta consistency), one error
+line per bad file (all of them, not only the first), exit status 2 if any; otherwise one
+line saying how many files were checked. (Training checks only headers and meta before
+step 1, `ilvm_jax.data.preflight`.)
 """
 from __future__ import annotations
 
-import argparse
 import collections
 import json
 import sys
@@ -13,6 +20,7 @@ import sys
 import numpy as np
 import shapely
 
+from ilvm_jax import cli
 from ilvm_jax.data import loader, store
 from ilvm_jax.geometry import box_corners
 from ilvm_jax.metrics.detection import DISTANCE_BANDS_M, RETURN_COUNT_BANDS, in_band
@@ -201,18 +209,47 @@ def format_summary(s: dict) -> str:
   ])
 
 
+def check_dataset(data_dir: str) -> list[tuple[str, str]]:
+  """Reads every scene file of `data_dir` in full; [(path, error message)] of the bad ones.
+
+  Raises ValidationError naming the directory when it is missing or holds no scene file.
+  """
+  from ilvm_jax.types import ValidationError
+  bad = []
+  for path in loader.list_scenes(data_dir):
+    try:
+      store.read_scene(path)
+    except ValidationError as err:
+      bad.append((path, str(err)))
+  return bad
+
+
 def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser = cli.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("data_dir")
   parser.add_argument("--json", action="store_true", help="print one JSON line last")
+  parser.add_argument("--check", action="store_true",
+                      help="read every file in full; one error line per bad file")
   parser.add_argument("--min_points", type=int, default=None,
                       help="visibility rule (default: data.min_points of configs/default.py)")
-  args = parser.parse_args(argv)
-  s = dataset_stats(args.data_dir, args.min_points)
-  print(format_summary(s))
-  if args.json:
-    print(json.dumps(s, sort_keys=True))
-  return 0
+
+  def body(args):
+    if args.check:
+      from ilvm_jax.types import ValidationError
+      bad = check_dataset(args.data_dir)
+      for _, msg in bad:
+        print(cli.error_line(ValidationError(msg)), file=sys.stderr)
+      if bad:
+        return cli.EXIT_ERROR
+      print(f"{len(loader.list_scenes(args.data_dir))} scene files in {args.data_dir}: all "
+            "valid")
+      return 0
+    s = dataset_stats(args.data_dir, args.min_points)
+    print(format_summary(s))
+    if args.json:
+      print(json.dumps(s, sort_keys=True))
+    return 0
+  return cli.argparse_main("ilvm_jax.data.stats", parser, argv, body)
 
 
 if __name__ == "__main__":

@@ -378,23 +378,34 @@ def read_arrays(path: str) -> tuple[dict, dict]:
   with _open(path) as z:
     meta = _meta_from(path, z)
     arrays, dims = {}, {}
-    for key, (dtype, shape) in ARRAY_SPEC.items():
+    for key in ARRAY_SPEC:
       a = _member(path, z, key)
-      if a.dtype != np.dtype(dtype):
-        _fail(path, key, f"dtype {a.dtype}, want {np.dtype(dtype)}")
-      want = []
-      for s in shape:
-        if isinstance(s, str):
-          dims.setdefault(s, a.shape[len(want)] if a.ndim > len(want) else -1)
-          want.append(dims[s])
-        else:
-          want.append(s)
-      if a.shape != tuple(want):
-        sym = "(" + ", ".join(str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
-        _fail(path, key, f"shape {a.shape}, want {sym} = {tuple(want)}")
+      check_spec(path, key, a.dtype, a.shape, dims)
       arrays[key] = a
   _check_arrays(path, arrays, meta)
   return arrays, meta
+
+
+def check_spec(path, key: str, dtype, shape: tuple, dims: dict) -> None:
+  """Raises ValidationError unless member `key` of ARRAY_SPEC has its dtype and shape.
+
+  `dims` binds the shape symbols (N, P, T, ...) across the members of one file: the first
+  member that uses a symbol sets it (pass the same dict for every member, in ARRAY_SPEC
+  order).
+  """
+  want_dtype, spec = ARRAY_SPEC[key]
+  if np.dtype(dtype) != np.dtype(want_dtype):
+    _fail(path, key, f"dtype {np.dtype(dtype)}, want {np.dtype(want_dtype)}")
+  shape, want = tuple(shape), []
+  for s in spec:
+    if isinstance(s, str):
+      dims.setdefault(s, shape[len(want)] if len(shape) > len(want) else -1)
+      want.append(dims[s])
+    else:
+      want.append(s)
+  if shape != tuple(want):
+    sym = "(" + ", ".join(str(s) for s in spec) + ("," if len(spec) == 1 else "") + ")"
+    _fail(path, key, f"shape {shape}, want {sym} = {tuple(want)}")
 
 
 def _check_arrays(path, a: dict, meta: dict):
