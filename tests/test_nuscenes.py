@@ -106,6 +106,29 @@ def test_writer_links_chains_and_sweeps(tmp_path):
   assert pts.shape == (5,)
 
 
+def test_missing_devkit_is_one_clear_error(monkeypatch):
+  monkeypatch.setitem(sys.modules, "nuscenes.nuscenes", None)  # import raises ImportError
+  with pytest.raises(nu.DevkitMissingError) as err:
+    nu.devkit()
+  assert err.value.where == "nuscenes-devkit"
+  assert 'pip install --no-deps "nuscenes-devkit==1.2.0"' in err.value.what
+
+
+def test_command_lines_end_with_one_line(devkit, tmp_path):
+  env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""),
+             JAX_PLATFORMS="cpu")
+  for cmd, where in (
+      (["-m", "ilvm_jax.data.nuscenes", "--dataroot", str(tmp_path / "none"), "--version",
+        "v1.0-mini", "--out_dir", str(tmp_path / "o")], str(tmp_path / "none")),
+      (["-m", "ilvm_jax.data.export_nuscenes", str(tmp_path), str(tmp_path / "o")],
+       str(tmp_path / "manifest.json"))):
+    res = subprocess.run([sys.executable, *cmd], cwd=REPO, env=env, capture_output=True,
+                         text=True, timeout=120)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert lines[0].startswith(cmd[1] + ": error: ") and lines[0].endswith(", " + where)
+
+
 # ------------------------------------------------------------------------------ hand-made
 
 V, W0, YAW0 = 8.0, 0.2, 1.0      # ego speed (m/s), yaw rate (rad/s), initial yaw

@@ -469,7 +469,8 @@ def export_dataset(sumo_dir: str, out_dir: str, *, version: str = "v1.0-sumo",
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  from ilvm_jax import cli
+  p = cli.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("sumo_dir")
   p.add_argument("out_dir")
   p.add_argument("--version", default="v1.0-sumo")
@@ -477,16 +478,15 @@ def main(argv=None) -> int:
   p.add_argument("--workers", type=int, default=1)
   p.add_argument("--val_fraction", type=float, default=0.1)
   p.add_argument("--test_fraction", type=float, default=0.1)
-  args = p.parse_args(argv)
+  return cli.argparse_main("ilvm_jax.data.export_nuscenes", p, argv, _main)
+
+
+def _main(args) -> int:
   import time
   start = time.time()
-  try:
-    summary = export_dataset(args.sumo_dir, args.out_dir, version=args.version,
-                             location=args.location, workers=args.workers,
-                             val_fraction=args.val_fraction, test_fraction=args.test_fraction)
-  except ValidationError as err:
-    print(f"ilvm_jax.data.export_nuscenes: {err}", file=sys.stderr)
-    return 2
+  summary = export_dataset(args.sumo_dir, args.out_dir, version=args.version,
+                           location=args.location, workers=args.workers,
+                           val_fraction=args.val_fraction, test_fraction=args.test_fraction)
   summary["seconds"] = round(time.time() - start, 3)
   print(json.dumps(summary, sort_keys=True))
   return 0

@@ -167,6 +167,17 @@ _LINE_CHANNELS = frozenset({"centerline", "divider_crossable", "divider_not_cros
 _VEHICLE_LANE_TYPES = frozenset({"CAR", "BUS"})
 
 
+class DevkitMissingError(ImportError):
+  """The official devkit is not importable (`what` / `where`: the command lines' one line)."""
+
+  def __init__(self, err):
+    self.where = "nuscenes-devkit"
+    self.what = (f"not importable ({err}); install it with {DEVKIT_INSTALL} (--no-deps: the "
+                 "devkit pins numpy<2, which jax does not allow; the parts used here run on "
+                 "numpy 2)")
+    super().__init__(f"{self.where}: {self.what}")
+
+
 class SkipKeyframe(Exception):
   """A keyframe that cannot be converted; `reason` is counted in the summary."""
 
@@ -186,10 +197,7 @@ def devkit():
     from nuscenes.utils.geometry_utils import points_in_box, transform_matrix
     from pyquaternion import Quaternion
   except ImportError as err:
-    raise ImportError(
-        f"the nuScenes adapter needs the official nuscenes-devkit ({err}); install it with "
-        f"{DEVKIT_INSTALL} (--no-deps: the devkit pins numpy<2, which jax does not allow; "
-        "the parts used here run on numpy 2)") from err
+    raise DevkitMissingError(err) from err
   return dict(NuScenes=NuScenes, NuScenesMap=NuScenesMap, LidarPointCloud=LidarPointCloud,
               Box=Box, points_in_box=points_in_box, transform_matrix=transform_matrix,
               Quaternion=Quaternion, quaternion_yaw=quaternion_yaw, splits=splits)
@@ -901,8 +909,10 @@ def load_config(spec: str):
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  p.add_argument("--dataroot", required=True, help="nuScenes dataroot (holds VERSION/, samples/, sweeps/, maps/)")
+  from ilvm_jax import cli
+  p = cli.ArgumentParser(description=__doc__.split("\n\n")[0])
+  p.add_argument("--dataroot", required=True,
+                 help="nuScenes dataroot (holds VERSION/, samples/, sweeps/, maps/)")
   p.add_argument("--version", required=True, help="table folder: v1.0-mini, v1.0-trainval, ...")
   p.add_argument("--out_dir", required=True)
   p.add_argument("--split", default="all",
@@ -914,15 +924,14 @@ def main(argv=None) -> int:
                  help="configs/*.py[:ARG] whose data section sets the grid and sweeps")
   p.add_argument("--label_radius_m", type=float, default=0.0,
                  help="> 0: label only actors within this distance (paper: 50)")
-  args = p.parse_args(argv)
-  try:
-    summary = convert_dataset(args.dataroot, args.version, args.out_dir,
-                              load_config(os.path.abspath(args.config)).data,
-                              split=args.split, workers=args.workers,
-                              label_radius_m=args.label_radius_m)
-  except (ValidationError, ImportError) as err:
-    print(f"ilvm_jax.data.nuscenes: {type(err).__name__}: {err}", file=sys.stderr)
-    return 2
+  return cli.argparse_main("ilvm_jax.data.nuscenes", p, argv, _main)
+
+
+def _main(args) -> int:
+  summary = convert_dataset(args.dataroot, args.version, args.out_dir,
+                            load_config(os.path.abspath(args.config)).data,
+                            split=args.split, workers=args.workers,
+                            label_radius_m=args.label_radius_m)
   summary["keyframes_per_s"] = round(summary["converted"] / max(summary["seconds"], 1e-9), 3)
   print(json.dumps(summary, sort_keys=True))
   return 0
