@@ -55,7 +55,6 @@ translated to its own tile) and, per scene file, one nuScenes `scene`:
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import multiprocessing

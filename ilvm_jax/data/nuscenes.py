@@ -105,7 +105,6 @@ one `ValidationError` naming the path; the files already written stay.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -589,7 +588,7 @@ class Converter:
   def convert(self, scene, samples: list[dict], k: int):
     """(Scene with lidar=None, meta, (V, 3) int16 voxels) of keyframe `samples[k]` of
     `scene`; raises SkipKeyframe when it lacks history."""
-    o, nusc, dk = self.opts, self.nusc, self.dk
+    o, nusc = self.opts, self.nusc
     sample = samples[k]
     if LIDAR_CHANNEL not in sample["data"]:
       raise ValidationError(f"{self.dataroot}: field 'sample.data': sample {sample['token']} "

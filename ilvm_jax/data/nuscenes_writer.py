@@ -34,7 +34,6 @@ import struct
 import zlib
 
 import numpy as np
-import shapely
 
 LIDAR_CHANNEL = "LIDAR_TOP"
 # NuScenesMap accepts only these map names (nuscenes.map_expansion.map_api.locations).
