@@ -41,7 +41,7 @@ SKIP_REASON = ("nuscenes-devkit is not installed; these tests need it: pip insta
                "nuscenes-devkit==1.2.0 (after pip install -e '.[nuscenes]'), see README")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")  # session: skips before the session's tiny_dataset is made
 def devkit():
   return pytest.importorskip("nuscenes", reason=SKIP_REASON)
 
@@ -484,7 +484,7 @@ TRIP_CHANNELS = [c for c in hdmap.MAP_CHANNELS if c not in hdmap.TL_CHANNELS]
 
 
 @pytest.fixture(scope="module")
-def round_trip(tiny_dataset, devkit, data_config, tmp_path_factory):
+def round_trip(devkit, tiny_dataset, data_config, tmp_path_factory):
   from ilvm_jax.data import export_nuscenes
   root = str(tmp_path_factory.mktemp("sumo_as_nuscenes"))
   exported = export_nuscenes.export_dataset(tiny_dataset, root, workers=2, progress=False)
