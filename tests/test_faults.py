@@ -212,17 +212,19 @@ def _kill_during_generation(d):
 
 
 @pytest.fixture(scope="module", autouse=True)
-def background(one_net, tmp_path_factory):
+def background(request, one_net, tmp_path_factory):
   """The two long scenarios (SIGKILL during a checkpoint save, SIGKILL during generation)
-  start in threads when this module starts and run while the quick kinds are tested; the
-  tests of those kinds wait for them. Each value is a Future of the scenario's dict."""
+  start in threads when this module starts, if a selected test needs them, and run while
+  the quick kinds are tested; those tests wait for them. Values: Futures of their dicts."""
+  selected = [i for i in request.session.items if i.module is request.module]
   pool = concurrent.futures.ThreadPoolExecutor(2)
-  futures = {
-      "save": pool.submit(_kill_during_save, one_net[1],
-                          str(tmp_path_factory.mktemp("faults_killed") / "run")),
-      "generate": pool.submit(_kill_during_generation,
-                              str(tmp_path_factory.mktemp("faults_generate") / "d")),
-  }
+  futures = {}
+  if any("killed_run" in i.fixturenames for i in selected):
+    futures["save"] = pool.submit(_kill_during_save, one_net[1],
+                                  str(tmp_path_factory.mktemp("faults_killed") / "run"))
+  if any(i.name.startswith("test_kill_during_generation") for i in selected):
+    futures["generate"] = pool.submit(_kill_during_generation,
+                                      str(tmp_path_factory.mktemp("faults_generate") / "d"))
   yield futures
   pool.shutdown(wait=True)
 
@@ -318,6 +320,35 @@ def test_stats_check_names_every_bad_file(scenes_copy, capsys):
   assert paths[0] in lines[0] and paths[1] in lines[1] and "ego.past_xy_m" in lines[1]
   assert all(line.startswith("ilvm_jax.data.stats: error: field '") for line in lines)
   assert_unchanged(before, hashes(d))
+
+
+def test_show_bad_file(scenes_copy, capsys, tmp_path):
+  from ilvm_jax.data import show
+  d, paths = scenes_copy
+  os.truncate(paths[0], 10)
+  before = hashes(d)
+  with pytest.raises(SystemExit) as e:
+    show.main([paths[0], "--out", str(tmp_path / "s.png")])
+  res = subprocess.CompletedProcess([], e.value.code, *capsys.readouterr())
+  assert_one_line(res, "ilvm_jax.data.show", "error", paths[0])
+  assert_unchanged(before, hashes(d))
+  assert not (tmp_path / "s.png").exists()
+
+
+def test_traceback_only_in_debug_mode_and_for_bugs(scenes_copy, capsys):
+  """--verbosity=1 shows the project error's traceback (the exception propagates); an
+  exception that is not the project's (a bug) always does."""
+  from ilvm_jax import cli
+  from ilvm_jax.types import ValidationError
+  d, paths = scenes_copy
+  os.truncate(paths[0], 10)
+  with pytest.raises(ValidationError, match="not a readable npz"):
+    stats.main([d, "--verbosity=1"])
+  with pytest.raises(ZeroDivisionError):
+    cli.run(lambda: 1 / 0)
+  with pytest.raises(ValueError, match="a bug"):   # a ValueError naming no config key
+    cli.run(lambda: (_ for _ in ()).throw(ValueError("a bug")))
+  assert capsys.readouterr().err == ""
 
 
 # ------------------------------------------------------------------------------ train.py input
@@ -427,6 +458,27 @@ def test_two_writers(killed_run, tmp_path):
                     os.path.join(w, workdir_lock.LOCK_NAME))
     assert_unchanged(before, hashes(w))
     assert hashes(w).keys() == before.keys()
+  finally:
+    holder.kill()
+    holder.wait()
+
+
+def test_two_experiment_runs(one_net, tmp_path):
+  """python -m ilvm_jax.experiments on a workdir that a live run holds refuses at once."""
+  w = str(tmp_path / "exp")
+  holder = subprocess.Popen(
+      [sys.executable, "-c", "import time\nfrom ilvm_jax import workdir_lock\n"
+       f"workdir_lock.WorkdirLock({w!r}, 'running experiments').acquire()\n"
+       "print('held', flush=True)\ntime.sleep(600)\n"], cwd=REPO, env=env(),
+      stdout=subprocess.PIPE, text=True)
+  try:
+    assert holder.stdout.readline().strip() == "held"
+    before = hashes(w)
+    res = run(["-m", "ilvm_jax.experiments", f"--config={one_net[1]}", "--suite=table1",
+               f"--workdir={w}"])
+    assert_one_line(res, "ilvm_jax.experiments", "error", f"pid {holder.pid}",
+                    "is running experiments", os.path.join(w, "LOCK"))
+    assert hashes(w) == before
   finally:
     holder.kill()
     holder.wait()

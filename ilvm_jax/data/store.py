@@ -331,6 +331,15 @@ def write_scene(path: str, scene: Scene, meta: dict, *, lidar_indices=None) -> N
 
 def _open(path):
   try:
+    with open(path, "rb") as f:
+      head = f.read(4)
+  except FileNotFoundError:
+    raise _err(path, "file", "no such file") from None
+  except OSError as err:
+    raise _err(path, "file", f"cannot be read ({err.strerror})") from None
+  if head not in (b"PK\x03\x04", b"PK\x05\x06", b"\x93NUM"):  # zip (or empty zip), .npy
+    raise _err(path, "file", f"not an npz archive (starts with {head!r}, not a zip signature)")
+  try:
     z = np.load(path, allow_pickle=False)
   except FileNotFoundError:
     raise _err(path, "file", "no such file") from None
