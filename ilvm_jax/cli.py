@@ -24,6 +24,7 @@ The project's own errors (`split_error`):
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import re
 import sys
@@ -93,7 +94,7 @@ def split_error(err: BaseException) -> tuple[str, str | None] | None:
     if m:
       return m["what"], m["where"]
     return _config_key_split(msg) or (msg, None)
-  if isinstance(err, _OS_ERRORS) or (isinstance(err, OSError) and err.errno == 28):
+  if isinstance(err, _OS_ERRORS) or (isinstance(err, OSError) and err.errno == errno.ENOSPC):
     if getattr(err, "filename", None) is not None:
       what = (err.strerror or msg).lower() if err.strerror else msg
       if getattr(err, "filename2", None):

@@ -12,7 +12,9 @@ same code path without an interpreter start each) and asserts:
 
 Training kinds use the synthetic 32 m x 16 m grid of tests/test_train.py (same config
 values, so the persistent compilation cache is shared with it) on one network: no val
-split, so a run is init + 4 steps + 2 saves.
+split, so a run is init + 4 steps + 2 saves. The two long scenarios (SIGKILL during a
+checkpoint save, then the restart; SIGKILL during generation, then the rerun) run in
+threads from the start of the module (`background`) while the quick kinds are tested.
 """
 import concurrent.futures
 import hashlib
@@ -194,7 +196,7 @@ def _kill_during_generation(d):
       f for f in (os.listdir(d) if os.path.isdir(d) else []) if ".npz" in f]:
     time.sleep(0.001)
   # The 4 scenes are written within ~0.1 s after a ~6 s simulation: a moment in that window.
-  time.sleep(random.Random(3).uniform(0.0, 0.04))
+  time.sleep(random.Random(3).uniform(0.0, 0.02))
   children = _children(proc.pid)
   proc.send_signal(signal.SIGKILL)
   out = proc.communicate()[0].decode()
@@ -351,7 +353,7 @@ def test_traceback_only_in_debug_mode_and_for_bugs(scenes_copy, capsys):
   assert capsys.readouterr().err == ""
 
 
-# ------------------------------------------------------------------------------ train.py input
+# ------------------------------------------------------------------------------ command-line input
 
 
 def test_train_bad_flag_value(one_net, tmp_path):
@@ -409,6 +411,76 @@ def test_bad_file_found_before_step_1(three_nets, tmp_path):
   assert os.listdir(tmp_path / "w") == [] and took < 60, took
 
 
+def test_evaluate_without_checkpoint(one_net, tmp_path):
+  res = run(["evaluate.py", f"--config={one_net[1]}", f"--workdir={tmp_path / 'none'}"])
+  assert_one_line(res, "evaluate.py", "error", "no checkpoint",
+                  str(tmp_path / "none" / "checkpoints"))
+  assert not (tmp_path / "none").exists()
+
+
+def test_two_experiment_runs(one_net, tmp_path):
+  """python -m ilvm_jax.experiments on a workdir that a live run holds refuses at once."""
+  w = str(tmp_path / "exp")
+  holder = subprocess.Popen(
+      [sys.executable, "-c", "import time\nfrom ilvm_jax import workdir_lock\n"
+       f"workdir_lock.WorkdirLock({w!r}, 'running experiments').acquire()\n"
+       "print('held', flush=True)\ntime.sleep(600)\n"], cwd=REPO, env=env(),
+      stdout=subprocess.PIPE, text=True)
+  try:
+    assert holder.stdout.readline().strip() == "held"
+    before = hashes(w)
+    res = run(["-m", "ilvm_jax.experiments", f"--config={one_net[1]}", "--suite=table1",
+               f"--workdir={w}"])
+    assert_one_line(res, "ilvm_jax.experiments", "error", f"pid {holder.pid}",
+                    "is running experiments", os.path.join(w, "LOCK"))
+    assert hashes(w) == before
+  finally:
+    holder.kill()
+    holder.wait()
+
+
+# ------------------------------------------------------------------------------ generation
+
+
+GENERATE = ["-m", "ilvm_jax.data.generate", "--config", "configs/test.py", "--network", "grid",
+            "--seed", "0"]
+
+
+def test_generate_next_to_another_dataset(tiny_dataset, tmp_path):
+  """Generating into a directory that holds a dataset of another configuration (and a user's
+  file) is refused, naming the manifest key; nothing there changes."""
+  d = str(tmp_path / "d")
+  os.makedirs(d)
+  shutil.copy(os.path.join(tiny_dataset, "manifest.json"), d)
+  (tmp_path / "d" / "notes.txt").write_text("a user's file\n")
+  before = hashes(d)
+  res = run(GENERATE[:-1] + ["1", "--out_dir", d, "--num_scenes", "4", "--workers", "1"])
+  assert_one_line(res, "ilvm_jax.data.generate", "error", "data.generate_seed",
+                  os.path.join(d, "manifest.json"))
+  assert hashes(d) == before
+
+
+def test_kill_during_generation_resumes_byte_identical(background, tiny_dataset):
+  """SIGKILL at a random moment while a pool worker writes the scenes of network 0, then
+  the same command: every file is byte-identical to the uninterrupted run's (the session
+  dataset, generated without a pool), the manifest too; files of the killed run are kept as
+  they were and no worker outlived it."""
+  r = background["generate"].result(timeout=900)
+  assert r["children"] and not r["orphans"], r
+  assert "manifest.json" in r["before"] and "net0000.done" not in r["before"], r["before"]
+  res = r["rerun"]
+  assert_one_line(res, "ilvm_jax.data.generate", "warning", "stale lock",
+                  f"pid {r['pid']}", os.path.join(r["out_dir"], "LOCK"))
+  after = hashes(r["out_dir"])
+  assert_unchanged(r["before"], after)
+  want = {k: v for k, v in hashes(tiny_dataset).items() if k.startswith("net0000")}
+  with open(os.path.join(tiny_dataset, "manifest.json")) as f:
+    manifest = dict(json.load(f), num_scenes=4)
+  with open(os.path.join(r["out_dir"], "manifest.json")) as f:
+    assert json.load(f) == manifest
+  assert {k: v for k, v in after.items() if k != "manifest.json"} == want
+
+
 # ------------------------------------------------------------------------------ checkpoints
 
 
@@ -463,27 +535,6 @@ def test_two_writers(killed_run, tmp_path):
     holder.wait()
 
 
-def test_two_experiment_runs(one_net, tmp_path):
-  """python -m ilvm_jax.experiments on a workdir that a live run holds refuses at once."""
-  w = str(tmp_path / "exp")
-  holder = subprocess.Popen(
-      [sys.executable, "-c", "import time\nfrom ilvm_jax import workdir_lock\n"
-       f"workdir_lock.WorkdirLock({w!r}, 'running experiments').acquire()\n"
-       "print('held', flush=True)\ntime.sleep(600)\n"], cwd=REPO, env=env(),
-      stdout=subprocess.PIPE, text=True)
-  try:
-    assert holder.stdout.readline().strip() == "held"
-    before = hashes(w)
-    res = run(["-m", "ilvm_jax.experiments", f"--config={one_net[1]}", "--suite=table1",
-               f"--workdir={w}"])
-    assert_one_line(res, "ilvm_jax.experiments", "error", f"pid {holder.pid}",
-                    "is running experiments", os.path.join(w, "LOCK"))
-    assert hashes(w) == before
-  finally:
-    holder.kill()
-    holder.wait()
-
-
 def test_corrupt_newest_checkpoint_falls_back(killed_run, tmp_path):
   """The newest checkpoint's files truncated (a crash or a full disk): one warning line
   names it, it is moved aside with its bytes, training resumes from the intact step 2."""
@@ -519,13 +570,6 @@ def test_no_intact_checkpoint(killed_run, tmp_path):
 # ------------------------------------------------------------------------------ evaluate.py
 
 
-def test_evaluate_without_checkpoint(one_net, tmp_path):
-  res = run(["evaluate.py", f"--config={one_net[1]}", f"--workdir={tmp_path / 'none'}"])
-  assert_one_line(res, "evaluate.py", "error", "no checkpoint",
-                  str(tmp_path / "none" / "checkpoints"))
-  assert not (tmp_path / "none").exists()
-
-
 def test_evaluate_mismatched_checkpoint(killed_run):
   w = killed_run["workdir"]
   before = hashes(w)
@@ -545,48 +589,6 @@ def test_evaluate_missing_data_dir(killed_run, tmp_path):
   assert_one_line(res, "evaluate.py", "error", "no such directory", str(tmp_path / "nope"))
   assert_unchanged(before, hashes(w))
   assert hashes(w).keys() == before.keys()
-
-
-# ------------------------------------------------------------------------------ generation
-
-
-GENERATE = ["-m", "ilvm_jax.data.generate", "--config", "configs/test.py", "--network", "grid",
-            "--seed", "0"]
-
-
-def test_generate_next_to_another_dataset(tiny_dataset, tmp_path):
-  """Generating into a directory that holds a dataset of another configuration (and a user's
-  file) is refused, naming the manifest key; nothing there changes."""
-  d = str(tmp_path / "d")
-  os.makedirs(d)
-  shutil.copy(os.path.join(tiny_dataset, "manifest.json"), d)
-  (tmp_path / "d" / "notes.txt").write_text("a user's file\n")
-  before = hashes(d)
-  res = run(GENERATE[:-1] + ["1", "--out_dir", d, "--num_scenes", "4", "--workers", "1"])
-  assert_one_line(res, "ilvm_jax.data.generate", "error", "data.generate_seed",
-                  os.path.join(d, "manifest.json"))
-  assert hashes(d) == before
-
-
-def test_kill_during_generation_resumes_byte_identical(background, tiny_dataset):
-  """SIGKILL at a random moment while a pool worker writes the scenes of network 0, then
-  the same command: every file is byte-identical to the uninterrupted run's (the session
-  dataset, generated without a pool), the manifest too; files of the killed run are kept as
-  they were and no worker outlived it."""
-  r = background["generate"].result(timeout=900)
-  assert r["children"] and not r["orphans"], r
-  assert "manifest.json" in r["before"] and "net0000.done" not in r["before"], r["before"]
-  res = r["rerun"]
-  assert_one_line(res, "ilvm_jax.data.generate", "warning", "stale lock",
-                  f"pid {r['pid']}", os.path.join(r["out_dir"], "LOCK"))
-  after = hashes(r["out_dir"])
-  assert_unchanged(r["before"], after)
-  want = {k: v for k, v in hashes(tiny_dataset).items() if k.startswith("net0000")}
-  with open(os.path.join(tiny_dataset, "manifest.json")) as f:
-    manifest = dict(json.load(f), num_scenes=4)
-  with open(os.path.join(r["out_dir"], "manifest.json")) as f:
-    assert json.load(f) == manifest
-  assert {k: v for k, v in after.items() if k != "manifest.json"} == want
 
 
 def _children(pid):
