@@ -167,7 +167,7 @@ class SceneDataset:
     cache_bytes: bound of an LRU cache of *compact* decoded scenes (sparse LiDAR, uint8
       map: a few hundred kB each); 0 disables it. Dense grids are rebuilt per batch.
     check_files: check every file's headers and meta against the config now
-      (`preflight.check_files`, ~1 ms a file), so a bad file is named before the first batch.
+      (`preflight.check_files`, a few ms a file), so a bad file is named before the first batch.
   """
 
   def __init__(self, paths: Sequence[str], data_config, batch_size: int, seed: int,

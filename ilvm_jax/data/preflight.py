@@ -6,9 +6,10 @@
 A training run reads its val split only after the last step, and a training file only when
 the batch order reaches it, so a bad file used to stop a run late. `SceneDataset` calls
 `check_files` on its files when it is built and `train_lib.train_and_evaluate` calls
-`check_split` on the val split, both before step 1. Per file (about a millisecond: the zip
-directory, the `meta` member, the 12-byte `lidar_shape` and the `.npy` header of every other
-member, none of the compressed arrays):
+`check_split` on the val split, both before step 1. Per file (the zip directory, the `meta`
+member, the 12-byte `lidar_shape` and the `.npy` header of every other member, none of the
+compressed arrays: 2.2 s for the 599 files of the default dataset, 3.7 ms a file, measured
+on the 2-core CI host while it was loaded):
 
 * the file opens as an npz archive, `meta` is valid JSON with the required keys and the
   format version this code reads (`store.read_meta`);
