@@ -40,7 +40,7 @@ MANIFEST = "manifest.json"
 # Data config keys that change the arrays; a manifest mismatch on any of them is refused.
 _MANIFEST_KEYS = ("network", "generate_seed", "scenes_per_network", "num_past", "num_future",
                   "future_dt_s", "length_m", "width_m", "cell_m", "height_m", "height_bin_m",
-                  "lidar", "sim")
+                  "lidar", "sim", "variation")
 
 
 def network_family(network: str, index: int) -> str:
@@ -63,6 +63,8 @@ def scene_path(out_dir: str, net_index: int, scene_index: int) -> str:
 def _manifest(data_config, num_scenes: int) -> dict:
   d = data_config.to_dict() if hasattr(data_config, "to_dict") else dict(data_config)
   m = {k: d[k] for k in _MANIFEST_KEYS if k in d}
+  if m.get("variation") == "none":  # the default: left out, as in manifests written before it
+    del m["variation"]
   m["num_scenes"] = int(num_scenes)
   m["format"] = "ilvm_jax.data.store"
   from ilvm_jax.data.store import FORMAT_VERSION
@@ -105,7 +107,7 @@ def generate_network_scenes(task) -> int:
   # Imported here: workers are spawned, and the parent need not load SUMO.
   from ilvm_jax import geometry, types
   from ilvm_jax.data import buildings, hdmap, lidar, scenes, store
-  from ilvm_jax.data.sumo import simulate
+  from ilvm_jax.data.sumo import simulate, variation
 
   done_marker = os.path.join(out_dir, f"net{net_index:04d}.done")
   available = num_for_net
@@ -118,6 +120,11 @@ def generate_network_scenes(task) -> int:
     return 0
   seed = network_seed(data_config.generate_seed, net_index)
   family = network_family(data_config.network, net_index)
+  params = None
+  if variation.scheme(data_config) != "none":  # family and parameters drawn per network
+    families = variation.FAMILIES if data_config.network == "mixed" else (data_config.network,)
+    params = variation.draw_network_params(seed, families)
+    family = params["family"]
   grid = geometry.BevGrid(data_config.length_m, data_config.width_m, data_config.cell_m)
   grid_meta = dict(length_m=grid.length_m, width_m=grid.width_m, cell_m=grid.cell_m,
                    height_m=float(data_config.height_m),
@@ -126,9 +133,14 @@ def generate_network_scenes(task) -> int:
   work = tempfile.mkdtemp(prefix=f"ilvm_net{net_index:04d}_")
   written = 0
   try:
-    net_file, tracks = simulate.simulate_network(family, seed, work, data_config.sim)
+    if params is None:
+      net_file, tracks = simulate.simulate_network(family, seed, work, data_config.sim)
+    else:
+      net_file, tracks = variation.simulate_network(params, work, data_config.sim)
     rng = np.random.default_rng([seed, 1])
-    building_boxes = buildings.buildings_from_net(net_file, np.random.default_rng([seed, 2]))
+    building_boxes = buildings.buildings_from_net(
+        net_file, np.random.default_rng([seed, 2]),
+        **({} if params is None else variation.building_options(params)))
     rasterizer = hdmap.MapRasterizer(net_file, data_config.cell_m)
     # Oversample windows so that dropping degenerate ones still leaves enough.
     windows = scenes.candidate_windows(tracks, data_config, rng, max_windows=num_for_net)
@@ -155,6 +167,8 @@ def generate_network_scenes(task) -> int:
                   generate_seed=int(data_config.generate_seed),
                   map_channels=list(hdmap.MAP_CHANNELS), num_past=int(data_config.num_past),
                   num_future=int(data_config.num_future))
+      if params is not None:
+        meta["network_params"] = params
       store.write_scene(scene_path(out_dir, net_index, scene_index), scene, meta,
                         lidar_indices=indices)
       written += 1
@@ -195,6 +209,8 @@ def generate_dataset(out_dir: str, num_scenes: int, data_config, *, workers: int
   if num_scenes <= 0:
     raise ValueError(f"config key 'data.num_scenes' must be positive, got {num_scenes}")
   network_family(data_config.network, 0)  # validates the family early
+  from ilvm_jax.data.sumo import variation
+  variation.scheme(data_config)            # ... and the variation scheme
   from ilvm_jax import workdir_lock
   with workdir_lock.WorkdirLock(out_dir, "generating a dataset"):
     _remove_partial_files(out_dir)
@@ -216,7 +232,8 @@ def _generate_locked(out_dir: str, num_scenes: int, data_config, workers: int,
       bar.update(1)
   else:
     ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(workers, maxtasksperchild=1, initializer=_die_with_parent,
+    with ctx.Pool(workers, maxtasksperchild=int(data_config.get("networks_per_worker", 1)),
+                  initializer=_die_with_parent,
                   initargs=(os.getpid(),)) as pool:
       for _ in pool.imap_unordered(generate_network_scenes, tasks):
         bar.update(1)

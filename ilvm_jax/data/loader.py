@@ -55,7 +55,7 @@ def list_scenes(data_dir: str) -> list[str]:
 
 
 def split_networks(network_ids, val_fraction: float, test_fraction: float,
-                   seed: int = 0) -> dict[str, set]:
+                   seed: int = 0, strata: dict | None = None) -> dict[str, set]:
   """Assigns whole networks to train / val / test, deterministically.
 
   The sorted unique ids are permuted with `np.random.default_rng(seed)` (so the held-out
@@ -64,9 +64,17 @@ def split_networks(network_ids, val_fraction: float, test_fraction: float,
   to train. With n >= 3 networks every split gets at least one; with fewer, val / test
   may be empty (fraction rounding), train never is.
 
+  With `strata` ({id: sortable key}, e.g. (speed class, demand class, ...)) the permuted
+  ids are instead stably sorted by stratum, and test and val are systematic samples of
+  that order: test takes positions floor((k + 1/2) n / n_test), k < n_test; val the
+  positions floor((k + 1/2) m / n_val) of the m remaining ones. Every stratum then sends
+  its share of networks (to within one) to each split, so the splits see the same mix of
+  traffic (`data.split_strata`).
+
   Args:
     network_ids: iterable of ints (repeats allowed, e.g. one per scene).
     val_fraction, test_fraction: >= 0 with sum < 1.
+    strata: None, or a key for every id.
   Returns:
     {"train": set, "val": set, "test": set}, pairwise disjoint, covering all ids.
   """
@@ -88,8 +96,17 @@ def split_networks(network_ids, val_fraction: float, test_fraction: float,
     else:
       break
   order = [ids[k] for k in np.random.default_rng(seed).permutation(n)]
-  return {"test": set(order[:n_test]), "val": set(order[n_test:n_test + n_val]),
-          "train": set(order[n_test + n_val:])}
+  if strata is None:
+    return {"test": set(order[:n_test]), "val": set(order[n_test:n_test + n_val]),
+            "train": set(order[n_test + n_val:])}
+  missing = [i for i in ids if i not in strata]
+  if missing:
+    raise ValidationError(f"field 'data.split_strata': no stratum for network {missing[0]}")
+  order.sort(key=lambda i: strata[i])
+  test = {order[int((k + 0.5) * n / n_test)] for k in range(n_test)}
+  rest = [i for i in order if i not in test]
+  val = {rest[int((k + 0.5) * len(rest) / n_val)] for k in range(n_val)}
+  return {"test": test, "val": val, "train": set(rest) - val}
 
 
 def scenes_for_split(data_dir: str, split: str, data_config,
@@ -97,17 +114,32 @@ def scenes_for_split(data_dir: str, split: str, data_config,
   """Sorted scene paths of `split` ("train" | "val" | "test") of `data_dir`.
 
   Networks are read from each file's meta (`store.read_meta`, cheap) and split with
-  `split_networks(ids, data_config.val_fraction, data_config.test_fraction)`.
+  `split_networks(ids, data_config.val_fraction, data_config.test_fraction)`; with a
+  non-empty `data.split_strata` (keys of the meta's `network_params`, written by
+  `data.variation` "v1"), stratified by the tuple of those values.
   Raises:
     ValidationError naming the directory if the split has no scene (unless `allow_empty`:
-    then []).
+    then []), or naming the file whose meta lacks a stratum key.
   """
   if split not in SPLITS:
     raise ValueError(f"split {split!r}, want one of {SPLITS}")
   paths = list_scenes(data_dir)
-  nets = {p: int(store.read_meta(p)["network_id"]) for p in paths}
+  keys = tuple(_cfg(data_config, "split_strata", ()) or ())
+  metas = {p: store.read_meta(p) for p in paths}
+  nets = {p: int(m["network_id"]) for p, m in metas.items()}
+  strata = None
+  if keys:
+    strata = {}
+    for p, m in metas.items():
+      params = m.get("network_params") or {}
+      absent = [k for k in keys if k not in params]
+      if absent:
+        raise ValidationError(
+            f"{p}: field 'meta.network_params.{absent[0]}': missing, but data.split_strata "
+            f"names it; generate with data.variation='v1' or set data.split_strata=()")
+      strata[nets[p]] = tuple(params[k] for k in keys)
   splits = split_networks(nets.values(), float(_cfg(data_config, "val_fraction", 0.1)),
-                          float(_cfg(data_config, "test_fraction", 0.1)))
+                          float(_cfg(data_config, "test_fraction", 0.1)), strata=strata)
   out = [p for p in paths if nets[p] in splits[split]]
   if not out and not allow_empty:
     key = f"data.{split}_fraction" if split != "train" else "data.val_fraction + test_fraction"

@@ -232,6 +232,11 @@ def main(argv=None) -> int:
                       help="read every file in full; one error line per bad file")
   parser.add_argument("--min_points", type=int, default=None,
                       help="visibility rule (default: data.min_points of configs/default.py)")
+  parser.add_argument("--by_split", action="store_true",
+                      help="per-split motion table instead (ilvm_jax/data/split_stats.py)")
+  parser.add_argument("--config", default=None,
+                      help="--by_split: the configs/*.py whose data keys split DIR "
+                           "(default: configs/default.py)")
 
   def body(args):
     if args.check:
@@ -243,6 +248,15 @@ def main(argv=None) -> int:
         return cli.EXIT_ERROR
       print(f"{len(loader.list_scenes(args.data_dir))} scene files in {args.data_dir}: all "
             "valid")
+      return 0
+    if args.by_split:
+      from ilvm_jax.data import split_stats
+      d = split_stats.load_data_config(args.config)
+      s = split_stats.split_stats(args.data_dir, d, int(
+          d.min_points if args.min_points is None else args.min_points))
+      print(split_stats.format_table(s))
+      if args.json:
+        print(json.dumps(s, sort_keys=True))
       return 0
     s = dataset_stats(args.data_dir, args.min_points)
     print(format_summary(s))

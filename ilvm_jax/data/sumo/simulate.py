@@ -92,9 +92,13 @@ class Tracks:
 
 
 def sumo_args(net_file: str, route_file: str, *, step_s: float, end_s: float,
-              seed: int) -> list[str]:
-  """The sumo command line used by `simulate` (first element the binary name)."""
-  return ["sumo", "--net-file", net_file, "--route-files", route_file,
+              seed: int, options: dict | None = None) -> list[str]:
+  """The sumo command line used by `simulate` (first element the binary name).
+
+  options: {option without "--": value}; an option already on the line gets the new value,
+  others are appended (in sorted order).
+  """
+  args = ["sumo", "--net-file", net_file, "--route-files", route_file,
           "--step-length", f"{step_s:g}", "--begin", "0", "--end", f"{end_s:g}",
           "--seed", str(int(seed)),
           "--lanechange.duration", f"{LANE_CHANGE_DURATION_S:g}",
@@ -103,6 +107,13 @@ def sumo_args(net_file: str, route_file: str, *, step_s: float, end_s: float,
           "--time-to-teleport", "-1",
           "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
           "--xml-validation", "never"]
+  for key in sorted(options or {}):
+    flag, value = f"--{key}", str(options[key])
+    if flag in args:
+      args[args.index(flag) + 1] = value
+    else:
+      args += [flag, value]
+  return args
 
 
 def _tls_layout(tls_mod):
@@ -143,7 +154,7 @@ def _code_table() -> np.ndarray:
 
 
 def simulate(net_file: str, route_file: str, *, step_s: float = 0.1, warmup_s: float,
-             duration_s: float, seed: int) -> Tracks:
+             duration_s: float, seed: int, options: dict | None = None) -> Tracks:
   """Simulates a network and records tracks after a warm-up.
 
   Args:
@@ -152,6 +163,7 @@ def simulate(net_file: str, route_file: str, *, step_s: float = 0.1, warmup_s: f
     warmup_s: unrecorded time first, seconds (multiple of step_s).
     duration_s: recorded time, seconds; S = round(duration_s / step_s) states.
     seed: SUMO's `--seed` (vType draws, driver imperfection); same seed -> same Tracks.
+    options: {sumo option without "--": value} replacing or extending `sumo_args`'s.
   Returns:
     Tracks (see the class docstring).
   Raises:
@@ -172,7 +184,8 @@ def simulate(net_file: str, route_file: str, *, step_s: float = 0.1, warmup_s: f
   var_ids = (libsumo.VAR_POSITION, libsumo.VAR_ANGLE, libsumo.VAR_SPEED, libsumo.VAR_DISTANCE)
   table = _code_table()
 
-  libsumo.start(sumo_args(net_file, route_file, step_s=step_s, end_s=end_s, seed=seed))
+  libsumo.start(sumo_args(net_file, route_file, step_s=step_s, end_s=end_s, seed=seed,
+                          options=options))
   try:
     veh = libsumo.vehicle
     tls_ids, lane_ids, link_index = _tls_layout(libsumo.trafficlight)

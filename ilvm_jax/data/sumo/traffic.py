@@ -29,6 +29,8 @@ import re
 import subprocess
 import sys
 
+import numpy as np
+
 from ilvm_jax.data.sumo.network import sumo_home
 from ilvm_jax.types import CLASS_NAMES
 
@@ -75,22 +77,31 @@ FRINGE_FACTOR = 5.0
 MIN_TRIP_DISTANCE_M = 200.0
 
 
-def fleet_xml(fleet: tuple[VehicleType, ...] = FLEET) -> str:
-  """The vTypeDistribution of the fleet as SUMO XML (indented for a <routes> file)."""
+def fleet_xml(fleet: tuple[VehicleType, ...] = FLEET, vtype_attrs: dict | None = None) -> str:
+  """The vTypeDistribution of the fleet as SUMO XML (indented for a <routes> file).
+
+  vtype_attrs: extra attributes of every vType (e.g. {"sigma": "0.3", "tau": "1.2"}).
+  """
+  extra = "".join(f' {k}="{v}"' for k, v in (vtype_attrs or {}).items())
   lines = [f'    <vTypeDistribution id="{FLEET_DISTRIBUTION_ID}">']
   for t in fleet:
     lines.append(
         f'        <vType id="{t.type_id}" vClass="{t.vclass}" length="{t.length_m}" '
         f'width="{t.width_m}" height="{t.height_m}" probability="{t.probability}" '
         f'accel="{t.accel_mps2}" decel="{t.decel_mps2}" maxSpeed="{t.max_speed_mps}" '
-        f'speedFactor="{t.speed_factor}" minGap="{t.min_gap_m}" guiShape="{t.gui_shape}">'
-        f'<param key="ilvm_class" value="{t.class_name}"/></vType>')
+        f'speedFactor="{t.speed_factor}" minGap="{t.min_gap_m}" guiShape="{t.gui_shape}"'
+        f'{extra}><param key="ilvm_class" value="{t.class_name}"/></vType>')
   lines.append("    </vTypeDistribution>")
   return "\n".join(lines)
 
 
 def generate_routes(net_file: str, seed: int, out_dir: str, *, duration_s: float,
-                    insertion_period_s: float) -> str:
+                    insertion_period_s: float, insertion_density_vph_km=None,
+                    random_departpos: bool = False,
+                    fringe_factor: float = FRINGE_FACTOR,
+                    min_distance_m: float = MIN_TRIP_DISTANCE_M,
+                    fleet: tuple[VehicleType, ...] = FLEET,
+                    vtype_attrs: dict | None = None) -> str:
   """Random trips for a network.
 
   Args:
@@ -99,6 +110,12 @@ def generate_routes(net_file: str, seed: int, out_dir: str, *, duration_s: float
     out_dir: folder for the outputs (created if missing).
     duration_s: trips depart in [0, duration_s) (cover warm-up + recording).
     insertion_period_s: one trip every this many seconds (smaller = denser).
+    insertion_density_vph_km: instead of the period, randomTrips `--insertion-density`:
+      trips per hour per km of lane (the same density on any network size); a sequence
+      splits [0, duration_s) into that many equal intervals, one density each.
+    random_departpos: trips depart at a random position of their first edge.
+    fringe_factor, min_distance_m: randomTrips `--fringe-factor`, `--min-distance`.
+    fleet, vtype_attrs: the vTypes and extra attributes of each (`fleet_xml`).
   Returns:
     Path of `<out_dir>/<net name>_<seed>.rou.xml` holding the fleet and the trips.
   Raises:
@@ -111,6 +128,10 @@ def generate_routes(net_file: str, seed: int, out_dir: str, *, duration_s: float
     raise ValueError(f"duration_s must be > 0, got {duration_s}")
   if not insertion_period_s > 0:
     raise ValueError(f"insertion_period_s must be > 0, got {insertion_period_s}")
+  densities = ([] if insertion_density_vph_km is None else
+               [float(v) for v in np.atleast_1d(insertion_density_vph_km)])
+  if insertion_density_vph_km is not None and not (densities and min(densities) > 0):
+    raise ValueError(f"insertion_density_vph_km must be > 0, got {insertion_density_vph_km}")
   os.makedirs(out_dir, exist_ok=True)
   out_dir = os.path.abspath(out_dir)
   name = os.path.basename(net_file).split(".")[0]
@@ -128,8 +149,10 @@ def generate_routes(net_file: str, seed: int, out_dir: str, *, duration_s: float
          "--net-file", os.path.abspath(net_file), "--additional-files", fleet_file,
          "--output-trip-file", trips_file, "--route-file", tmp_routes,
          "--seed", str(int(seed)), "--begin", "0", "--end", f"{duration_s:g}",
-         "--period", f"{insertion_period_s:g}",
-         "--fringe-factor", f"{FRINGE_FACTOR:g}", "--min-distance", f"{MIN_TRIP_DISTANCE_M:g}",
+         *(["--period", f"{insertion_period_s:g}"] if insertion_density_vph_km is None else
+           ["--insertion-density", *(f"{v:g}" for v in densities)]),
+         *(["--random-departpos"] if random_departpos else []),
+         "--fringe-factor", f"{fringe_factor:g}", "--min-distance", f"{min_distance_m:g}",
          "--validate", "--prefix", "v",
          "--trip-attributes",
          f'type="{FLEET_DISTRIBUTION_ID}" departLane="best" departSpeed="max"']
@@ -144,7 +167,7 @@ def generate_routes(net_file: str, seed: int, out_dir: str, *, duration_s: float
     raise RuntimeError(f"randomTrips produced no valid trip for {net_file}")
   with open(route_file, "w", encoding="utf-8") as f:
     f.write('<?xml version="1.0" encoding="UTF-8"?>\n<routes>\n')
-    f.write(fleet_xml() + "\n")
+    f.write(fleet_xml(fleet, vtype_attrs) + "\n")
     f.write("\n".join("    " + t.strip() for t in trips) + "\n</routes>\n")
   for p in (fleet_file, trips_file, tmp_routes, tmp_routes.replace(".rou.xml", ".rou.alt.xml")):
     if os.path.exists(p):
