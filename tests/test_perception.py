@@ -96,7 +96,7 @@ def test_backbone_with_patch_stem_shapes_and_key_errors():
   params = jax.eval_shape(model.init, jax.random.key(0), x, m)
   assert "stem" in params["params"]["lidar"] and "block0" in params["params"]["lidar"]
   assert params["params"]["lidar"]["stem"]["Dense_0"]["kernel"].shape == (12, 8)
-  assert params["params"]["header0"]["Conv_0"]["kernel"].shape[:2] == (1, 1)
+  assert params["params"]["header0"]["Dense_0"]["kernel"].shape == (24 + 20, 16)   # 1x1: a Dense
   out, det_out = jax.eval_shape(model.apply, params, x, m)
   assert out.shape == (1, 10, 6, cfg.model.header_filters)
   assert det_out.shape == (1, 20, 12, cfg.model.det_neck_filters)

@@ -93,6 +93,15 @@ def check_grid_shape(nx: int, ny: int) -> None:
         f"width_m / cell_m are multiples of {FEATURE_STRIDE}")
 
 
+def conv(features: int, kernel: int, stride: int = 1, dilation: int = 1, **kwargs):
+  """A bias-free 'SAME' conv module; a 1x1 conv of stride 1 is an nn.Dense (the same
+  function), whose weight gradient XLA:CPU runs as a matmul instead of a convolution."""
+  if kernel == 1 and stride == 1:
+    return nn.Dense(features, use_bias=False, **kwargs)
+  return nn.Conv(features, (kernel, kernel), strides=(stride, stride),
+                 kernel_dilation=(dilation, dilation), padding="SAME", use_bias=False, **kwargs)
+
+
 class ConvGN(nn.Module):
   """3x3 (or `kernel`) conv -> GroupNorm -> optional ReLU. (..., H, W, C) -> (..., H', W', F)."""
   features: int
@@ -104,9 +113,7 @@ class ConvGN(nn.Module):
 
   @nn.compact
   def __call__(self, x):
-    x = nn.Conv(self.features, (self.kernel, self.kernel), strides=(self.stride, self.stride),
-                kernel_dilation=(self.dilation, self.dilation), padding="SAME",
-                use_bias=False)(x)
+    x = conv(self.features, self.kernel, self.stride, self.dilation)(x)
     x = nn.GroupNorm(num_groups=num_groups(self.groups, self.features))(x)
     return nn.relu(x) if self.relu else x
 

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ilvm_jax.geometry import BevGrid, box_corners
-from ilvm_jax.model.backbone import num_groups
+from ilvm_jax.model.backbone import conv, num_groups
 
 BOX_COLUMNS = ("x_m", "y_m", "length_m", "width_m", "yaw_rad")
 LOG_SIZE_CLIP = 6.0
@@ -63,8 +63,7 @@ class DetectionHead(nn.Module):
 
   @nn.compact
   def __call__(self, features):
-    k = self.kernel
-    x = nn.Conv(self.hidden, (k, k), padding="SAME", use_bias=False)(features)
+    x = conv(self.hidden, self.kernel)(features)
     x = nn.relu(nn.GroupNorm(num_groups=num_groups(self.groups, self.hidden))(x))
     bias0 = float(-np.log((1 - PRIOR_PROBABILITY) / PRIOR_PROBABILITY))
 
