@@ -150,6 +150,8 @@ def get_config() -> ml_collections.ConfigDict:
   t.det_eval_scenes = 24       # ... on the first this many val scenes (the end: all of them)
   # Persistent XLA compilation cache ("" disables); speeds up restarts and test runs.
   t.compilation_cache_dir = "~/.cache/ilvm_jax/jax_cache"
+  t.threefry_partitionable = False  # jax's default True compiles random numbers ~3x slower
+                                    # on XLA:CPU; both deterministic (train_lib.setup_prng)
   t.distributed = False        # True: jax.distributed.initialize() (multi-host data parallel)
 
   # ---------------------------------------------------------------- eval

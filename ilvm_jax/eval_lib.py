@@ -397,6 +397,7 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
 
   validate_eval_config(config)
   train_lib.setup_compilation_cache(config.train.get("compilation_cache_dir", ""))
+  train_lib.setup_prng(config.train)
   e = config.eval
   if not os.path.isdir(checkpoint_dir(workdir)):
     raise FileNotFoundError(f"no checkpoint under {checkpoint_dir(workdir)} (train first: "

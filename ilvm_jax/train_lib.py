@@ -280,6 +280,16 @@ def setup_compilation_cache(cache_dir: str) -> str | None:
   return path
 
 
+def setup_prng(train_config) -> None:
+  """Selects jax's threefry variant from `train.threefry_partitionable`.
+
+  jax's default, the partitionable one, compiles random-number generation far slower on
+  XLA:CPU (docs/results.md, compile times); both are deterministic per seed, they draw
+  different numbers.
+  """
+  jax.config.update("jax_threefry_partitionable", bool(train_config.threefry_partitionable))
+
+
 def _has_scenes(data_dir: str) -> bool:
   return os.path.isdir(data_dir) and any(
       f.endswith(".npz") for _, _, fs in os.walk(data_dir) for f in fs)
@@ -366,6 +376,21 @@ def validate_model_noise_config(m) -> None:
 # ------------------------------------------------------------------------------ loop
 
 
+# train.py times steps PROJECT_AFTER_STEPS[0] + 1 .. [1] of a run (after compilation and the
+# first steps' warm-up) and prints the projected wall time of the rest.
+PROJECT_AFTER_STEPS = (5, 25)
+
+
+def projection_line(t_start: float, start: int, done: int, num_steps: int) -> str:
+  """One line: the measured seconds per step and the projected time of the remaining steps."""
+  timed = done - start - PROJECT_AFTER_STEPS[0]
+  per_step = (time.perf_counter() - t_start) / timed
+  left = num_steps - done
+  return (f"train: {per_step:.2f} s/step over {timed} steps on this host: the remaining "
+          f"{left} steps take ~{left * per_step / 60:.0f} min, plus the validation at the end "
+          "(fewer steps: --config.train.num_steps=N)")
+
+
 def _scalars(metrics: dict) -> dict:
   return {k: float(np.asarray(v)) for k, v in jax.device_get(metrics).items()}
 
@@ -434,6 +459,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
     jax.distributed.initialize()
   validate_train_config(config)
   setup_compilation_cache(config.train.get("compilation_cache_dir", ""))
+  setup_prng(config.train)
   mesh = make_mesh()
   check_batch_size(int(config.train.batch_size), mesh.size)
   is_main = jax.process_index() == 0
@@ -470,6 +496,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
   bar = tqdm(total=num_steps, initial=start, desc="train", unit="step", disable=not is_main,
              file=sys.stderr, dynamic_ncols=True)
   t_log, s_log = time.perf_counter(), start
+  t_project = t_log
   # The next step's host batch is read (npz decompression, padding) in a background thread
   # while the current step runs: ds.batch(step) is a pure function of the step, so this
   # changes no number, and it took 35-65 ms of a ~0.65 s default step when done in series.
@@ -484,6 +511,10 @@ def train_and_evaluate(config, workdir: str) -> dict:
       if float(jax.device_get(metrics["finite"])) != 1.0:
         check_finite(jax.device_get(metrics), done)
       bar.update(1)
+      if is_main and done == start + PROJECT_AFTER_STEPS[1] < num_steps:
+        bar.write(projection_line(t_project, start, done, num_steps), file=sys.stderr)
+      elif done == start + PROJECT_AFTER_STEPS[0]:
+        t_project = time.perf_counter()
       # Step 1 is logged too: the starting values of every loss term.
       if done % log_every == 0 or done == num_steps or done == 1:
         now = time.perf_counter()

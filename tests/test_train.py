@@ -274,3 +274,27 @@ def test_train_py_refuses_bad_config(flag, key, tmp_path):
   assert res.returncode != 0
   assert key in res.stderr, res.stderr[-2000:]
   assert not os.path.exists(tmp_path / "checkpoints")
+
+
+def test_projection_line_projects_the_remaining_steps(monkeypatch):
+  """20 timed steps in 10 s (0.5 s/step): the 2000 steps left take ~17 min."""
+  now = 1000.0
+  monkeypatch.setattr(train_lib.time, "perf_counter", lambda: now)
+  first, last = train_lib.PROJECT_AFTER_STEPS
+  line = train_lib.projection_line(now - 0.5 * (last - first), 0, last, last + 2000)
+  assert "0.50 s/step" in line and "2000 steps take ~17 min" in line
+  assert "--config.train.num_steps" in line
+
+
+def test_setup_prng_follows_the_config_key():
+  config = test_config.get_config()
+  before = jax.config.jax_threefry_partitionable
+  try:
+    config.train.threefry_partitionable = True
+    train_lib.setup_prng(config.train)
+    assert jax.config.jax_threefry_partitionable is True
+    config.train.threefry_partitionable = False
+    train_lib.setup_prng(config.train)
+    assert jax.config.jax_threefry_partitionable is False
+  finally:
+    jax.config.update("jax_threefry_partitionable", before)

@@ -99,6 +99,7 @@ def prepare(name: str):
   """Builds one config's model, state, batch and step; compiles and warms it up."""
   from ilvm_jax import train_lib
   config = load_config(name)
+  train_lib.setup_prng(config.train)
   batch = jax.tree.map(jax.numpy.asarray, synthetic_batch(config))
   model = train_lib.build_model(config)
   state = train_lib.init_state(model, config, batch)
