@@ -1,5 +1,5 @@
 """Training-step throughput: `python -m ilvm_jax.bench train_step [--config default]
-[--compare baseline_conv] [--steps 10]`.
+[--compare default] [--steps 10]`.
 
 Times the jitted, donated train step (`train_lib.make_train_step`) of each config on a batch
 of synthetic scenes of the config's grid and channel counts (actors padded to
@@ -134,7 +134,7 @@ def main(argv=None) -> None:
   p.add_argument("--config", default="default",
                  help="configs/NAME.py or a path ending in .py (default: default)")
   p.add_argument("--compare", default="",
-                 help="a second config timed in the same process, e.g. baseline_conv")
+                 help="a second config timed in the same process, e.g. default")
   p.add_argument("--steps", type=int, default=10, help="timed steps per config")
   args = p.parse_args(argv)
   runs = [prepare(args.config)]
