@@ -25,13 +25,14 @@ def get_config() -> ml_collections.ConfigDict:
   d.val_fraction = 0.1         # fractions of *networks* (splits never share a map)
   d.test_fraction = 0.1
   d.split_strata = ()          # () networks permuted into splits at random; else keys of the
-                               # scenes' meta.network_params to stratify on (data/loader.py)
+                               # scenes' meta.network_params / network_traffic to stratify on
+                               # (data/loader.py)
   d.variation = "none"         # none: family FAMILIES[j % 3] (data.network), fixed ranges, one
                                # demand and fleet; v1: every network draws its family, geometry,
                                # lanes, speeds, junctions, lights, demand, fleet and drivers
                                # (data/sumo/variation.py; configs/many_networks.py)
   d.networks_per_worker = 1    # networks a generation worker process simulates before it is
-                               # replaced (saves the start-up; no effect on the files)
+                               # replaced (0: never; saves start-ups; no effect on the files)
   d.max_actors = 64            # padding budget N (more actors than this is an error)
   d.min_points = 1             # visible actor: >= this many LiDAR returns at t (Actors.visible)
   d.num_past = 10              # 1 s at 0.1 s

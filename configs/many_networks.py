@@ -10,8 +10,9 @@ configs/default.py with `data.variation = "v1"` (ilvm_jax/data/sumo/variation.py
 geometry, lane counts, speed limits, junction types, traffic-light programmes, demand
 density, vehicle mix and drivers drawn per network), 8 scenes per network from a short
 simulation (the network is pre-filled at random positions, so 30 s of warm-up suffice), and
-val / test stratified by speed limit, demand and junction control (`data.split_strata`)
-so that their traffic matches.
+val / test stratified on the traffic each network's scenes hold (5 s displacement in 5 m
+classes, then the share moving; `data.split_strata`, meta.network_traffic) so that the
+splits' speed distributions match.
 """
 import ml_collections
 
@@ -27,8 +28,8 @@ def get_config() -> ml_collections.ConfigDict:
   d.scenes_per_network = 8                 # 150 networks
   d.val_fraction = 0.1                     # 15 networks
   d.test_fraction = 0.1                    # 15 networks
-  d.split_strata = ("speed_class", "demand_class", "junction_class", "family")
-  d.networks_per_worker = 16
+  d.split_strata = ("disp5_class", "moving_fraction")
+  d.networks_per_worker = 0                # workers live for the whole run
   d.sim.warmup_s = 30.0
   d.sim.duration_s = 40.0
   d.sim.scene_stride_s = 1.0

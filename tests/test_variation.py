@@ -108,7 +108,7 @@ def _tiny_v1_config():
   d.network = "mixed"
   d.variation = "v1"
   d.scenes_per_network = 2
-  d.split_strata = ("speed_class",)
+  d.split_strata = ("disp5_class", "speed_class")
   d.sim.warmup_s = 10.0
   d.sim.duration_s = 12.0
   d.lidar.azimuth_steps = 180
@@ -136,11 +136,20 @@ def test_same_seed_same_files_whatever_the_worker_count(tiny_v1):
   assert len(scenes) >= 3
   for f in names:
     assert filecmp.cmp(os.path.join(one, f), os.path.join(two, f), shallow=False), f
-  metas = [store.read_meta(os.path.join(one, f)) for f in scenes]
-  for m in metas:
+  disp = collections.defaultdict(list)
+  for f in scenes:
+    a, m = store.read_arrays(os.path.join(one, f))
     p = m["network_params"]
     assert p == variation.draw_network_params(generate.network_seed(0, m["network_id"]))
     assert m["network_family"] == p["family"]
+    disp[m["network_id"]].append((split_stats.scene_motion(a, 0)["disp5_m"],
+                                  m["network_traffic"]))
+  for rows in disp.values():  # the traffic summary is the network's scenes' own statistic
+    d = np.concatenate([r[0] for r in rows])
+    traffic = rows[0][1]
+    assert all(r[1] == traffic for r in rows)
+    assert traffic["mean_disp5_m"] == pytest.approx(d.mean() if d.size else 0.0, abs=2e-3)
+    assert traffic["disp5_class"] == int(traffic["mean_disp5_m"] // 5)
 
 
 def test_split_stats_on_generated_scenes(tiny_v1):
@@ -207,3 +216,27 @@ def test_scene_motion_and_ks():
   assert split_stats.ks_distance([1, 2, 3], [1, 2, 3]) == 0.0
   assert split_stats.ks_distance([1, 2], [5, 6]) == 1.0
   assert split_stats.ks_distance([1, 2, 3, 4], [3, 4, 5, 6]) == pytest.approx(0.5)
+
+
+def test_windows_over_the_actor_budget_are_dropped():
+  """Three vehicles in a row: every region holds the other two; a budget of 1 drops every
+  window, a budget of 2 none, and the kept windows' egos do not depend on the budget."""
+  from ilvm_jax import geometry
+  from ilvm_jax.data import scenes
+  d = test_config.get_config().data
+  n = 80
+  t = np.arange(n) * 0.1
+  xy = np.zeros((n, 3, 2))
+  xy[:, :, 0] = np.array([0.0, 15.0, 30.0]) + 10.0 * t[:, None]
+  tracks = simulate.Tracks(
+      time_s=t, vehicle_ids=np.array(["a", "b", "c"]), class_id=np.zeros(3, np.int32),
+      length_m=np.full(3, 4.5, np.float32), width_m=np.full(3, 1.8, np.float32),
+      height_m=np.full(3, 1.5, np.float32), xy_m=xy, yaw_rad=np.zeros((n, 3), np.float32),
+      speed_mps=np.full((n, 3), 10.0, np.float32), present=np.ones((n, 3), bool),
+      tls_lane_ids=np.array([], str), tls_state=np.zeros((n, 0), np.uint8),
+      collision=np.zeros(n, bool))
+  grid = geometry.BevGrid(d.length_m, d.width_m, d.cell_m)
+  plain = scenes.candidate_windows(tracks, d, np.random.default_rng(0), 100)
+  assert plain
+  assert scenes.candidate_windows(tracks, d, np.random.default_rng(0), 100, grid, 2) == plain
+  assert scenes.candidate_windows(tracks, d, np.random.default_rng(0), 100, grid, 1) == []

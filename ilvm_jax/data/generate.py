@@ -143,7 +143,11 @@ def generate_network_scenes(task) -> int:
         **({} if params is None else variation.building_options(params)))
     rasterizer = hdmap.MapRasterizer(net_file, data_config.cell_m)
     # Oversample windows so that dropping degenerate ones still leaves enough.
-    windows = scenes.candidate_windows(tracks, data_config, rng, max_windows=num_for_net)
+    windows = scenes.candidate_windows(
+        tracks, data_config, rng, max_windows=num_for_net,
+        **({} if params is None else dict(grid=grid, max_actors=int(data_config.max_actors))))
+    traffic = (None if params is None else
+               variation.traffic_summary(tracks, windows, data_config, grid))
     for scene_index, window in enumerate(windows):
       if scene_index not in wanted:
         continue
@@ -168,7 +172,7 @@ def generate_network_scenes(task) -> int:
                   map_channels=list(hdmap.MAP_CHANNELS), num_past=int(data_config.num_past),
                   num_future=int(data_config.num_future))
       if params is not None:
-        meta["network_params"] = params
+        meta["network_params"], meta["network_traffic"] = params, traffic
       store.write_scene(scene_path(out_dir, net_index, scene_index), scene, meta,
                         lidar_indices=indices)
       written += 1
@@ -232,7 +236,7 @@ def _generate_locked(out_dir: str, num_scenes: int, data_config, workers: int,
       bar.update(1)
   else:
     ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(workers, maxtasksperchild=int(data_config.get("networks_per_worker", 1)),
+    with ctx.Pool(workers, maxtasksperchild=int(data_config.get("networks_per_worker", 1)) or None,
                   initializer=_die_with_parent,
                   initargs=(os.getpid(),)) as pool:
       for _ in pool.imap_unordered(generate_network_scenes, tasks):

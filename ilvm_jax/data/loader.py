@@ -115,8 +115,8 @@ def scenes_for_split(data_dir: str, split: str, data_config,
 
   Networks are read from each file's meta (`store.read_meta`, cheap) and split with
   `split_networks(ids, data_config.val_fraction, data_config.test_fraction)`; with a
-  non-empty `data.split_strata` (keys of the meta's `network_params`, written by
-  `data.variation` "v1"), stratified by the tuple of those values.
+  non-empty `data.split_strata` (keys of the meta's `network_params` or `network_traffic`,
+  written by `data.variation` "v1"), stratified by the tuple of those values.
   Raises:
     ValidationError naming the directory if the split has no scene (unless `allow_empty`:
     then []), or naming the file whose meta lacks a stratum key.
@@ -131,12 +131,13 @@ def scenes_for_split(data_dir: str, split: str, data_config,
   if keys:
     strata = {}
     for p, m in metas.items():
-      params = m.get("network_params") or {}
+      params = {**(m.get("network_params") or {}), **(m.get("network_traffic") or {})}
       absent = [k for k in keys if k not in params]
       if absent:
         raise ValidationError(
-            f"{p}: field 'meta.network_params.{absent[0]}': missing, but data.split_strata "
-            f"names it; generate with data.variation='v1' or set data.split_strata=()")
+            f"{p}: field 'meta.network_params.{absent[0]}': missing (nor in "
+            "meta.network_traffic), but data.split_strata names it; generate with "
+            "data.variation='v1' or set data.split_strata=()")
       strata[nets[p]] = tuple(params[k] for k in keys)
   splits = split_networks(nets.values(), float(_cfg(data_config, "val_fraction", 0.1)),
                           float(_cfg(data_config, "test_fraction", 0.1)), strata=strata)

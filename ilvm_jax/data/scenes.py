@@ -36,11 +36,15 @@ def steps_per_waypoint(data_config) -> int:
   return int(round(data_config.future_dt_s / data_config.sim.step_s))
 
 
-def candidate_windows(tracks, data_config, rng: np.random.Generator, max_windows: int):
+def candidate_windows(tracks, data_config, rng: np.random.Generator, max_windows: int,
+                      grid: geometry.BevGrid | None = None, max_actors: int | None = None):
   """Picks up to `max_windows` (time, ego) pairs, collision-free, ego present throughout.
 
   Args:
     tracks: `ilvm_jax.data.sumo.simulate.Tracks`.
+    grid, max_actors: when given, a window whose ego region holds more than `max_actors`
+      other vehicles at t is dropped (after its ego is drawn, so the other windows keep
+      theirs), so that every scene fits the padding budget `data.max_actors`.
   Returns:
     list of Window, in time order.
   """
@@ -58,11 +62,23 @@ def candidate_windows(tracks, data_config, rng: np.random.Generator, max_windows
     always = np.flatnonzero(present[lo:hi].all(axis=0))
     if always.size == 0:
       continue
-    windows.append(Window(int(k), int(rng.choice(always))))
+    ego = int(rng.choice(always))
+    if max_actors is not None and _num_in_region(tracks, k, ego, grid) > max_actors:
+      continue
+    windows.append(Window(int(k), ego))
   if len(windows) > max_windows:
     keep = np.sort(rng.choice(len(windows), size=max_windows, replace=False))
     windows = [windows[i] for i in keep]
   return windows
+
+
+def _num_in_region(tracks, k: int, ego: int, grid: geometry.BevGrid) -> int:
+  """Vehicles other than the ego inside the ego's region at step k (as `extract_actors`)."""
+  xy = np.asarray(tracks.xy_m[k], np.float64)
+  rel = geometry.to_frame(xy, xy[ego], float(tracks.yaw_rad[k, ego])).astype(np.float32)
+  inside = np.asarray(tracks.present[k]) & grid.contains(rel)
+  inside[ego] = False
+  return int(inside.sum())
 
 
 def extract_actors(tracks, window: Window, data_config, grid: geometry.BevGrid,

@@ -44,7 +44,12 @@ dict of parameters (`draw_network_params`; every scene's meta holds it as
 
 Derived strata, for splits that see the same traffic (`loader.split_networks` with
 `data.split_strata`): `speed_class` (= speed_kmh), `demand_class` (0 / 1 / 2: low / mid /
-high third of the density range), `junction_class` (signalised / unsignalised).
+high third of the density range), `junction_class` (signalised / unsignalised); and, in
+`meta.network_traffic` (`traffic_summary`), the traffic the network's scenes really hold:
+`mean_disp5_m`, `disp5_class`, `moving_fraction`, `mean_actors`. configs/many_networks.py
+stratifies on (disp5_class, moving_fraction): the drawn parameters predict the realised
+speeds only loosely (congestion), and 15 networks a split are too few for chance to match
+them.
 
 Same (generate_seed, j) -> the same dict -> byte-identical `.net.xml` and `.rou.xml`,
 whatever the worker count (tests/test_variation.py).
@@ -330,3 +335,35 @@ def simulate_network(p: dict, work_dir: str, sim_config):
 def building_options(p: dict) -> dict:
   """Keyword arguments of `buildings.buildings_from_net` for the network."""
   return {"height_m": (4.0, float(p["building_height_m"])), "setback_m": float(p["setback_m"])}
+
+
+def traffic_summary(tracks, windows, data_config, grid) -> dict:
+  """Realised traffic of a network's scenes, from the tracks (no LiDAR needed).
+
+  Over the vehicles other than the ego inside each window's region at t (the scenes'
+  labelled actors): `mean_disp5_m`, the mean distance to their position at the last
+  waypoint (those present then) and `disp5_class` = floor(mean_disp5_m / 5 m),
+  `moving_fraction` (speed > 0.5 m/s at t) and `mean_actors` per scene. Every scene of the network stores it as `meta.network_traffic`,
+  so that `data.split_strata` can balance the splits on the traffic they really hold.
+  """
+  from ilvm_jax import geometry
+  from ilvm_jax.data import scenes
+  horizon = scenes.steps_per_waypoint(data_config) * int(data_config.num_future)
+  disp, speed, counts = [], [], []
+  for w in windows:
+    k, e = w.t_index, w.ego
+    xy = np.asarray(tracks.xy_m[k], np.float64)
+    rel = geometry.to_frame(xy, xy[e], float(tracks.yaw_rad[k, e])).astype(np.float32)
+    inside = np.asarray(tracks.present[k]) & grid.contains(rel)
+    inside[e] = False
+    cols = np.flatnonzero(inside)
+    counts.append(cols.size)
+    speed.append(np.asarray(tracks.speed_mps[k, cols], np.float64))
+    later = cols[np.asarray(tracks.present[k + horizon, cols])]
+    disp.append(np.linalg.norm(tracks.xy_m[k + horizon, later] - tracks.xy_m[k, later], axis=-1))
+  disp = np.concatenate(disp) if disp else np.zeros(0)
+  speed = np.concatenate(speed) if speed else np.zeros(0)
+  mean_disp = float(disp.mean()) if disp.size else 0.0
+  return {"mean_disp5_m": round(mean_disp, 3), "disp5_class": int(mean_disp // 5.0),
+          "moving_fraction": round(float((speed > 0.5).mean()), 4) if speed.size else 0.0,
+          "mean_actors": round(float(np.mean(counts)), 3) if counts else 0.0}
