@@ -612,3 +612,18 @@ def _alive(pid):
       return f.read().rsplit(")", 1)[1].split()[0] != "Z"
   except OSError:
     return False
+
+
+def test_bench_unknown_benchmark_and_bad_flag():
+  res = run(["-m", "ilvm_jax.bench", "no_such_bench"], timeout=120)
+  assert_one_line(res, "ilvm_jax.bench", "error", "'no_such_bench'", "command line")
+  res = run(["-m", "ilvm_jax.bench", "train_step", "--steps", "abc"], timeout=120)
+  assert_one_line(res, "ilvm_jax.bench train_step", "error", "--steps", "'abc'")
+
+
+def test_bench_missing_config_file(tmp_path):
+  missing = tmp_path / "nope.py"
+  res = run(["-m", "ilvm_jax.bench", "train_step", "--config", str(missing)], timeout=120)
+  assert_one_line(res, "ilvm_jax.bench train_step", "error", "no such config file",
+                  str(missing))
+  assert not missing.exists()

@@ -7,6 +7,7 @@ import pkgutil
 import sys
 
 import ilvm_jax.bench as _pkg
+from ilvm_jax import cli
 
 
 def _available():
@@ -19,12 +20,14 @@ def main() -> None:
     print(f"usage: python -m ilvm_jax.bench NAME [args]; NAME one of {names}")
     sys.exit(0 if len(sys.argv) >= 2 else 2)
   name = sys.argv[1]
+  cli.set_prog(f"ilvm_jax.bench {name}" if name in names else "ilvm_jax.bench")
   if name not in names:
-    print(f"ilvm_jax.bench: unknown benchmark {name!r}; available: {names}", file=sys.stderr)
-    sys.exit(2)
+    print(cli.format_line("error", f"unknown benchmark {name!r}; available: {names}",
+                          "command line"), file=sys.stderr)
+    sys.exit(cli.EXIT_ERROR)
   module = importlib.import_module(f"ilvm_jax.bench.{name}")
-  sys.argv = [f"python -m ilvm_jax.bench {name}"] + sys.argv[2:]
-  module.main()
+  sys.argv = [f"ilvm_jax.bench {name}"] + sys.argv[2:]
+  cli.run(module.main, debug=cli._debug_requested(sys.argv[1:]))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ The last line printed is one JSON object with all figures.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import time
 
@@ -23,6 +22,7 @@ import numpy as np
 from ilvm_jax.bench.common import cost_flops as _cost_flops
 from ilvm_jax.bench.common import matmul_peak_gflops
 from ilvm_jax.bench.common import time_compiled as _time
+from ilvm_jax import cli
 
 
 def bench_config(name: str, iters: int) -> dict:
@@ -68,7 +68,7 @@ def bench_config(name: str, iters: int) -> dict:
 
 
 def main(argv=None) -> None:
-  p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  p = cli.ArgumentParser(description=__doc__.splitlines()[0])
   p.add_argument("--configs", default="default,paper")
   p.add_argument("--iters", type=int, default=5, help="timed calls per config")
   p.add_argument("--paper-iters", type=int, default=2,

@@ -13,7 +13,6 @@ same process. The last line is one JSON object. A diagnostic: the model uses `la
 """
 from __future__ import annotations
 
-import argparse
 import json
 
 import jax
@@ -21,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ilvm_jax.bench.common import matmul_peak_gflops, time_compiled
+from ilvm_jax import cli
 
 # (batch, H, W, C_in, C_out, stride) of the default config's convolutions
 SHAPES = ((2, 288, 160, 50, 16, 1), (2, 288, 160, 16, 16, 1), (2, 288, 160, 16, 32, 2),
@@ -60,7 +60,7 @@ LOWERINGS = {"lax": conv_lax, "im2col": conv_im2col, "shift": conv_shift}
 
 
 def main(argv=None) -> None:
-  p = argparse.ArgumentParser()
+  p = cli.ArgumentParser()
   p.add_argument("--iters", type=int, default=5)
   args = p.parse_args(argv)
   peak = matmul_peak_gflops()

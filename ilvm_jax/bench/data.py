@@ -13,13 +13,13 @@ and after. The last line printed is one JSON object.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import resource
 import shutil
 import tempfile
 import time
+from ilvm_jax import cli
 
 
 def _cpu_s() -> float:
@@ -29,7 +29,7 @@ def _cpu_s() -> float:
 
 
 def main(argv=None) -> None:
-  p = argparse.ArgumentParser()
+  p = cli.ArgumentParser()
   p.add_argument("--networks", type=int, default=2)
   p.add_argument("--workers", type=int, default=2)
   p.add_argument("--network", default="mixed")

@@ -17,7 +17,6 @@ the largest share of the ceiling time. The last line is one JSON object.
 """
 from __future__ import annotations
 
-import argparse
 import importlib
 import json
 import time
@@ -27,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ilvm_jax.bench.common import (MATMUL_PRIMITIVES, _sub_jaxprs, cost_flops,
+from ilvm_jax import cli
                                    eqn_matmul_flops, matmul_peak_gflops)
 
 def _key(eqn):
@@ -80,7 +80,7 @@ def describe(eqn) -> str:
 
 
 def main(argv=None) -> None:
-  p = argparse.ArgumentParser()
+  p = cli.ArgumentParser()
   p.add_argument("--config", default="default", choices=("default", "test", "paper"))
   p.add_argument("--iters", type=int, default=5)
   p.add_argument("--steps", type=int, default=10)

@@ -8,12 +8,12 @@ The last line printed is one JSON object.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import numpy as np
 
 from ilvm_jax.bench.common import call_times
 from ilvm_jax.metrics import collision, displacement
+from ilvm_jax import cli
 
 
 def plausible_scene(num_samples: int = 50, num_actors: int = 40, num_steps: int = 10,
@@ -53,7 +53,7 @@ def _median_time(fn, repeats: int) -> float:
 
 
 def main(argv=None) -> None:
-  p = argparse.ArgumentParser()
+  p = cli.ArgumentParser()
   p.add_argument("--repeats", type=int, default=20)
   p.add_argument("--samples", type=int, default=50)
   p.add_argument("--actors", type=int, default=40)

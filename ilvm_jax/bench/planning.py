@@ -14,7 +14,6 @@ last line printed is one JSON object.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import time
@@ -23,6 +22,7 @@ import jax
 import numpy as np
 
 from ilvm_jax.bench import common
+from ilvm_jax import cli
 
 
 def bench_scene(num_actors: int, data_cfg, seed: int = 0):
@@ -39,7 +39,7 @@ def bench_scene(num_actors: int, data_cfg, seed: int = 0):
 
 
 def main() -> None:
-  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  ap = cli.ArgumentParser(description=__doc__.splitlines()[0])
   ap.add_argument("--repeats", type=int, default=5)
   ap.add_argument("--actors", type=int, default=40)
   args = ap.parse_args()

@@ -17,7 +17,6 @@ run raises it; `peak_rss_gib_end`). The last line printed is one JSON object.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import time
@@ -29,6 +28,7 @@ import numpy as np
 from ilvm_jax.bench.common import call_times as _times
 from ilvm_jax.bench.common import matmul_peak_gflops
 from ilvm_jax.bench.common import peak_rss_gib as _rss_gib
+from ilvm_jax import cli
 
 SAMPLES = (1, 15, 50, 200, 1000)
 
@@ -70,7 +70,7 @@ def _flops_per_sample(model, params, args, chunk: int) -> float | None:
 
 
 def main(argv=None) -> None:
-  p = argparse.ArgumentParser()
+  p = cli.ArgumentParser()
   p.add_argument("--repeats", type=int, default=5)
   p.add_argument("--actors", type=int, default=40)
   p.add_argument("--budgets", type=int, nargs="+", default=[48, 64])

@@ -27,7 +27,6 @@ dependent steps is an accelerator effect (kernel launches and synchronisation pe
 """
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 
@@ -36,6 +35,7 @@ import jax.numpy as jnp
 
 from ilvm_jax.bench.common import matmul_flops
 from ilvm_jax.bench.sampling import _scene, _times, matmul_gflops
+from ilvm_jax import cli
 
 HEADS = ("ilvm", "esp", "social_lstm")
 
@@ -51,7 +51,7 @@ def _init(head, scene, num_future: int):
 
 
 def main(argv=None) -> None:
-  p = argparse.ArgumentParser()
+  p = cli.ArgumentParser()
   p.add_argument("--repeats", type=int, default=7)
   p.add_argument("--actors", type=int, default=40)
   p.add_argument("--budget", type=int, default=48)

@@ -13,8 +13,7 @@ object.
 """
 from __future__ import annotations
 
-import argparse
-import importlib
+import errno
 import importlib.util
 import json
 import os
@@ -25,22 +24,19 @@ import jax
 import numpy as np
 
 from ilvm_jax.bench.common import cost_flops, matmul_peak_gflops, peak_rss_gib
+from ilvm_jax import cli
 
 
 def load_config(name: str):
   """`configs/<name>.py`'s get_config(), or that of the file at path `name` (ends in .py)."""
-  if name.endswith(".py"):
-    spec = importlib.util.spec_from_file_location("bench_config", name)
-    if spec is None or not os.path.exists(name):
-      raise SystemExit(f"bench train_step: error: no config file {name!r}")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.get_config()
-  try:
-    return importlib.import_module(f"configs.{name}").get_config()
-  except ModuleNotFoundError as err:
-    raise SystemExit(f"bench train_step: error: no config configs/{name}.py (run from the "
-                     f"repository root, or give a path ending in .py): {err}") from None
+  path = name if name.endswith(".py") else os.path.join("configs", f"{name}.py")
+  if not os.path.isfile(path):
+    raise FileNotFoundError(errno.ENOENT, "no such config file (a config name of configs/ run from the "
+                            "repository root, or a path ending in .py)", path)
+  spec = importlib.util.spec_from_file_location(f"bench_config_{len(name)}", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config()
 
 
 def synthetic_batch(config, seed: int = 0):
@@ -130,7 +126,7 @@ def report(run: dict, peak: float) -> dict:
 
 
 def main(argv=None) -> None:
-  p = argparse.ArgumentParser(prog="python -m ilvm_jax.bench train_step")
+  p = cli.ArgumentParser(description=__doc__.splitlines()[0])
   p.add_argument("--config", default="default",
                  help="configs/NAME.py or a path ending in .py (default: default)")
   p.add_argument("--compare", default="",
