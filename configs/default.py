@@ -31,8 +31,12 @@ def get_config() -> ml_collections.ConfigDict:
                                # demand and fleet; v1: every network draws its family, geometry,
                                # lanes, speeds, junctions, lights, demand, fleet and drivers
                                # (data/sumo/variation.py; configs/many_networks.py)
-  d.networks_per_worker = 1    # networks a generation worker process simulates before it is
-                               # replaced (0: never; saves start-ups; no effect on the files)
+  d.networks_per_worker = 0    # networks a generation worker simulates before it is replaced;
+                               # 0: never (no effect on the files). A replacement is started by
+                               # the pool's handler thread, so PR_SET_PDEATHSIG kills it when
+                               # that thread ends at terminate(); one killed while it waits for
+                               # a task holds the queue's lock and the generator never returns
+                               # (3 networks, 2 workers, 1 per worker: 1 hang in 2 runs)
   d.max_actors = 64            # padding budget N (more actors than this is an error)
   d.min_points = 1             # visible actor: >= this many LiDAR returns at t (Actors.visible)
   d.num_past = 10              # 1 s at 0.1 s

@@ -29,7 +29,6 @@ def get_config() -> ml_collections.ConfigDict:
   d.val_fraction = 0.1                     # 15 networks
   d.test_fraction = 0.1                    # 15 networks
   d.split_strata = ("disp5_class", "moving_fraction")
-  d.networks_per_worker = 0                # workers live for the whole run
   d.sim.warmup_s = 30.0
   d.sim.duration_s = 40.0
   d.sim.scene_stride_s = 1.0

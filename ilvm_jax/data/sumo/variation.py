@@ -33,7 +33,10 @@ dict of parameters (`draw_network_params`; every scene's meta holds it as
                        the multi-lane edges a bus-only rightmost lane
   density_vph_km       randomTrips `--insertion-density` (vehicles / h / km of lane),
                        U(300, 900) x the junction scheme's factor (JUNCTION_DEMAND);
-                       fringe_factor U(1, 10); min_trip_m U(100, 250)
+                       fringe_factor U(1, 10); min_trip_m U(100, 250); trips depart
+                       at random positions of their first edge, the first 5 s insert 60 s
+                       of demand (a pre-fill, `insertion_densities`), a departure blocked
+                       for 10 s is dropped (`SIM_OPTIONS`)
   fleet_probs          the 6 vTypes of `traffic.FLEET`: truck U(0, 0.15), bus U(0, 0.12),
                        van U(0.04, 0.2), the rest cars split small / medium / large by a
                        Dirichlet(3, 3, 2)
