@@ -19,6 +19,7 @@ import resource
 import shutil
 import tempfile
 import time
+
 from ilvm_jax import cli
 
 

@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ilvm_jax.bench.common import (MATMUL_PRIMITIVES, _sub_jaxprs, cost_flops,
 from ilvm_jax import cli
+from ilvm_jax.bench.common import (MATMUL_PRIMITIVES, _sub_jaxprs, cost_flops,
                                    eqn_matmul_flops, matmul_peak_gflops)
 
 def _key(eqn):
