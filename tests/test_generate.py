@@ -137,3 +137,40 @@ def test_windows_with_collisions_are_dropped(tiny_config):
   for w in dirty:
     assert not (w.t_index - d.num_past + 1 <= clean[0].t_index <= w.t_index + horizon)
   assert len(dirty) < len(clean)
+
+
+def test_a_dead_worker_restarts_the_pool_and_the_files_are_unchanged(tiny_dataset, tiny_config,
+                                                                      tmp_path, monkeypatch,
+                                                                      capsys):
+  """A worker that dies (BrokenProcessPool) restarts the pool with one warning; the finished
+  files equal the uninterrupted dataset's; a pool that keeps dying is one clear error."""
+  import concurrent.futures.process
+  d = tiny_config.data.copy_and_resolve_references()
+  per = d.scenes_per_network
+  real = generate._run_pool
+  calls = []
+
+  def dies_once(tasks, workers, data_config, bar):
+    calls.append(len(tasks))
+    if len(calls) == 1:
+      generate.generate_network_scenes(tasks[0])       # one network finished, then a death
+      raise concurrent.futures.process.BrokenProcessPool("a worker died")
+    return real(tasks, workers, data_config, bar)
+
+  monkeypatch.setattr(generate, "_run_pool", dies_once)
+  out = str(tmp_path / "restarted")
+  generate.generate_dataset(out, 2 * per, d, workers=2, progress=False)
+  assert len(calls) == 2
+  assert "a generation worker died; restarting the pool" in capsys.readouterr().err
+  names = sorted(f for f in os.listdir(out) if f.endswith(".npz"))
+  assert len(names) == 2 * per
+  for f in names:
+    with open(os.path.join(out, f), "rb") as a, open(os.path.join(tiny_dataset, f), "rb") as b:
+      assert a.read() == b.read(), f
+
+  def always_dies(tasks, workers, data_config, bar):
+    raise concurrent.futures.process.BrokenProcessPool("a worker died")
+
+  monkeypatch.setattr(generate, "_run_pool", always_dies)
+  with pytest.raises(RuntimeError, match="died 3 times"):
+    generate.generate_dataset(str(tmp_path / "dead"), per, d, workers=2, progress=False)

@@ -26,6 +26,8 @@ writes next to its successor. Bad input ends the command line with one line
 """
 from __future__ import annotations
 
+import concurrent.futures
+import concurrent.futures.process
 import json
 import multiprocessing
 import os
@@ -235,13 +237,39 @@ def _generate_locked(out_dir: str, num_scenes: int, data_config, workers: int,
       generate_network_scenes(task)
       bar.update(1)
   else:
-    ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(workers, maxtasksperchild=int(data_config.get("networks_per_worker", 1)) or None,
-                  initializer=_die_with_parent,
-                  initargs=(os.getpid(),)) as pool:
-      for _ in pool.imap_unordered(generate_network_scenes, tasks):
-        bar.update(1)
+    for attempt in range(POOL_ATTEMPTS):
+      try:
+        _run_pool(tasks, workers, data_config, bar)
+        break
+      except concurrent.futures.process.BrokenProcessPool as err:
+        if attempt + 1 == POOL_ATTEMPTS:
+          raise RuntimeError(f"generation workers died {POOL_ATTEMPTS} times; the networks "
+                             f"written so far are kept in {out_dir}") from err
+        from ilvm_jax import cli
+        cli.warn("a generation worker died; restarting the pool (finished networks are "
+                 "kept)", out_dir)
+        bar.reset(total=num_nets)
   bar.close()
+
+
+# A pool whose worker died is restarted this many times in all (networks already written
+# are skipped, so a restart changes no file).
+POOL_ATTEMPTS = 3
+
+
+def _run_pool(tasks, workers: int, data_config, bar) -> None:
+  """Runs the tasks on a spawn process pool. concurrent.futures reports a worker that died
+  (BrokenProcessPool) where multiprocessing.Pool waits for its lost task forever (seen here
+  as an intermittent hang with 2 workers)."""
+  ctx = multiprocessing.get_context("spawn")
+  per_worker = int(data_config.get("networks_per_worker", 0)) or None
+  with concurrent.futures.ProcessPoolExecutor(
+      workers, mp_context=ctx, initializer=_die_with_parent, initargs=(os.getpid(),),
+      max_tasks_per_child=per_worker) as pool:
+    futures = [pool.submit(generate_network_scenes, t) for t in tasks]
+    for f in concurrent.futures.as_completed(futures):
+      f.result()
+      bar.update(1)
 
 
 def ensure_dataset(data_config) -> str:
