@@ -70,12 +70,16 @@ def feature_grid(grid: BevGrid) -> BevGrid:
   return grid.downsampled(FEATURE_STRIDE)
 
 
+def _check_grid_factor(key: str, value) -> int:
+  """`value` of config key `key` as an int; raises ValueError naming the key unless 1, 2 or 4."""
+  if value not in (1, 2, FEATURE_STRIDE) or isinstance(value, bool):
+    raise ValueError(f"config key '{key}': {value!r}, want 1, 2 or {FEATURE_STRIDE}")
+  return int(value)
+
+
 def check_det_stride(det_stride) -> int:
-  """`config.model.det_stride` as an int; raises ValueError naming the key unless 1, 2 or 4."""
-  if det_stride not in (1, 2, FEATURE_STRIDE) or isinstance(det_stride, bool):
-    raise ValueError(f"config key 'model.det_stride': {det_stride!r}, want 1, 2 or "
-                     f"{FEATURE_STRIDE}")
-  return int(det_stride)
+  """`config.model.det_stride` as an int (1, 2 or 4)."""
+  return _check_grid_factor("model.det_stride", det_stride)
 
 
 def detection_grid(grid: BevGrid, det_stride: int) -> BevGrid:
@@ -218,10 +222,8 @@ class Stream(nn.Module):
 
 
 def check_input_patch(patch) -> int:
-  """`config.model.input_patch` as an int; raises ValueError naming the key unless 1, 2 or 4."""
-  if patch not in (1, 2, FEATURE_STRIDE) or isinstance(patch, bool):
-    raise ValueError(f"config key 'model.input_patch': {patch!r}, want 1, 2 or {FEATURE_STRIDE}")
-  return int(patch)
+  """`config.model.input_patch` as an int (1, 2 or 4)."""
+  return _check_grid_factor("model.input_patch", patch)
 
 
 def cum_factor(cum_stride: int) -> float:
