@@ -184,15 +184,31 @@ def test_box_iou_hand_values_and_broadcast():
 # --------------------------------------------------------------------------- headings, SCR
 
 
-def test_future_headings_finite_differences_and_hold():
-  xy0 = np.array([[0.0, 0.0], [5.0, 5.0]])
-  yaw0 = np.array([0.3, -1.0])
-  traj = np.zeros((1, 2, 4, 2))
-  traj[0, 0] = [[0, 1], [0, 2], [0, 2.01], [-1, 2.01]]  # north, north, (hold), west
-  traj[0, 1] = 5.0  # parked: keeps its detected heading
+def test_future_headings_follow_the_path_within_the_turning_radius():
+  r = collision.MIN_TURN_RADIUS_M
+  xy0 = np.array([[0.0, 0.0], [5.0, 5.0], [0.0, 10.0], [20.0, 0.0]])
+  yaw0 = np.array([math.pi / 2, -1.0, 0.0, math.pi / 2])
+  traj = np.zeros((1, 4, 4, 2))
+  traj[0, 0] = [[0, 1], [0, 2], [0, 2.0001], [0, 4]]            # north, a 0.1 mm step, north
+  traj[0, 1] = [[5.1, 5.0], [5.0, 5.15], [5.1, 5.1], [5.0, 5.0]]  # parked, jittering
+  traj[0, 2] = [[-1, 10], [-2, 10], [-3, 10], [-4, 10]]           # reversing along -x
+  ang = np.arange(1, 5) * 0.2                                     # a bend of radius 10 m
+  traj[0, 3] = np.stack([10 + 10 * np.cos(ang), 10 * np.sin(ang)], -1)
   h = collision.future_headings(traj, xy0, yaw0)
-  np.testing.assert_allclose(h[0, 0], [math.pi / 2, math.pi / 2, math.pi / 2, math.pi], atol=1e-9)
-  np.testing.assert_allclose(h[0, 1], [-1.0] * 4, atol=1e-9)
+  np.testing.assert_allclose(h[0, 0], [math.pi / 2] * 4, atol=1e-9)
+  steps = np.linalg.norm(np.diff(np.concatenate([xy0[1:2], traj[0, 1]]), axis=0), axis=-1)
+  assert np.all(np.abs(h[0, 1] + 1.0) <= np.cumsum(steps) / r + 1e-9)   # bounded turning
+  assert np.abs(h[0, 1] + 1.0).max() < 0.1
+  np.testing.assert_allclose(h[0, 2], [0.0] * 4, atol=1e-9)               # no spin round
+  chords = np.diff(np.concatenate([xy0[3:4], traj[0, 3]]), axis=0)
+  np.testing.assert_allclose(h[0, 3], np.arctan2(chords[:, 1], chords[:, 0]), atol=1e-9)
+  # A 1 m sideways step turns the heading by 1 m / r only; the exact rule follows it.
+  side = collision.future_headings(np.array([[[[1.0, 0.0]]]]), np.zeros((1, 2)),
+                                   np.array([math.pi / 2]))
+  np.testing.assert_allclose(side[0, 0], [math.pi / 2 - 1.0 / r], atol=1e-9)
+  exact = collision.future_headings(np.array([[[[1.0, 0.0]]]]), np.zeros((1, 2)),
+                                    np.array([math.pi / 2]), min_turn_radius_m=0.0)
+  np.testing.assert_allclose(exact[0, 0], [0.0], atol=1e-9)
   hj = jax.jit(collision.future_headings)(jnp.asarray(traj, jnp.float32), xy0, yaw0)
   np.testing.assert_allclose(np.asarray(hj), h, atol=1e-5)
 

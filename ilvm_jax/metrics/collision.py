@@ -15,8 +15,8 @@ eps_IOU) the box of another actor of the *same* scene sample at any of the first
 The paper's formula sums over j > i only, which would count a colliding pair for the lower
 index only; the text ("percentage of trajectory samples that collide with any other
 trajectory") counts both actors of the pair, and so do we (symmetric, j != i).
-Box sizes are those of the detections (constant over the future); future headings come from
-finite differences of the waypoints (:func:`future_headings`).
+Box sizes are those of the detections (constant over the future); future headings follow the
+waypoints within a car's turning radius (:func:`future_headings`).
 """
 from __future__ import annotations
 
@@ -157,40 +157,47 @@ def boxes_overlap(boxes_a, boxes_b, eps: float = 1e-9):
 # --------------------------------------------------------------------------- headings
 
 
-def future_headings(traj, xy0, yaw0, min_move_m: float = 0.05):
-  """Headings of future waypoints by backward finite differences.
+MIN_TURN_RADIUS_M = 5.0  # a passenger car's tightest turn, at the box centre
 
-  heading_t = atan2 of (waypoint_t - waypoint_{t-1}), with waypoint_{-1} the current
-  position `xy0`; where an actor moves less than `min_move_m` in a step the previous heading
-  is kept (the current heading `yaw0` before any motion), so that parked actors keep their
-  detected heading instead of a noisy one.
+
+def future_headings(traj, xy0, yaw0, min_turn_radius_m: float = MIN_TURN_RADIUS_M):
+  """Headings of future waypoints that a car could have driven: kinematically bounded.
+
+  Each step d_t = waypoint_t - waypoint_{t-1} (waypoint_{-1} = the current centre `xy0`)
+  turns the heading toward its direction (toward -d_t when d_t points backwards: a reversing
+  car does not spin round), by at most |d_t| / `min_turn_radius_m` rad, as a vehicle cannot
+  turn tighter than its minimum radius. So a parked car whose forecast jitters by centimetres
+  keeps its detected heading, while a forecast that drives through a bend follows it.
+  Plain finite differences (the earlier rule, up to a 5 cm hold) let a 0.2 m sideways
+  jitter rotate a 5 m box by 90 degrees into its queued neighbours (docs/results.md,
+  "Why the samples collide").
 
   Args:
     traj: (..., N, T, 2) waypoints in the ego frame, metres (e.g. (S, N, T, 2) samples).
     xy0: (N, 2) current centres, metres (broadcast against traj[..., 0, :]).
     yaw0: (N,) current headings, rad.
-    min_move_m: step length below which the heading is held.
+    min_turn_radius_m: the bound on turning; <= 0 follows every step's direction exactly
+      (steps shorter than 1 mm keep the heading).
   Returns:
     (..., N, T) headings, rad (numpy or jax.numpy like `traj`).
   """
   xp = geometry._xp(traj)
   traj = xp.asarray(traj)
-  xy0 = xp.asarray(xy0, traj.dtype)
-  yaw0 = xp.asarray(yaw0, traj.dtype)
-  prev = xp.concatenate([xp.broadcast_to(xy0[..., None, :], traj[..., :1, :].shape),
-                         traj[..., :-1, :]], -2)
-  d = traj - prev
-  moving = xp.sum(d * d, -1) >= min_move_m ** 2  # (..., N, T)
-  raw = xp.arctan2(d[..., 1], d[..., 0])
-  num_steps = traj.shape[-2]
-  idx = xp.where(moving, xp.arange(num_steps), -1)
-  if xp is np:
-    last = np.maximum.accumulate(idx, axis=-1)
-  else:
-    import jax
-    last = jax.lax.cummax(idx, axis=idx.ndim - 1)
-  held = xp.take_along_axis(raw, xp.maximum(last, 0), axis=-1)
-  return xp.where(last >= 0, held, xp.broadcast_to(yaw0[..., None], raw.shape))
+  prev = xp.broadcast_to(xp.asarray(xy0, traj.dtype), traj[..., 0, :].shape)
+  h = xp.broadcast_to(xp.asarray(yaw0, traj.dtype), traj.shape[:-2])
+  out = []
+  for t in range(traj.shape[-2]):
+    d = traj[..., t, :] - prev
+    ds = xp.sqrt(xp.sum(d * d, -1))
+    diff = geometry.wrap_angle(xp.arctan2(d[..., 1], d[..., 0]) - h)
+    diff = xp.where(xp.abs(diff) > np.pi / 2, geometry.wrap_angle(diff + np.pi), diff)
+    if min_turn_radius_m > 0:
+      lim = ds / min_turn_radius_m
+      diff = xp.clip(diff, -lim, lim)
+    h = h + xp.where(ds > 1e-3, diff, 0.0)
+    out.append(h)
+    prev = traj[..., t, :]
+  return geometry.wrap_angle(xp.stack(out, -1))
 
 
 # --------------------------------------------------------------------------- collisions
@@ -278,7 +285,8 @@ def _rate(first, step_valid, num_s, horizon_steps):
 
 
 def scene_collision_rate(traj, xy0, yaw0, length, width, valid, iou_eps: float = 1e-3,
-                         horizon_steps: int | None = None, min_move_m: float = 0.05,
+                         horizon_steps: int | None = None,
+                         min_turn_radius_m: float = MIN_TURN_RADIUS_M,
                          exact: str = "shapely"):
   """SCR_T of one scene's forecast samples.
 
@@ -291,7 +299,7 @@ def scene_collision_rate(traj, xy0, yaw0, length, width, valid, iou_eps: float =
     iou_eps: collision when IoU > iou_eps (config eval.collision_iou).
     horizon_steps: T of SCR_T: only the first `horizon_steps` waypoints; None = all
       (SCR_5s with 10 waypoints at 0.5 s).
-    min_move_m: see :func:`future_headings`.
+    min_turn_radius_m: see :func:`future_headings`.
     exact: last-stage IoU, see :func:`first_collision_step`.
   Returns:
     dict(scr: fraction of valid actor samples that collide, num_colliding,
@@ -305,7 +313,7 @@ def scene_collision_rate(traj, xy0, yaw0, length, width, valid, iou_eps: float =
     raise ValueError(f"scene_collision_rate: valid has shape {np.shape(valid)}, expected "
                      f"({num_n},) or ({num_n}, {num_t})")
   yaw = future_headings(traj, np.asarray(xy0, np.float64), np.asarray(yaw0, np.float64),
-                        min_move_m)
+                        min_turn_radius_m)
   first = first_collision_step(traj, yaw, length, width,
                                np.broadcast_to(step_valid, (num_s, num_n, num_t)), iou_eps,
                                exact)
@@ -313,7 +321,7 @@ def scene_collision_rate(traj, xy0, yaw0, length, width, valid, iou_eps: float =
 
 
 def collision_rate_by_horizon(traj, xy0, yaw0, length, width, valid, iou_eps: float = 1e-3,
-                              min_move_m: float = 0.05):
+                              min_turn_radius_m: float = MIN_TURN_RADIUS_M):
   """SCR_T for every horizon T = 1..num_steps at the cost of one evaluation.
 
   Returns:
@@ -323,7 +331,7 @@ def collision_rate_by_horizon(traj, xy0, yaw0, length, width, valid, iou_eps: fl
   num_s, num_n, num_t, _ = traj.shape
   step_valid = _actor_step_valid(valid, num_t)
   yaw = future_headings(traj, np.asarray(xy0, np.float64), np.asarray(yaw0, np.float64),
-                        min_move_m)
+                        min_turn_radius_m)
   first = first_collision_step(traj, yaw, length, width,
                                np.broadcast_to(step_valid, (num_s, num_n, num_t)), iou_eps)
   rows = [_rate(first, step_valid, num_s, k) for k in range(1, num_t + 1)]

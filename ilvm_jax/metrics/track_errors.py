@@ -19,11 +19,11 @@ from ilvm_jax.metrics import collision
 from ilvm_jax.metrics.displacement import _safe_div, _step_valid, l2_errors
 
 
-def ground_truth_headings(gt, xy0, yaw0, min_move_m: float = 0.05):
-  """(N, T, 2) future, (N, 2) current centre, (N,) yaw -> (N, T) headings, rad, by finite
-  differences (as :func:`ilvm_jax.metrics.collision.future_headings`). Prefer the labelled
+def ground_truth_headings(gt, xy0, yaw0):
+  """(N, T, 2) future, (N, 2) current centre, (N,) yaw -> (N, T) headings, rad, from the
+  waypoints (:func:`ilvm_jax.metrics.collision.future_headings`). Prefer the labelled
   future yaw when the data has it."""
-  return collision.future_headings(jnp.asarray(gt), xy0, yaw0, min_move_m)
+  return collision.future_headings(jnp.asarray(gt), xy0, yaw0)
 
 
 def along_cross_errors(pred, gt, gt_heading):
