@@ -92,17 +92,23 @@ def calibrate_threshold(model, params, config, progress: bool = True) -> dict:
     raise ValidationError(f"recall-point calibration on split {split!r} of data.data_dir "
                           f"(config key 'eval.calibration_split'; or set "
                           f"'eval.score_threshold' >= 0): {err}") from None
+  return dict(threshold_at_recall(records, float(e.recall_point)),
+              calibration_scenes=len(records), calibration_split=split)
+
+
+def threshold_at_recall(records, recall_point: float) -> dict:
+  """The score threshold of the recall operating point (IoU `MATCH_IOU`) of detection
+  records: dict(score_threshold, recall_point_achieved, recall_point_precision)."""
   res = detection_ap(records, MATCH_IOU)
   if res["num_gt"] == 0:
     thr, achieved, precision = 0.0, 0.0, 0.0
   else:
     thr, achieved = metrics.score_threshold_at_recall(res["scores"], res["is_tp"],
-                                                      res["num_gt"], float(e.recall_point))
+                                                      res["num_gt"], recall_point)
     precision, _ = detection.precision_recall_at(res["scores"], res["is_tp"], res["num_gt"],
                                                  thr)
   return dict(score_threshold=float(thr), recall_point_achieved=float(achieved),
-              recall_point_precision=float(precision), calibration_scenes=len(records),
-              calibration_split=split)
+              recall_point_precision=float(precision))
 
 
 def detection_ap(records, iou):

@@ -380,59 +380,35 @@ def format_table(result: dict) -> str:
   return "\n".join(lines)
 
 
-def evaluate(config, workdir: str, progress: bool = True) -> dict:
-  """Evaluates the latest checkpoint of `workdir` (see module docstring).
+def forecast_scenes(model, variables, config, ds, score_threshold, base_key, *,
+                    progress: bool = False, figure_paths=None) -> dict:
+  """Detect, match, pool and sample every scene of `ds` (the loop of `evaluate`).
 
-  Writes WORKDIR/eval/metrics.json and the figures (WORKDIR/eval/*.png), prints the table.
+  Args:
+    ds: a batch-1 `SceneDataset`. score_threshold: the detection threshold (unused with
+      eval.use_gt_boxes, which forecasts the visible ground-truth boxes instead).
+    base_key: scene i samples with fold_in(base_key, i) (eval.num_samples samples).
+    figure_paths: the scene paths, to keep the first eval.num_figures scenes for figures
+      (None: no figures).
   Returns:
-    The metrics.json dict.
-  Raises:
-    FileNotFoundError (no checkpoint), ValidationError (no scenes), CheckpointMismatchError.
+    dict(det_records, det_points (the return counts of each scene's actors), per_scene
+    (`scene_rows` of each scene), figures (figure scene dicts), counts (num_tp, num_fp,
+    num_fn, num_ignored, num_ignored_gt)).
   """
   from tqdm import tqdm
-
-  from ilvm_jax import train_lib, viz
-  from ilvm_jax.data import loader
-  from ilvm_jax.model.ilvm import build_model
-
-  validate_eval_config(config)
-  train_lib.setup_compilation_cache(config.train.get("compilation_cache_dir", ""))
-  train_lib.setup_prng(config.train)
   e = config.eval
-  if not os.path.isdir(checkpoint_dir(workdir)):
-    raise FileNotFoundError(f"no checkpoint under {checkpoint_dir(workdir)} (train first: "
-                            f"python train.py --workdir {workdir})")
-  data_dir, paths = eval_paths(config)
-  ds = loader.SceneDataset(paths, config.data, 1, int(config.seed), shuffle=False)
-  model = build_model(config)
-  first = ds.scene(0)
-  params, step = restore_params(model, config, workdir, _batch1(first))
-  variables = {"params": params}
-
   use_gt = bool(e.get("use_gt_boxes", False))
-  if use_gt:
-    calib = dict(score_threshold=None, recall_point_achieved=None,
-                 recall_point_precision=None, calibration_scenes=0, calibration_split=None)
-  elif float(e.get("score_threshold", -1.0)) >= 0:
-    calib = dict(score_threshold=float(e.score_threshold), recall_point_achieved=None,
-                 recall_point_precision=None, calibration_scenes=0, calibration_split=None)
-  else:
-    calib = calibrate_threshold(model, variables, config, progress)
-  thr = calib["score_threshold"]
-  if thr is not None and not math.isfinite(thr):  # no detection at all in calibration
-    calib["score_threshold"] = None
-
+  thr = score_threshold
   num_s = int(e.num_samples)
   chunk = int(config.model.sample_chunk)
   fan_s = int(e.get("fan_samples", 50))
-  num_fig = int(e.get("num_figures", 3))
-  base_key = jax.random.PRNGKey(int(config.seed) + 2)
+  num_fig = int(e.get("num_figures", 3)) if figure_paths is not None else 0
   min_points = int(config.data.min_points)
   det_records, det_points, per_scene, fig_scenes = [], [], [], []
   num_tp = num_fp = num_fn = num_ignored = num_ignored_gt = 0
   for i in tqdm(range(len(ds)), desc=f"evaluate ({e.split}, S={num_s})", unit="scene",
                 disable=not progress, file=sys.stderr, dynamic_ncols=True):
-    scene = first if i == 0 else ds.scene(i)
+    scene = ds.scene(i)
     a = scene.actors
     gt_boxes, gt_valid, gt_ignore = gt_record(a, min_points)
     visible = gt_valid & ~gt_ignore
@@ -471,7 +447,7 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
         fan = np.asarray(inference.sample_ego_trajectories(
             model, variables, x, xy[None], yaw[None], valid[None],
             jax.random.fold_in(key, 1), fan_s, chunk))[:, 0]
-      fig_scenes.append(dict(path=paths[i], lidar=np.asarray(scene.lidar),
+      fig_scenes.append(dict(path=figure_paths[i], lidar=np.asarray(scene.lidar),
                              map=np.asarray(scene.map), boxes=boxes, valid=valid, tp=tp,
                              ignored=ignored,
                              gt_boxes=gt_boxes, gt_valid=gt_valid,
@@ -479,6 +455,95 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
                              gt_future_valid=np.asarray(a.future_valid), fan=fan,
                              pair=most_distinct_pair(fan, valid)))
 
+  counts = dict(num_tp=num_tp, num_fp=num_fp, num_fn=num_fn, num_ignored=num_ignored,
+                num_ignored_gt=num_ignored_gt)
+  return dict(det_records=det_records, det_points=det_points, per_scene=per_scene,
+              figures=fig_scenes, counts=counts)
+
+
+def validation_summary(model, params, config, data_dir: str, max_scenes: int) -> dict:
+  """What training logs at validation: detection AP and, at the recall point calibrated
+  on the same scenes, the ILVM and constant-velocity minSFDE and SCR_5s (S =
+  eval.num_samples) of the first `max_scenes` (-1: all) val scenes; {} without val scenes.
+
+  Keys: det_ap_iou05, det_ap_iou07, det_max_recall_iou05, score_threshold,
+  recall_point_achieved, min_sfde, mean_sfde, scr_5s, cv_min_sfde, cv_scr_5s.
+  """
+  from ilvm_jax import eval_detection
+  from ilvm_jax.data import loader
+  variables = {"params": params}
+  try:
+    records = eval_detection.detection_records(model, variables, config, data_dir, "val",
+                                               max_scenes=max_scenes, progress=False)
+  except ValidationError:
+    return {}
+  out = eval_detection.detection_summary(records)
+  calib = eval_detection.threshold_at_recall(records, float(config.eval.recall_point))
+  out.update(score_threshold=calib["score_threshold"],
+             recall_point_achieved=calib["recall_point_achieved"])
+  paths = loader.scenes_for_split(data_dir, "val", config.data)
+  if max_scenes >= 0:
+    paths = paths[:max_scenes]
+  ds = loader.SceneDataset(paths, config.data, 1, int(config.seed), shuffle=False)
+  run = forecast_scenes(model, variables, config, ds, calib["score_threshold"],
+                        jax.random.PRNGKey(int(config.seed) + 2))
+  rows = reduce_rows(run["per_scene"], config)
+  for prefix, name in (("", "ilvm"), ("cv_", "constant_velocity")):
+    for k in ("min_sfde", "mean_sfde", "scr_5s") if name == "ilvm" else ("min_sfde", "scr_5s"):
+      v = rows[name].get(k)
+      if v is not None:
+        out[prefix + k] = float(v)
+  return out
+
+
+def evaluate(config, workdir: str, progress: bool = True) -> dict:
+  """Evaluates the latest checkpoint of `workdir` (see module docstring).
+
+  Writes WORKDIR/eval/metrics.json and the figures (WORKDIR/eval/*.png), prints the table.
+  Returns:
+    The metrics.json dict.
+  Raises:
+    FileNotFoundError (no checkpoint), ValidationError (no scenes), CheckpointMismatchError.
+  """
+  from ilvm_jax import train_lib, viz
+  from ilvm_jax.data import loader
+  from ilvm_jax.model.ilvm import build_model
+
+  validate_eval_config(config)
+  train_lib.setup_compilation_cache(config.train.get("compilation_cache_dir", ""))
+  train_lib.setup_prng(config.train)
+  e = config.eval
+  if not os.path.isdir(checkpoint_dir(workdir)):
+    raise FileNotFoundError(f"no checkpoint under {checkpoint_dir(workdir)} (train first: "
+                            f"python train.py --workdir {workdir})")
+  data_dir, paths = eval_paths(config)
+  ds = loader.SceneDataset(paths, config.data, 1, int(config.seed), shuffle=False)
+  model = build_model(config)
+  first = ds.scene(0)
+  params, step = restore_params(model, config, workdir, _batch1(first))
+  variables = {"params": params}
+
+  use_gt = bool(e.get("use_gt_boxes", False))
+  if use_gt:
+    calib = dict(score_threshold=None, recall_point_achieved=None,
+                 recall_point_precision=None, calibration_scenes=0, calibration_split=None)
+  elif float(e.get("score_threshold", -1.0)) >= 0:
+    calib = dict(score_threshold=float(e.score_threshold), recall_point_achieved=None,
+                 recall_point_precision=None, calibration_scenes=0, calibration_split=None)
+  else:
+    calib = calibrate_threshold(model, variables, config, progress)
+  thr = calib["score_threshold"]
+  if thr is not None and not math.isfinite(thr):  # no detection at all in calibration
+    calib["score_threshold"] = None
+
+  run = forecast_scenes(model, variables, config, ds, thr,
+                        jax.random.PRNGKey(int(config.seed) + 2), progress=progress,
+                        figure_paths=paths)
+  det_records, det_points, per_scene = run["det_records"], run["det_points"], run["per_scene"]
+  fig_scenes, c = run["figures"], run["counts"]
+  num_tp, num_fp, num_fn = c["num_tp"], c["num_fp"], c["num_fn"]
+  num_ignored, num_ignored_gt = c["num_ignored"], c["num_ignored_gt"]
+  num_s = int(e.num_samples)
   ap05 = detection_ap(det_records, 0.5)
   ap07 = detection_ap(det_records, 0.7)
   bands = band_aps(det_records, det_points)
@@ -490,7 +555,7 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
       mode="gt_boxes" if use_gt else "detections", checkpoint_step=step, data_dir=data_dir,
       split=e.split, num_scenes=len(paths), num_samples=num_s, num_tp_actors=num_tp,
       num_fp=num_fp, num_fn=num_fn, num_ignored=num_ignored, num_gt=int(ap05["num_gt"]),
-      num_ignored_gt=num_ignored_gt, min_points=min_points,
+      num_ignored_gt=num_ignored_gt, min_points=int(config.data.min_points),
       det_ap_iou05=float(ap05["ap"]), det_ap_iou07=float(ap07["ap"]),
       det_num_ignored_iou05=int(ap05["num_ignored"]),
       det_num_ignored_iou07=int(ap07["num_ignored"]),

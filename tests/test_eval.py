@@ -216,6 +216,22 @@ def test_evaluate_gt_boxes_one_and_many_samples(setup):
       m1["rows"]["constant_velocity"]["min_sade"])  # deterministic, independent of S
 
 
+def test_validation_summary_equals_evaluate_on_the_same_scenes(setup):
+  """What training logs at validation is evaluate()'s numbers on the same val scenes."""
+  config, workdir, model, params, _ = setup
+  c = make_config(config, config.data.data_dir, use_gt_boxes=True, num_samples=3,
+                  split="val", max_scenes=2)
+  m = eval_lib.evaluate(c, workdir, progress=False)
+  v = eval_lib.validation_summary(model, params["params"], c, c.data.data_dir, 2)
+  assert m["num_tp_actors"] > 0
+  for key in ("min_sfde", "mean_sfde", "scr_5s", "det_ap_iou05", "det_ap_iou07"):
+    assert v[key] == pytest.approx(m[key], rel=1e-6, abs=1e-9), key
+  cv = m["rows"]["constant_velocity"]
+  assert v["cv_min_sfde"] == pytest.approx(cv["min_sfde"], rel=1e-6)
+  assert v["cv_scr_5s"] == pytest.approx(cv["scr_5s"], rel=1e-6, abs=1e-9)
+  assert 0.0 <= v["recall_point_achieved"] <= 1.0
+
+
 def test_missing_checkpoint(setup, tmp_path):
   config = setup[0]
   with pytest.raises(FileNotFoundError, match=str(tmp_path / "nothing" / "checkpoints")):
