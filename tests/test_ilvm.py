@@ -460,3 +460,42 @@ def test_invisible_actors_are_not_forecasting_nodes():
   m = want[..., None, None]
   np.testing.assert_allclose(np.where(m, out["traj"], 0), np.where(m, ref["traj"], 0),
                              atol=1e-5)
+
+
+def test_decoder_velocity_base_decodes_residuals_on_the_velocity_estimate():
+  """model.decoder_velocity_base: x carries the (stop-gradient) velocity estimate in its last
+  two channels; with the SIM's output layer zeroed the decoded path is exactly v (k + 1) dt;
+  padded actors stay 0; without a velocity estimate the key is refused by name."""
+  cfg = _config()
+  cfg.model.decoder_velocity_base = True
+  model = ilvm.build_model(cfg)
+  variables = jax.jit(model.init)({"params": jax.random.PRNGKey(0),
+                                   "latent": jax.random.PRNGKey(1)}, SCENE)
+  lidar, map_ = jnp.asarray(SCENE.lidar), jnp.asarray(SCENE.map)
+  feats, _ = model.apply(variables, lidar, map_, method=ilvm.ILVM.perceive)
+  xy, yaw = jnp.asarray(SCENE.actors.xy_m), jnp.asarray(SCENE.actors.yaw_rad)
+  x, v = model.apply(variables, feats, xy, yaw, VALID, True, method=ilvm.ILVM.pool)
+  assert x.shape[-1] == cfg.model.actor_feature_dim + 2
+  np.testing.assert_allclose(np.asarray(x[..., -2:]) * latent.VELOCITY_BASE_SCALE_MPS,
+                             np.asarray(v), rtol=1e-6, atol=1e-6)
+  params = jax.tree.map(lambda a: a, variables["params"])
+  sim = params["decoder"]["sim"]
+  last = max(k for k in sim if k.startswith("out_"))
+  sim[last] = jax.tree.map(jnp.zeros_like, sim[last])
+  z = jnp.ones(x.shape[:-1] + (cfg.model.latent_dim,))
+  traj = model.apply({"params": params}, x, z, xy, yaw, VALID, method=ilvm.ILVM.decode)
+  t = cfg.data.future_dt_s * np.arange(1, T + 1)
+  want = np.asarray(v)[..., None, :] * t[:, None]
+  np.testing.assert_allclose(np.asarray(traj), np.where(VALID[..., None, None], want, 0.0),
+                             rtol=1e-5, atol=1e-5)
+  (_, out), grads = jax.jit(jax.value_and_grad(
+      lambda p: (lambda o: (jnp.sum(jnp.where(o["target_valid"][..., None],
+                                              (o["traj"] - o["target"]) ** 2, 0.0)), o))(
+          model.apply(p, SCENE, rngs={"latent": jax.random.PRNGKey(5)})), has_aux=True))(
+      variables)
+  assert _finite(grads)
+  cfg.model.motion_roi_size = 0
+  cfg.model.local_roi_size = 0
+  with pytest.raises(ValueError, match="model.decoder_velocity_base"):
+    ilvm.build_model(cfg).init({"params": jax.random.PRNGKey(0),
+                                "latent": jax.random.PRNGKey(1)}, SCENE)
