@@ -216,6 +216,29 @@ def _load_config_files(argv) -> None:
             f"flag {given[-1]}" if given else f"flag --{name}")
 
 
+def load_config(spec: str, flag: str = "--config"):
+  """The ConfigDict of a config file: `configs/<spec>.py` for a bare name, else the file at
+  `spec`; 'FILE:ARG' calls get_config(ARG) (as ml_collections' config_flags do).
+
+  Raises:
+    FileNotFoundError naming the file and the flag when there is no such file.
+  """
+  import importlib.util
+  path, arg = spec, None
+  if ":" in os.path.basename(spec):
+    path, arg = spec.rsplit(":", 1)
+  if not path.endswith(".py"):
+    path = os.path.join("configs", f"{path}.py")
+  if not os.path.isfile(path):
+    raise FileNotFoundError(errno.ENOENT, f"no such config file ({flag}: a config name of "
+                            "configs/ run from the repository root, or a path ending in .py)",
+                            path)
+  mod_spec = importlib.util.spec_from_file_location(f"ilvm_config_{abs(hash(path))}", path)
+  mod = importlib.util.module_from_spec(mod_spec)
+  mod_spec.loader.exec_module(mod)
+  return mod.get_config() if arg is None else mod.get_config(arg)
+
+
 def absl_main(main, prog_name: str):
   """`main(argv)` for `app.run`, with the project's errors as one line (see `run`)."""
   def wrapped(argv):

@@ -13,10 +13,7 @@ object.
 """
 from __future__ import annotations
 
-import errno
-import importlib.util
 import json
-import os
 import tempfile
 import time
 
@@ -25,18 +22,6 @@ import numpy as np
 
 from ilvm_jax.bench.common import cost_flops, matmul_peak_gflops, peak_rss_gib
 from ilvm_jax import cli
-
-
-def load_config(name: str):
-  """`configs/<name>.py`'s get_config(), or that of the file at path `name` (ends in .py)."""
-  path = name if name.endswith(".py") else os.path.join("configs", f"{name}.py")
-  if not os.path.isfile(path):
-    raise FileNotFoundError(errno.ENOENT, "no such config file (a config name of configs/ run from the "
-                            "repository root, or a path ending in .py)", path)
-  spec = importlib.util.spec_from_file_location(f"bench_config_{len(name)}", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config()
 
 
 def synthetic_batch(config, seed: int = 0):
@@ -94,7 +79,7 @@ def compile_seconds(step, state, batch) -> tuple[float, float, object]:
 def prepare(name: str):
   """Builds one config's model, state, batch and step; compiles and warms it up."""
   from ilvm_jax import train_lib
-  config = load_config(name)
+  config = cli.load_config(name)
   train_lib.setup_prng(config.train)
   batch = jax.tree.map(jax.numpy.asarray, synthetic_batch(config))
   model = train_lib.build_model(config)

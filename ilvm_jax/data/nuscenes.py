@@ -892,21 +892,6 @@ def convert_dataset(dataroot: str, version: str, out_dir: str, data_config, *,
               seconds=round(seconds, 3))
 
 
-def load_config(spec: str):
-  """The ConfigDict of a configs/*.py file; 'FILE:ARG' calls get_config(ARG) (as
-  ml_collections' config_flags do)."""
-  import importlib.util
-  path, arg = spec, None
-  if ":" in os.path.basename(spec):
-    path, arg = spec.rsplit(":", 1)
-  if not os.path.isfile(path):
-    raise ValidationError(f"{path}: field 'config': no such config file")
-  mod_spec = importlib.util.spec_from_file_location("ilvm_nuscenes_config", path)
-  mod = importlib.util.module_from_spec(mod_spec)
-  mod_spec.loader.exec_module(mod)
-  return mod.get_config() if arg is None else mod.get_config(arg)
-
-
 def main(argv=None) -> int:
   from ilvm_jax import cli
   p = cli.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -927,8 +912,9 @@ def main(argv=None) -> int:
 
 
 def _main(args) -> int:
+  from ilvm_jax import cli
   summary = convert_dataset(args.dataroot, args.version, args.out_dir,
-                            load_config(os.path.abspath(args.config)).data,
+                            cli.load_config(os.path.abspath(args.config)).data,
                             split=args.split, workers=args.workers,
                             label_radius_m=args.label_radius_m)
   summary["keyframes_per_s"] = round(summary["converted"] / max(summary["seconds"], 1e-9), 3)

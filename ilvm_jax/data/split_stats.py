@@ -112,11 +112,5 @@ def load_data_config(config_file: str | None):
   if not config_file:
     from configs import default
     return default.get_config().data
-  import importlib.util
-  import os
-  if not os.path.isfile(config_file):
-    raise FileNotFoundError(2, "no such config file (--config)", config_file)
-  spec = importlib.util.spec_from_file_location("ilvm_config", config_file)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod.get_config().data
+  from ilvm_jax import cli
+  return cli.load_config(config_file).data
