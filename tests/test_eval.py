@@ -232,6 +232,23 @@ def test_validation_summary_equals_evaluate_on_the_same_scenes(setup):
   assert 0.0 <= v["recall_point_achieved"] <= 1.0
 
 
+def test_collision_report_agrees_with_evaluate_in_oracle_mode(setup):
+  """The diagnosis' kinematic-rule SCR of the samples and of constant velocity are
+  evaluate()'s SCR_5s of the ILVM and constant-velocity rows on the same scenes."""
+  from ilvm_jax import collision_report
+  config, workdir, _, _, _ = setup
+  c = make_config(config, config.data.data_dir, use_gt_boxes=True, num_samples=3,
+                  max_scenes=2)
+  m = eval_lib.evaluate(c, workdir, progress=False)
+  r = collision_report.report(c, workdir, "test", 2, num_samples=3)
+  assert r["scenes"] == 2 and r["checkpoint_step"] == 0
+  assert r["scr_5s_percent"]["samples_kinematic"] == pytest.approx(m["scr_5s"], abs=1e-6)
+  assert r["scr_5s_percent"]["cv_kinematic"] == pytest.approx(
+      m["rows"]["constant_velocity"]["scr_5s"], abs=1e-6)
+  assert all(0.0 <= v <= 100.0 for v in r["scr_5s_percent"].values())
+  assert r["mean_forecast_pairs"]["count"] >= 0
+
+
 def test_missing_checkpoint(setup, tmp_path):
   config = setup[0]
   with pytest.raises(FileNotFoundError, match=str(tmp_path / "nothing" / "checkpoints")):

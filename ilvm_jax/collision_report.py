@@ -1,0 +1,178 @@
+"""Why do the forecasts collide? A diagnosis of a checkpoint on the visible ground-truth boxes.
+
+    python -m ilvm_jax.collision_report --config configs/many_networks.py \
+        --workdir runs/many --split val --scenes 60
+
+For the first --scenes scenes of a split, forecasting from the visible ground-truth boxes
+(the oracle mode of evaluate.py, so detection errors play no part), it prints and returns:
+
+* SCR_5s of the S samples, of the prior-mean forecast (z = mu) and of constant velocity
+  (the ground-truth past velocity), with the future headings (a) kinematically bounded
+  (`metrics.collision.future_headings`, what the metrics use), (b) following every step's
+  direction (plain finite differences) and (c) held at the current heading;
+* the colliding pairs of the prior-mean forecast: how many, at which step they first
+  overlap, both / one / neither actor standing (ground-truth 5 s displacement < 1 m), moving
+  the same way (heading difference < 30 deg), their distance at t;
+* motion: the 5 s displacement forecast for standing actors, and for moving ones the final
+  error of the samples, of their mean, of constant velocity from the model's own velocity
+  estimate and from the ground-truth velocity.
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+
+STANDING_M = 1.0   # ground-truth 5 s displacement below this: a standing actor
+
+
+def _scr(traj, xy, yaw, length, width, valid, rule):
+  """Colliding actor samples and the count: traj (S, N, T, 2)."""
+  from ilvm_jax.metrics import collision
+  if rule == "kinematic":
+    heading = collision.future_headings(traj, xy, yaw)
+  elif rule == "finite_differences":
+    heading = collision.future_headings(traj, xy, yaw, min_turn_radius_m=0.0)
+  else:
+    heading = np.broadcast_to(yaw[None, :, None], traj.shape[:3])
+  box_valid = np.broadcast_to(valid[None, :, None], traj.shape[:3])
+  first = collision.first_collision_step(traj, heading, length, width, box_valid, 1e-3,
+                                         exact="numpy")
+  return int(np.sum((first < traj.shape[2]) & valid[None])), int(traj.shape[0] * valid.sum())
+
+
+def _pairs(traj, xy, yaw, length, width, valid, standing):
+  """Colliding pairs of one forecast traj (N, T, 2), kinematic headings."""
+  from ilvm_jax import geometry
+  from ilvm_jax.metrics import collision
+  heading = collision.future_headings(traj[None], xy, yaw)[0]
+  idx = np.where(valid)[0]
+  out = []
+  for a in range(len(idx)):
+    for b in range(a + 1, len(idx)):
+      p, q = idx[a], idx[b]
+      box = lambda i: np.concatenate([traj[i], heading[i][:, None],
+                                      np.full((traj.shape[1], 1), length[i]),
+                                      np.full((traj.shape[1], 1), width[i])], -1)
+      hit = np.where(collision.box_iou(box(p), box(q)) > 1e-3)[0]
+      if hit.size:
+        dyaw = abs(float(geometry.wrap_angle(yaw[p] - yaw[q])))
+        out.append(dict(step=int(hit[0]), standing=int(standing[p]) + int(standing[q]),
+                        same_direction=bool(dyaw < np.radians(30)),
+                        distance_m=float(np.linalg.norm(xy[p] - xy[q]))))
+  return out
+
+
+def report(config, workdir: str, split: str, max_scenes: int, num_samples: int = 15) -> dict:
+  import jax
+  import jax.numpy as jnp
+
+  from ilvm_jax import eval_lib, inference, train_lib
+  from ilvm_jax.data import loader
+  from ilvm_jax.eval_detection import gt_record
+  from ilvm_jax.model.ilvm import ILVM, build_model
+  from ilvm_jax.model.latent import actor_to_ego
+  train_lib.setup_prng(config.train)
+  paths = loader.scenes_for_split(config.data.data_dir, split, config.data)
+  paths = paths[:max_scenes] if max_scenes >= 0 else paths
+  ds = loader.SceneDataset(paths, config.data, 1, int(config.seed), shuffle=False)
+  model = build_model(config)
+  params, step = eval_lib.restore_params(model, config, workdir, eval_lib._batch1(ds.scene(0)))
+  variables = {"params": params}
+  rules = ("kinematic", "finite_differences", "held")
+  counts = {f"{kind}_{rule}": [0, 0] for kind in ("samples", "mean", "cv") for rule in rules}
+  pairs, standing_disp, mover = [], [], {k: [] for k in (
+      "samples", "sample_mean", "cv_estimated_velocity", "cv_true_velocity", "speed_error")}
+  dt = float(config.data.future_dt_s)
+  base_key = jax.random.PRNGKey(int(config.seed) + 2)   # evaluate.py's sample keys
+  t = dt * np.arange(1, int(config.data.num_future) + 1)
+  for i in range(len(ds)):
+    a = ds.scene(i).actors
+    _, gt_valid, gt_ignore = gt_record(a, int(config.data.min_points))
+    vis = gt_valid & ~gt_ignore
+    if not vis.any():
+      continue
+    sc = ds.scene(i)
+    xy, yaw = np.asarray(a.xy_m, np.float64), np.asarray(a.yaw_rad, np.float64)
+    xy32, yaw32 = jnp.asarray(xy[None], jnp.float32), jnp.asarray(yaw[None], jnp.float32)
+    _, feats = inference.perceive(model, variables, sc.lidar[None], sc.map[None])
+    x, v = model.apply(variables, feats, xy32, yaw32, jnp.asarray(vis[None]), True,
+                       method=ILVM.pool)
+    samples = np.asarray(inference.sample_ego_trajectories(
+        model, variables, x, xy32, yaw32, vis[None], jax.random.fold_in(base_key, i), num_samples,
+        int(config.model.sample_chunk)))[:, 0].astype(np.float64)
+    mean = np.asarray(actor_to_ego(model.apply(variables, x, xy32, yaw32, jnp.asarray(vis[None]),
+                                               method=ILVM.forecast), xy32, yaw32))
+    mean = mean.astype(np.float64)                                          # (1, N, T, 2)
+    past = np.asarray(a.past_xy_m, np.float64)
+    pv = np.asarray(a.past_valid)
+    vel = np.where((pv[:, -1] & pv[:, -2])[:, None],
+                   (past[:, -1] - past[:, -2]) / float(config.data.sim.step_s), 0.0)
+    cv = xy[None, :, None] + vel[None, :, None] * t[None, None, :, None]
+    length, width = np.asarray(a.length_m), np.asarray(a.width_m)
+    for kind, traj in (("samples", samples), ("mean", mean), ("cv", cv)):
+      for rule in rules:
+        c, n = _scr(traj, xy, yaw, length, width, vis, rule)
+        counts[f"{kind}_{rule}"][0] += c
+        counts[f"{kind}_{rule}"][1] += n
+    fut, fv = np.asarray(a.future_xy_m, np.float64), np.asarray(a.future_valid)
+    ok = vis & fv[:, -1]
+    disp = np.linalg.norm(fut[:, -1] - xy, axis=-1)
+    standing = ok & (disp < STANDING_M)
+    pairs += _pairs(mean[0], xy, yaw, length, width, vis, standing)
+    standing_disp += list(np.linalg.norm(samples[:, standing, -1] - xy[standing], axis=-1).ravel())
+    mov = ok & ~standing
+    if mov.any():
+      va = np.asarray(v[0], np.float64)
+      c_, s_ = np.cos(yaw), np.sin(yaw)
+      v_ego = np.stack([c_ * va[:, 0] - s_ * va[:, 1], s_ * va[:, 0] + c_ * va[:, 1]], -1)
+      err = lambda end: np.linalg.norm(end - fut[:, -1], axis=-1)
+      mover["samples"] += list(err(samples[:, :, -1])[:, mov].ravel())
+      mover["sample_mean"] += list(err(samples[:, :, -1].mean(0))[mov])
+      mover["cv_estimated_velocity"] += list(err(xy + v_ego * t[-1])[mov])
+      mover["cv_true_velocity"] += list(err(cv[0, :, -1])[mov])
+      mover["speed_error"] += list(np.linalg.norm(v_ego - vel, axis=-1)[mov])
+  scr = {k: 100.0 * c / max(n, 1) for k, (c, n) in counts.items()}
+  sd = np.asarray(standing_disp)
+  out = dict(split=split, scenes=len(ds), checkpoint_step=step, num_samples=num_samples,
+             scr_5s_percent=scr,
+             mean_forecast_pairs=dict(
+                 count=len(pairs),
+                 first_step_histogram=np.bincount([p["step"] for p in pairs],
+                                                  minlength=len(t)).tolist(),
+                 both_standing=float(np.mean([p["standing"] == 2 for p in pairs])) if pairs else None,
+                 one_standing=float(np.mean([p["standing"] == 1 for p in pairs])) if pairs else None,
+                 same_direction=float(np.mean([p["same_direction"] for p in pairs])) if pairs else None,
+                 distance_median_m=float(np.median([p["distance_m"] for p in pairs])) if pairs else None),
+             standing=dict(count=int(sd.size // max(num_samples, 1)),
+                           forecast_disp_median_m=float(np.median(sd)) if sd.size else None,
+                           forecast_disp_p90_m=float(np.percentile(sd, 90)) if sd.size else None,
+                           share_over_2m=float(np.mean(sd > 2.0)) if sd.size else None),
+             moving_fde_median_m={k: float(np.median(v)) if v else None
+                                  for k, v in mover.items() if k != "speed_error"},
+             moving_velocity_error_median_mps=(float(np.median(mover["speed_error"]))
+                                               if mover["speed_error"] else None))
+  return out
+
+
+def main(argv=None) -> int:
+  from ilvm_jax import cli
+  p = cli.ArgumentParser(prog="ilvm_jax.collision_report",
+                         description=__doc__.split("\n\n")[0])
+  p.add_argument("--config", default="configs/default.py")
+  p.add_argument("--workdir", required=True)
+  p.add_argument("--split", default="val")
+  p.add_argument("--scenes", type=int, default=60, help="first this many scenes (-1: all)")
+  p.add_argument("--samples", type=int, default=15)
+
+  def run(args) -> int:
+    config = cli.load_config(args.config)
+    print(json.dumps(report(config, args.workdir, args.split, args.scenes, args.samples),
+                     indent=1), flush=True)
+    return 0
+  return cli.argparse_main("ilvm_jax.collision_report", p, argv, run)
+
+
+if __name__ == "__main__":
+  sys.exit(main())
