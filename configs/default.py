@@ -159,6 +159,10 @@ def get_config() -> ml_collections.ConfigDict:
   t.threefry_partitionable = False  # jax's default True compiles random numbers ~3x slower
                                     # on XLA:CPU; both deterministic (train_lib.setup_prng)
   t.distributed = False        # True: jax.distributed.initialize() (multi-host data parallel)
+  t.coordinator_address = ""   # HOST:PORT of process 0 ("": JAX_COORDINATOR_ADDRESS, SLURM, ...)
+  t.num_processes = 0          # processes in the job (0: JAX_NUM_PROCESSES, SLURM_NTASKS, ...)
+  t.process_id = -1            # this process, 0..num_processes-1 (-1: JAX_PROCESS_ID, SLURM_PROCID)
+  t.heartbeat_timeout_s = 100  # a process silent this long (killed) ends the others (distributed)
 
   # ---------------------------------------------------------------- eval
   e = c.eval = ml_collections.ConfigDict()

@@ -127,17 +127,34 @@ def leaf_specs(tree) -> dict[str, tuple]:
   return out
 
 
-def _saved_specs(mngr, step: int) -> dict | None:
-  """leaf_specs of a step's saved tree metadata; None when that cannot be read."""
+def _saved_tree(mngr, step: int):
+  """A step's saved tree metadata (orbax ArrayMetadata leaves); None when unreadable."""
   import orbax.checkpoint as ocp
   from etils import epath
   try:
     with quiet_orbax():
       md = ocp.StandardCheckpointer().metadata(epath.Path(step_path(mngr, step)) / "default")
-    specs = leaf_specs(getattr(md, "item_metadata", md))
+    return getattr(md, "item_metadata", md)
   except Exception:  # any failure to read the metadata means: unreadable
     return None
+
+
+def _saved_specs(mngr, step: int) -> dict | None:
+  """leaf_specs of a step's saved tree metadata; None when that cannot be read."""
+  tree = _saved_tree(mngr, step)
+  try:
+    specs = None if tree is None else leaf_specs(tree)
+  except Exception:  # metadata of an unexpected form: unreadable
+    return None
   return specs or None
+
+
+def _local_target(tree):
+  """Shape structs of a saved tree on this process's first device: a checkpoint written by
+  several processes (its shardings name their devices) restores in a one-process reader."""
+  device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+  return jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=device),
+                      tree)
 
 
 def _first_difference(want: dict, got: dict) -> str | None:
@@ -216,8 +233,8 @@ def restore_or_init(mngr, state):
 
 
 def load_params(workdir: str, train_config, step: int | None = None):
-  """Parameters of checkpoint `step` (latest when None) of WORKDIR/checkpoints, restored
-  without a target (a reader: nothing is moved).
+  """Parameters of checkpoint `step` (latest when None) of WORKDIR/checkpoints, restored on
+  this process's first device whatever the devices that wrote it (a reader: nothing is moved).
 
   Raises:
     FileNotFoundError when there is no checkpoint; CheckpointError when it cannot be read.
@@ -229,8 +246,10 @@ def load_params(workdir: str, train_config, step: int | None = None):
     if step is None:
       raise FileNotFoundError(f"no checkpoint under {os.path.join(workdir, 'checkpoints')}")
     try:
+      saved = _saved_tree(mngr, step)
       with quiet_orbax():
-        restored = mngr.restore(step, args=ocp.args.StandardRestore())
+        restored = mngr.restore(step, args=ocp.args.StandardRestore(
+            None if saved is None else _local_target(saved)))
     except Exception as err:  # any failure to read it: the error line names the step
       raise CheckpointError(
           f"checkpoint step {step} cannot be read ({_reason(err)}); train.py on this workdir "

@@ -36,12 +36,14 @@ Data parallel with `jax.sharding`: a 1-D `Mesh` over all devices with axis 'data
 sharded along its leading axis (`NamedSharding(mesh, P('data'))`), parameters and optimiser
 state are replicated, and XLA inserts the gradient all-reduce. The same code runs on one CPU,
 on `XLA_FLAGS=--xla_force_host_platform_device_count=2`, and on accelerators;
-`train.batch_size` must be divisible by the device count. Multi-host: set
-`train.distributed=True` to call `jax.distributed.initialize()` first (cluster settings from the
-environment, as `jax.distributed` documents); every process then computes the same global batch
-(it is a pure function of the step) and contributes the shards of its local devices
-(`jax.make_array_from_callback`), so single- and multi-host share one code path. Only process 0
-writes metrics.jsonl and shows the progress bar.
+`train.batch_size` must be divisible by the device count. Multi-process: set
+`train.distributed=True` to call `jax.distributed.initialize` first (coordinator, process count
+and id from `train.coordinator_address / num_processes / process_id`, the environment or
+SLURM: `ilvm_jax.distributed`); every process then reads only the rows of the global batch that
+its devices hold (`SceneDataset(rows=...)`, still a pure function of the step) and
+`shard_batch` assembles the global array, so single- and multi-process share one code path.
+Orbax writes one checkpoint cooperatively; only process 0 prints, writes metrics.jsonl and
+shows the progress bar.
 """
 from __future__ import annotations
 
@@ -59,9 +61,9 @@ import ml_collections
 import numpy as np
 import optax
 from flax import struct
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh
 
-from ilvm_jax import checkpoints, losses, schedules, workdir_lock
+from ilvm_jax import checkpoints, distributed, losses, schedules, workdir_lock
 from ilvm_jax.geometry import BevGrid
 
 class NonFiniteError(FloatingPointError):
@@ -252,17 +254,13 @@ def check_batch_size(batch_size: int, num_devices: int) -> None:
 
 
 def shard_batch(batch, mesh: Mesh):
-  """Host (numpy) global batch -> global jax arrays sharded along axis 0 on 'data'."""
-  sharding = NamedSharding(mesh, P("data"))
-
-  def put(x):
-    x = np.asarray(x)
-    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
-  return jax.tree.map(put, batch)
+  """This process's rows of a global batch (numpy; one process: the whole batch) -> global
+  jax arrays sharded along axis 0 on 'data' (`distributed.shard_batch`)."""
+  return distributed.shard_batch(batch, mesh)
 
 
 def replicate(tree, mesh: Mesh):
-  return jax.device_put(tree, NamedSharding(mesh, P()))
+  return distributed.replicate(tree, mesh)
 
 
 # ------------------------------------------------------------------------------ setup
@@ -352,6 +350,7 @@ def validate_train_config(config) -> None:
   check_det_stride(config.model.det_stride)
   schedules.make_lr_schedule(t)    # raises naming the train.lr_* key
   schedules.make_beta_schedule(t)  # raises naming the train.beta_* key
+  distributed.validate_config(t)   # raises naming the train.distributed / process keys
   validate_model_noise_config(config.model)
 
 
@@ -413,7 +412,8 @@ def evaluate_split(model, config, params, data_dir: str, split: str, mesh: Mesh,
     print(f"no {split} summary: {err}", file=sys.stderr)
     return {}
   bs = int(config.train.batch_size)
-  ds = loader.SceneDataset(paths, config.data, bs, int(config.seed), shuffle=False)
+  ds = loader.SceneDataset(paths, config.data, bs, int(config.seed), shuffle=False,
+                           rows=distributed.local_rows(mesh, bs))
   n = max(1, -(-len(paths) // bs))
   limit = int(config.train.get("val_batches", -1))
   if limit >= 0:
@@ -455,23 +455,25 @@ def train_and_evaluate(config, workdir: str) -> dict:
 
   from ilvm_jax.data import loader, preflight
 
-  if config.train.get("distributed", False):
-    jax.distributed.initialize()
   validate_train_config(config)
+  group = distributed.initialize(config.train)   # None unless train.distributed
   setup_compilation_cache(config.train.get("compilation_cache_dir", ""))
   setup_prng(config.train)
   mesh = make_mesh()
   check_batch_size(int(config.train.batch_size), mesh.size)
-  is_main = jax.process_index() == 0
+  rows = distributed.local_rows(mesh, int(config.train.batch_size))
+  is_main = distributed.is_main()
+  if group is not None and is_main:
+    print(distributed.describe(group, mesh, rows), file=sys.stderr, flush=True)
   os.makedirs(workdir, exist_ok=True)
 
-  data_dir = prepare_data(config)
+  data_dir = distributed.main_first("prepare_data", lambda: prepare_data(config))
   train_paths = loader.scenes_for_split(data_dir, "train", config.data)
   if not train_paths:
     raise ValueError(f"no training scenes in {data_dir} (config key 'data.data_dir')")
   preflight.check_split(data_dir, "val", config.data)  # read after the last step: check now
   ds = loader.SceneDataset(train_paths, config.data, int(config.train.batch_size),
-                           int(config.seed), shuffle=True)
+                           int(config.seed), shuffle=True, rows=rows)
 
   model = build_model(config)
   host_first = ds.batch(0)
@@ -528,7 +530,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
             f.write(json.dumps(record) + "\n")
       if det_every > 0 and done % det_every == 0 and done != num_steps and is_main:
         record = {"step": done, **{f"val_{k}": v for k, v in validation_detection(
-            model, config, state.params, data_dir,
+            model, config, distributed.host_local(state.params), data_dir,
             int(config.train.det_eval_scenes)).items()}}
         with open(metrics_path, "a") as f:
           f.write(json.dumps(record) + "\n")
@@ -543,8 +545,9 @@ def train_and_evaluate(config, workdir: str) -> dict:
   final_step = int(jax.device_get(state.step))
   beta = float(schedules.make_beta_schedule(config.train)(final_step))
   val = evaluate_split(model, config, state.params, data_dir, "val", mesh, beta)
-  if val:
-    val.update(validation_detection(model, config, state.params, data_dir, -1))
+  if val and is_main:   # detection AP: process 0 alone, on a host copy of the parameters
+    val.update(validation_detection(model, config, distributed.host_local(state.params),
+                                    data_dir, -1))
   if is_main:
     summary = ", ".join(f"{k}={v:.4g}" for k, v in val.items()
                         if not k.startswith("num_")) or "(empty val split)"

@@ -10,7 +10,10 @@ would cut padding work for sparse scenes; it is a possible extension, not implem
 (k = step * batch_size + b) belongs to epoch k // num_scenes and takes position
 k % num_scenes of that epoch's permutation `np.random.default_rng([seed, epoch])`. A
 resumed run therefore sees exactly the batches it would have seen, and a batch may span
-two epochs (no scene is dropped or repeated within an epoch).
+two epochs (no scene is dropped or repeated within an epoch). With `rows` (multi-process
+training, `ilvm_jax.distributed.local_rows`) a dataset returns only those rows of every
+global batch: process p reads its own scenes, and the processes' rows together are the
+one-process batch.
 """
 from __future__ import annotations
 
@@ -201,10 +204,13 @@ class SceneDataset:
       map: a few hundred kB each); 0 disables it. Dense grids are rebuilt per batch.
     check_files: check every file's headers and meta against the config now
       (`preflight.check_files`, a few ms a file), so a bad file is named before the first batch.
+    rows: None (the whole batch), or the slice of each global batch of `batch_size` that
+      `batch` returns (this process's rows; `indices` still lists the whole batch).
   """
 
   def __init__(self, paths: Sequence[str], data_config, batch_size: int, seed: int,
-               shuffle: bool = True, cache_bytes: int = 256 * 2**20, check_files: bool = True):
+               shuffle: bool = True, cache_bytes: int = 256 * 2**20, check_files: bool = True,
+               rows: slice | None = None):
     self.paths = [os.fspath(p) for p in paths]
     if not self.paths:
       raise ValidationError("field 'paths': SceneDataset needs at least one scene file")
@@ -215,6 +221,9 @@ class SceneDataset:
     self.data_config = data_config
     self.max_actors = int(_cfg(data_config, "max_actors"))
     self.batch_size = int(batch_size)
+    self.rows = slice(0, self.batch_size) if rows is None else rows
+    if not 0 <= self.rows.start < self.rows.stop <= self.batch_size:
+      raise ValueError(f"rows {self.rows.start}:{self.rows.stop} of a batch of {batch_size}")
     self.seed = int(seed)
     self.shuffle = bool(shuffle)
     self.cache_bytes = int(cache_bytes)
@@ -275,8 +284,9 @@ class SceneDataset:
     return pad_actors(scene, self.max_actors, source=path)
 
   def batch(self, step: int) -> Scene:
-    """Batch at global `step`: Scene with leading axis B, actors padded to max_actors."""
-    return stack_scenes([self.scene(i) for i in self.indices(step)])
+    """Batch at global `step`: Scene with leading axis B (this dataset's `rows` of it),
+    actors padded to max_actors."""
+    return stack_scenes([self.scene(i) for i in self.indices(step)[self.rows]])
 
   def iterate(self, start_step: int = 0) -> Iterator[Scene]:
     """Endless batches for steps start_step, start_step + 1, ..."""
