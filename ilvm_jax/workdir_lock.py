@@ -61,11 +61,14 @@ def _describe(owner: dict) -> str:
 
 
 class WorkdirLock:
-  """Exclusive lock of `workdir` (created when missing) for `purpose` (e.g. "training")."""
+  """Exclusive lock of `workdir` (created when missing) for `purpose` (e.g. "training").
 
-  def __init__(self, workdir: str, purpose: str = "writing"):
+  name: the lock file's name (LOCK; a generation shard locks only its part of a directory,
+  `LOCK.shard-I-of-K`, `ilvm_jax.data.shards`)."""
+
+  def __init__(self, workdir: str, purpose: str = "writing", name: str = LOCK_NAME):
     self.workdir = os.path.abspath(os.fspath(workdir))
-    self.path = os.path.join(self.workdir, LOCK_NAME)
+    self.path = os.path.join(self.workdir, name)
     self.purpose = purpose
 
   def acquire(self) -> "WorkdirLock":
@@ -125,6 +128,21 @@ class WorkdirLock:
 
   def __exit__(self, *exc) -> None:
     self.release()
+
+
+def owner_if_live(path: str) -> int | None:
+  """The pid recorded in lock file `path` if a live process holds it, else None."""
+  try:
+    fd = os.open(path, os.O_RDWR | os.O_CLOEXEC)
+  except FileNotFoundError:
+    return None
+  try:
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+  except BlockingIOError:
+    return _owner(fd).get("pid", -1)
+  finally:
+    os.close(fd)   # also drops the flock taken to test it
+  return None
 
 
 def _distributed(config) -> bool:

@@ -1,7 +1,9 @@
 """Generates the embedded SUMO dataset.
 
     python -m ilvm_jax.data.generate --out_dir DIR --num_scenes N --seed S \
-        --network grid|spider|random|mixed --workers K
+        --network grid|spider|random|mixed --workers K [--shard_index I --num_shards K]
+    python -m ilvm_jax.data.generate merge --out_dir DIR SHARD_DIR ...   # shards -> one dir
+    python -m ilvm_jax.data.generate check --out_dir DIR [--num_shards K]
 
 One *network* is generated and simulated per task; `data.scenes_per_network` scenes are
 cut from its simulation (`ilvm_jax.data.scenes`), so splits by network
@@ -21,7 +23,9 @@ generator per directory holds OUT_DIR/LOCK (`ilvm_jax.workdir_lock`; a second on
 refused naming the owner's pid, a dead owner's lock is taken over), the partial `*.tmp`
 files a killed run leaves are removed under that lock before anything is written, and
 worker processes die with the generator (`PR_SET_PDEATHSIG`), so no orphan of a killed run
-writes next to its successor. Bad input ends the command line with one line
+writes next to its successor. Sharded over machines (`--shard_index I --num_shards K`: the
+networks j with j % K == I; `ilvm_jax.data.shards`), the union of the shards is
+byte-identical to one run. Bad input ends the command line with one line
 `ilvm_jax.data.generate: error: <what>, <where>` and exit status 2.
 """
 from __future__ import annotations
@@ -74,8 +78,9 @@ def _manifest(data_config, num_scenes: int) -> dict:
   return m
 
 
-def check_manifest(out_dir: str, data_config, num_scenes: int) -> None:
-  """Writes the manifest, or refuses if an existing one disagrees (naming the key)."""
+def check_manifest(out_dir: str, data_config, num_scenes: int, shard=(0, 1)) -> None:
+  """Writes the manifest, or refuses if an existing one disagrees (naming the key); every
+  shard writes the same one (through its own temporary file)."""
   from ilvm_jax.types import ValidationError
   want = _manifest(data_config, num_scenes)
   path = os.path.join(out_dir, MANIFEST)
@@ -94,7 +99,8 @@ def check_manifest(out_dir: str, data_config, num_scenes: int) -> None:
             f"{path}: field 'data.{key}': existing dataset was generated with "
             f"data.{key}={have.get(key)!r}, the config asks for {want.get(key)!r}; use another "
             "data_dir")
-  tmp = path + ".tmp"
+  from ilvm_jax.data import shards
+  tmp = os.path.join(out_dir, shards.manifest_tmp(*shard))
   with open(tmp, "w") as f:
     json.dump(want, f, indent=1, sort_keys=True)
   os.replace(tmp, path)
@@ -202,34 +208,44 @@ def _die_with_parent(parent_pid: int) -> None:
     os._exit(1)
 
 
-def _remove_partial_files(out_dir: str) -> None:
-  """Removes the `*.tmp` files a killed generator left (called under the directory's lock)."""
+def _remove_partial_files(out_dir: str, shard=(0, 1)) -> None:
+  """Removes the `*.tmp` files a killed generator left (called under the directory's lock;
+  a shard removes only its own networks' and manifest's)."""
+  from ilvm_jax.data import shards
   for name in os.listdir(out_dir):
-    if name.endswith(".tmp") and (name.startswith("net") or name == MANIFEST + ".tmp"):
+    if shards.is_own_partial(name, *shard):
       os.unlink(os.path.join(out_dir, name))
 
 
 def generate_dataset(out_dir: str, num_scenes: int, data_config, *, workers: int = 1,
-                     progress: bool = True) -> str:
-  """Generates (or completes) `num_scenes` scenes under `out_dir`. Returns out_dir."""
+                     progress: bool = True, shard: tuple[int, int] = (0, 1)) -> str:
+  """Generates (or completes) `num_scenes` scenes under `out_dir`; with `shard` (I, K) only
+  the networks j with j % K == I (`ilvm_jax.data.shards`). Returns out_dir."""
   if num_scenes <= 0:
     raise ValueError(f"config key 'data.num_scenes' must be positive, got {num_scenes}")
   network_family(data_config.network, 0)  # validates the family early
   from ilvm_jax.data.sumo import variation
   variation.scheme(data_config)            # ... and the variation scheme
   from ilvm_jax import workdir_lock
-  with workdir_lock.WorkdirLock(out_dir, "generating a dataset"):
-    _remove_partial_files(out_dir)
-    _generate_locked(out_dir, num_scenes, data_config, workers, progress)
+  from ilvm_jax.data import shards
+  shards.check_shard(*shard)
+  purpose = "generating a dataset" + (f" (shard {shard[0]} of {shard[1]})" if shard[1] > 1
+                                      else "")
+  with workdir_lock.WorkdirLock(out_dir, purpose, name=shards.lock_name(*shard)):
+    _remove_partial_files(out_dir, shard)
+    _generate_locked(out_dir, num_scenes, data_config, workers, progress, shard)
   return out_dir
 
 
 def _generate_locked(out_dir: str, num_scenes: int, data_config, workers: int,
-                     progress: bool) -> None:
-  check_manifest(out_dir, data_config, num_scenes)
+                     progress: bool, shard=(0, 1)) -> None:
+  from ilvm_jax.data import shards
+  check_manifest(out_dir, data_config, num_scenes, shard)
   per = int(data_config.scenes_per_network)
   num_nets = -(-num_scenes // per)
-  tasks = [(out_dir, j, min(per, num_scenes - j * per), data_config) for j in range(num_nets)]
+  tasks = [(out_dir, j, min(per, num_scenes - j * per), data_config) for j in range(num_nets)
+           if shards.in_shard(j, *shard)]
+  num_nets = len(tasks)
   from tqdm import tqdm
   bar = tqdm(total=num_nets, desc="networks", unit="net", disable=not progress, file=sys.stderr)
   if workers <= 1:
@@ -279,21 +295,62 @@ def ensure_dataset(data_config) -> str:
   return out_dir
 
 
-def main(argv=None) -> int:
-  from ilvm_jax import cli
-  p = cli.ArgumentParser(description=__doc__.split("\n\n")[0])
-  p.add_argument("--out_dir", required=True)
+def _add_dataset_flags(p) -> None:
   p.add_argument("--num_scenes", type=int, default=100)
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--network", default="mixed", choices=FAMILIES + ("mixed",))
-  p.add_argument("--workers", type=int, default=2)
   p.add_argument("--scenes_per_network", type=int, default=None)
   p.add_argument("--config", default=None,
                  help="a configs/*.py file whose data section is used (default: configs/default.py)")
+
+
+def main(argv=None) -> int:
+  from ilvm_jax import cli
+  argv = sys.argv[1:] if argv is None else list(argv)
+  if argv and argv[0] in ("check", "merge"):
+    return _main_shards(argv[0], argv[1:])
+  p = cli.ArgumentParser(description=__doc__.split("\n\n")[0])
+  p.add_argument("--out_dir", required=True)
+  _add_dataset_flags(p)
+  p.add_argument("--workers", type=int, default=2)
+  p.add_argument("--shard_index", type=int, default=0,
+                 help="this shard: writes the networks j with j %% num_shards == shard_index")
+  p.add_argument("--num_shards", type=int, default=1,
+                 help="shards of the dataset (machines, array tasks); then `merge` / `check`")
   return cli.argparse_main("ilvm_jax.data.generate", p, argv, _main)
 
 
-def _main(args) -> int:
+def _main_shards(command: str, argv) -> int:
+  from ilvm_jax import cli
+  prog = f"ilvm_jax.data.generate {command}"
+  p = cli.ArgumentParser(description=(
+      "Copies shard directories into --out_dir, then checks it." if command == "merge" else
+      "Checks a generated (merged) dataset: its manifest and its file set; writes nothing."))
+  p.add_argument("--out_dir", required=True)
+  p.add_argument("--num_shards", type=int, default=None,
+                 help="the shard count used: an unfinished network names its shard")
+  if command == "merge":
+    p.add_argument("shard_dirs", nargs="+")
+  else:
+    p.add_argument("--compare", action="store_true",
+                   help="compare the manifest with the generation flags below")
+    _add_dataset_flags(p)
+
+  def body(args):
+    from ilvm_jax.data import shards
+    if command == "merge":
+      out = shards.merge_shards(args.out_dir, args.shard_dirs)
+    else:
+      want = None
+      if args.compare:
+        want = _manifest(_data_config(args), args.num_scenes)
+      out = shards.check_dataset(args.out_dir, want, args.num_shards)
+    print(json.dumps(out))
+    return 0
+  return cli.argparse_main(prog, p, argv, body)
+
+
+def _data_config(args):
   if args.config:
     import importlib.util
     if not os.path.isfile(args.config):
@@ -310,9 +367,20 @@ def _main(args) -> int:
   d.generate_seed = args.seed
   if args.scenes_per_network:
     d.scenes_per_network = args.scenes_per_network
-  generate_dataset(args.out_dir, args.num_scenes, d, workers=args.workers)
+  return d
+
+
+def _main(args) -> int:
+  from ilvm_jax.data import shards
+  shards.check_shard(args.shard_index, args.num_shards)
+  d = _data_config(args)
+  generate_dataset(args.out_dir, args.num_scenes, d, workers=args.workers,
+                   shard=(args.shard_index, args.num_shards))
   n = len([f for f in os.listdir(args.out_dir) if f.endswith(".npz")])
-  print(json.dumps({"out_dir": args.out_dir, "num_scene_files": n}))
+  out = {"out_dir": args.out_dir, "num_scene_files": n}
+  if args.num_shards > 1:
+    out.update(shard_index=args.shard_index, num_shards=args.num_shards)
+  print(json.dumps(out))
   return 0
 
 
