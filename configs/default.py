@@ -152,8 +152,9 @@ def get_config() -> ml_collections.ConfigDict:
   t.hard_negative_ratio = 3    # paper: 3 negatives per positive
   t.min_hard_negatives = 32    # per scene, so scenes without actors still train the classifier
   t.val_batches = -1           # validation summary at the end: -1 = the whole val split
-  t.det_eval_every = 500       # detection AP on val scenes logged every this many steps (0: off)
-  t.det_eval_scenes = 24       # ... on the first this many val scenes (the end: all of them)
+  t.val_eval_every = 500       # validation (AP, minSFDE, SCR vs CV) logged every this many steps (0: off)
+  t.val_eval_scenes = 24       # ... and at the end, on the first this many val scenes
+  t.tensorboard = True         # also write WORKDIR/tensorboard event files (tensorboardX)
   # Persistent XLA compilation cache ("" disables); speeds up restarts and test runs.
   t.compilation_cache_dir = "~/.cache/ilvm_jax/jax_cache"
   t.threefry_partitionable = False  # jax's default True compiles random numbers ~3x slower

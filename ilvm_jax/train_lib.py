@@ -22,7 +22,11 @@ Loop (`train_and_evaluate`)
   (headers and meta, `ilvm_jax.data.preflight`) before step 1.
 * Logging: every `train.log_every` steps one JSON object per line to `WORKDIR/metrics.jsonl`
   (step, loss, every loss term, beta, KL, gradient / parameter / update norms, steps_per_s),
-  and a tqdm progress bar on stderr.
+  the same scalars as TensorBoard events in WORKDIR/tensorboard (`train.tensorboard`,
+  `ilvm_jax.metric_writer`), and a tqdm progress bar on stderr. Every `train.val_eval_every`
+  steps and at the end, `eval_lib.validation_summary` on the first `train.val_eval_scenes`
+  val scenes: detection AP and, at the recall point, ILVM's and constant velocity's
+  minSFDE and SCR_5s (keys `val_*`; `python -m ilvm_jax.curves` plots them).
 * Health: a non-finite loss or gradient stops the run with `NonFiniteError` naming the step
   and the offending terms; the non-finite state is never saved, the last good checkpoint stays.
 * At the end the mean loss terms on the val split are printed and returned.
@@ -49,7 +53,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import functools
-import json
 import os
 import sys
 import time
@@ -63,7 +66,8 @@ import optax
 from flax import struct
 from jax.sharding import Mesh
 
-from ilvm_jax import checkpoints, distributed, losses, schedules, workdir_lock
+from ilvm_jax import (checkpoints, distributed, eval_lib, losses, metric_writer, schedules,
+                      workdir_lock)
 from ilvm_jax.geometry import BevGrid
 
 class NonFiniteError(FloatingPointError):
@@ -339,7 +343,7 @@ def validate_train_config(config) -> None:
     v = t[key]
     if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
       raise ValueError(f"config key 'train.{key}' must be a positive int, got {v!r}")
-  for key in ("det_eval_every", "det_eval_scenes"):
+  for key in ("val_eval_every", "val_eval_scenes"):
     v = t[key]
     if not isinstance(v, int) or isinstance(v, bool) or v < 0:
       raise ValueError(f"config key 'train.{key}' must be an int >= 0, got {v!r}")
@@ -491,8 +495,16 @@ def train_and_evaluate(config, workdir: str) -> dict:
   step_fn = make_train_step(model, config)
   log_every = int(config.train.log_every)
   ckpt_every = int(config.train.checkpoint_every)
-  metrics_path = os.path.join(workdir, "metrics.jsonl")
-  det_every = int(config.train.det_eval_every)
+  writer = (metric_writer.MetricWriter(workdir, bool(config.train.tensorboard)) if is_main
+            else None)
+  val_every = int(config.train.val_eval_every)
+
+  def log_validation(step: int, write: bool = True) -> dict:
+    summary = eval_lib.validation_summary(model, distributed.host_local(state.params), config,
+                                          data_dir, int(config.train.val_eval_scenes))
+    if write:
+      writer.write({"step": step, **{f"val_{k}": v for k, v in summary.items()}})
+    return summary
 
   last: dict = {}
   bar = tqdm(total=num_steps, initial=start, desc="train", unit="step", disable=not is_main,
@@ -526,14 +538,9 @@ def train_and_evaluate(config, workdir: str) -> dict:
         t_log, s_log = now, done
         bar.set_postfix(loss=f"{last['loss']:.4g}")
         if is_main:
-          with open(metrics_path, "a") as f:
-            f.write(json.dumps(record) + "\n")
-      if det_every > 0 and done % det_every == 0 and done != num_steps and is_main:
-        record = {"step": done, **{f"val_{k}": v for k, v in validation_detection(
-            model, config, distributed.host_local(state.params), data_dir,
-            int(config.train.det_eval_scenes)).items()}}
-        with open(metrics_path, "a") as f:
-          f.write(json.dumps(record) + "\n")
+          writer.write(record)
+      if val_every > 0 and done % val_every == 0 and done != num_steps and is_main:
+        log_validation(done)
       if done % ckpt_every == 0 or done == num_steps:
         mngr.save(done, args=_save_args(state))
   finally:
@@ -545,10 +552,16 @@ def train_and_evaluate(config, workdir: str) -> dict:
   final_step = int(jax.device_get(state.step))
   beta = float(schedules.make_beta_schedule(config.train)(final_step))
   val = evaluate_split(model, config, state.params, data_dir, "val", mesh, beta)
-  if val and is_main:   # detection AP: process 0 alone, on a host copy of the parameters
+  if val and is_main:   # process 0 alone, on a host copy of the parameters
+    # The curves' last point (val_eval_scenes); not logged again by a finished run's rerun.
+    summary = log_validation(final_step, write=start < num_steps)
+    for k in ("min_sfde", "scr_5s", "cv_min_sfde", "cv_scr_5s"):
+      if k in summary:
+        val[f"{k}_first{int(config.train.val_eval_scenes)}"] = summary[k]
     val.update(validation_detection(model, config, distributed.host_local(state.params),
-                                    data_dir, -1))
+                                    data_dir, -1))   # detection AP on every val scene
   if is_main:
+    writer.close()
     summary = ", ".join(f"{k}={v:.4g}" for k, v in val.items()
                         if not k.startswith("num_")) or "(empty val split)"
     print(f"validation at step {final_step}: {summary}", flush=True)

@@ -36,7 +36,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CACHE = os.path.expanduser(os.environ.get("ILVM_TEST_JAX_CACHE",
                                           "~/.cache/ilvm_jax/jax_cache_tests"))
 TRAIN = dict(num_steps=4, checkpoint_every=2, log_every=2, keep_checkpoints=3,
-             det_eval_every=0)
+             val_eval_every=0)
 
 
 # ------------------------------------------------------------------------------ helpers

@@ -598,7 +598,7 @@ def test_train_and_evaluate_on_the_export(round_trip, tmp_path):
             f"--workdir={work}", f"--config.train.compilation_cache_dir={cache}"]
   res = subprocess.run([sys.executable, "train.py", *common, "--config.train.num_steps=2",
                         "--config.train.checkpoint_every=2", "--config.train.log_every=1",
-                        "--config.train.det_eval_every=0", "--config.train.val_batches=2"],
+                        "--config.train.val_eval_every=0", "--config.train.val_batches=2"],
                        cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
   assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
   assert "validation at step 2" in res.stdout + res.stderr

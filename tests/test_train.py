@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from configs import test as test_config
-from ilvm_jax import train_lib
+from ilvm_jax import metric_writer, train_lib
 from ilvm_jax.data import loader, store, synthetic
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -150,7 +150,14 @@ def test_loop_writes_metrics_checkpoints_and_validation(synth_dir, cache_dir, tm
   out = train_lib.train_and_evaluate(config, str(tmp_path))
   with open(tmp_path / "metrics.jsonl") as f:
     records = [json.loads(line) for line in f]
+  val_records = [r for r in records if any(k.startswith("val_") for k in r)]
+  records = [r for r in records if r not in val_records]
   assert [r["step"] for r in records] == [1, 2, 4]
+  assert [r["step"] for r in val_records] == [4]     # the closing validation's point
+  assert 0.0 <= val_records[0]["val_det_ap_iou05"] <= 1.0
+  scalars = metric_writer.read_scalars(str(tmp_path / "tensorboard"))
+  assert [s for s, _ in scalars["train/loss"]] == [1, 2, 4]
+  assert scalars["val/det_ap_iou05"][0][0] == 4
   for r in records:
     for key in ("loss", "det", "huber", "kl", "beta", "grad_norm", "steps_per_s"):
       assert key in r and np.isfinite(r[key]), key
@@ -161,7 +168,7 @@ def test_loop_writes_metrics_checkpoints_and_validation(synth_dir, cache_dir, tm
   again = train_lib.train_and_evaluate(config, str(tmp_path))
   assert again["step"] == 4
   with open(tmp_path / "metrics.jsonl") as f:
-    assert len(f.readlines()) == 3
+    assert len(f.readlines()) == 4
 
 
 def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(synth_dir, cache_dir, tmp_path):
