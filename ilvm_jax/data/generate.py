@@ -352,13 +352,8 @@ def _main_shards(command: str, argv) -> int:
 
 def _data_config(args):
   if args.config:
-    import importlib.util
-    if not os.path.isfile(args.config):
-      raise FileNotFoundError(2, "no such config file (--config)", args.config)
-    spec = importlib.util.spec_from_file_location("cfg", args.config)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    config = mod.get_config()
+    from ilvm_jax import cli
+    config = cli.load_config(args.config)
   else:
     from configs import default
     config = default.get_config()
