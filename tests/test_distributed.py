@@ -139,7 +139,8 @@ def _steps(ckpt_dir):
 
 
 STEPS = 8
-TRAIN = dict(num_steps=STEPS, log_every=2, checkpoint_every=2, heartbeat_timeout_s=5)
+TRAIN = dict(num_steps=STEPS, log_every=2, checkpoint_every=2, heartbeat_timeout_s=15,
+             val_eval_scenes=1)
 
 
 def test_two_processes_match_one_and_resume_after_sigkill(synth_dir, cache_dir, tmp_path):
@@ -156,7 +157,7 @@ def test_two_processes_match_one_and_resume_after_sigkill(synth_dir, cache_dir, 
   config = make_config(synth_dir, cache_dir, **TRAIN)
   pool = concurrent.futures.ThreadPoolExecutor(1)
   reference = pool.submit(train_lib.train_and_evaluate, config, str(tmp_path / "one"))
-  deadline = time.time() + 150
+  deadline = time.time() + 420   # a generous bound: a loaded 2-core host compiles slowly
   while 4 not in _steps(work / "checkpoints") and all(p.poll() is None for p in procs) and (
       time.time() < deadline):
     time.sleep(0.005)
@@ -167,15 +168,16 @@ def test_two_processes_match_one_and_resume_after_sigkill(synth_dir, cache_dir, 
   except subprocess.TimeoutExpired:
     procs[0].kill()
     pytest.fail("process 0 kept running after process 1 was killed")
-  procs[1].communicate()
-  assert procs[1].returncode == -signal.SIGKILL, "process 1 ended before it could be killed"
+  _, err1 = procs[1].communicate()
+  assert procs[1].returncode == -signal.SIGKILL, ("process 1 ended before it could be killed",
+                                                  err1[-3000:])
   assert procs[0].returncode != 0 and time.time() - killed_at < 45, out0[1][-3000:]
   committed = _steps(work / "checkpoints")
   assert 4 in committed and max(committed) < STEPS, committed
-  ref = reference.result(timeout=300)
+  ref = reference.result(timeout=420)
   pool.shutdown()
   procs = _start(cfg_file, work, 2)
-  (_, err0), (out1, err1) = [p.communicate(timeout=150) for p in procs]
+  (_, err0), (out1, err1) = [p.communicate(timeout=420) for p in procs]
   assert [p.returncode for p in procs] == [0, 0], err0[-3000:] + err1[-3000:]
   assert f"resumed from the checkpoint at step {max(committed)}" in err0, err0[-3000:]
   assert "distributed: process 0 of 2" in err0 and "batch rows 0:1" in err0
@@ -183,10 +185,10 @@ def test_two_processes_match_one_and_resume_after_sigkill(synth_dir, cache_dir, 
   for text in ("train:", "resumed", "validation", "distributed:"):
     assert text not in out1 + err1, (text, err1[-2000:])
 
-  with open(work / "metrics.jsonl") as f:
-    two = {r["step"]: r for r in map(json.loads, f)}
+  with open(work / "metrics.jsonl") as f:   # the training records (not the val_* points)
+    two = {r["step"]: r for r in map(json.loads, f) if "loss" in r}
   with open(tmp_path / "one" / "metrics.jsonl") as f:
-    one = {r["step"]: r for r in map(json.loads, f)}
+    one = {r["step"]: r for r in map(json.loads, f) if "loss" in r}
   assert sorted(two) == sorted(one) == [1, 2, 4, 6, 8]
   for step in one:  # the same loss curve, to float tolerance
     np.testing.assert_allclose(two[step]["loss"], one[step]["loss"], rtol=1e-5)
