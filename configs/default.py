@@ -97,7 +97,6 @@ def get_config() -> ml_collections.ConfigDict:
   m.motion_roi_behind_m = 16.0
   m.motion_roi_ahead_m = 8.0
   m.motion_roi_side_m = 3.0
-  m.decoder_velocity_base = False  # decode residuals on the velocity estimate's constant-velocity path
   m.pose_noise_xy_m = 0.3      # training-time noise on the forecasting poses (ILVM._perturb_poses)
   m.pose_noise_yaw_deg = 5.0
   m.pose_flip_prob = 0.0

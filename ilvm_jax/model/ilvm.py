@@ -30,8 +30,7 @@ import ml_collections
 from ilvm_jax.geometry import BevGrid
 from ilvm_jax.model import backbone as backbone_lib
 from ilvm_jax.model.detection import DetectionHead
-from ilvm_jax.model.latent import (VELOCITY_BASE_SCALE_MPS, Decoder, Encoder, Prior,
-                                   ego_to_actor, sample_diag_gaussian)
+from ilvm_jax.model.latent import Decoder, Encoder, Prior, ego_to_actor, sample_diag_gaussian
 from ilvm_jax.model.motion import MotionFeatures
 from ilvm_jax.model.roi import ActorCNN, LocalFeatures, rotated_roi_align
 
@@ -71,14 +70,9 @@ class ILVM(nn.Module):
       self.local_features = LocalFeatures(int(m.actor_feature_dim))
     if int(m.get("motion_roi_size", 0)) > 0:
       self.motion_features = MotionFeatures(int(m.actor_feature_dim))
-    if m.get("decoder_velocity_base", False) and not (int(m.get("motion_roi_size", 0)) > 0
-                                                        or int(m.get("local_roi_size", 0)) > 0):
-      raise ValueError("config key 'model.decoder_velocity_base' needs a velocity estimate: "
-                       "model.motion_roi_size or model.local_roi_size > 0")
     self.prior_net = Prior(m)
     self.encoder = Encoder(m)
-    self.decoder = Decoder(m, int(self.data_config.num_future),
-                           float(self.data_config.future_dt_s))
+    self.decoder = Decoder(m, int(self.data_config.num_future))
 
   def feature_grid(self) -> BevGrid:
     """The grid of the backbone features (what the RoIs read)."""
@@ -146,8 +140,7 @@ class ILVM(nn.Module):
       augment: training only (`__call__`): the motion RoI augmentation of
         `_augment_motion_roi` (needs the 'latent' rng stream).
     Returns:
-      (B, N, actor_feature_dim), 0 for padded actors (+ 2 channels, the velocity estimate
-      / VELOCITY_BASE_SCALE_MPS, with model.decoder_velocity_base); with return_velocity a pair
+      (B, N, actor_feature_dim), 0 for padded actors; with return_velocity a pair
       (x, velocity_mps (B, N, 2) in each actor's frame, or None without local or motion
       features).
     """
@@ -184,8 +177,6 @@ class ILVM(nn.Module):
       x = x + x_motion
     if v is not None:
       v = jnp.where(valid[..., None], v, 0.0)
-    if m.get("decoder_velocity_base", False):   # the decoder's constant-velocity base
-      x = jnp.concatenate([x, jax.lax.stop_gradient(v) / VELOCITY_BASE_SCALE_MPS], -1)
     x = jnp.where(valid[..., None], x, 0.0)
     return (x, v) if return_velocity else x
 

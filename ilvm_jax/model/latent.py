@@ -34,7 +34,6 @@ from ilvm_jax.model.sim import SIM
 SIGMA_MIN = 1e-4
 POS_SCALE_M = 10.0
 TRAJ_SCALE_M = 10.0
-VELOCITY_BASE_SCALE_MPS = 10.0  # x's velocity channels are v / this (decoder_velocity_base)
 
 
 # ---------------------------------------------------------------- helpers
@@ -178,20 +177,12 @@ class Encoder(nn.Module):
 class Decoder(nn.Module):
   """Deterministic decoder Y = f(X, Z): H0 = MLP_2(x_n (+) z_n), one SIM -> 2T per actor.
 
-  With `config.decoder_velocity_base` (beyond the paper) the SIM's output is a residual on
-  the constant-velocity path of the actor's own velocity estimate, which `ILVM.pool` then
-  carries in the last two channels of x (v / VELOCITY_BASE_SCALE_MPS, actor frame):
-  waypoint_k = v (k + 1) dt + residual_k. The decoder then learns the change of motion, not
-  the motion itself.
-
   Attributes:
-    config: model config (`sim_hidden`, `decoder_velocity_base`).
+    config: model config (`sim_hidden`).
     num_future: T waypoints (data config `num_future`).
-    future_dt_s: their spacing (data config `future_dt_s`).
   """
   config: Any
   num_future: int = 10
-  future_dt_s: float = 0.5
 
   @nn.compact
   def __call__(self, x, z, xy_m, yaw_rad, valid):
@@ -201,9 +192,4 @@ class Decoder(nn.Module):
     x, z = _zero_padded(x, valid), _zero_padded(z, valid)
     h0 = _Mlp2(c.sim_hidden, c.sim_hidden, name="h0")(x, z)
     o = SIM(c.sim_hidden, 2 * self.num_future, name="sim")(h0, xy_m, yaw_rad, valid)
-    traj = o.reshape(o.shape[:-1] + (self.num_future, 2)) * TRAJ_SCALE_M
-    if c.get("decoder_velocity_base", False):
-      v = x[..., -2:] * VELOCITY_BASE_SCALE_MPS                       # (..., N, 2)
-      t = self.future_dt_s * jnp.arange(1, self.num_future + 1, dtype=traj.dtype)
-      traj = traj + v[..., None, :] * t[:, None]
-    return traj
+    return o.reshape(o.shape[:-1] + (self.num_future, 2)) * TRAJ_SCALE_M
