@@ -7,7 +7,7 @@ against the training step, for one or more runs, as one PNG and a printed table.
 
 By default the points are the `val_*` records training logged in WORKDIR/metrics.jsonl
 (`train.val_eval_every`). With --from_checkpoints every checkpoint kept in the workdir is
-evaluated instead (`eval_lib.validation_summary` on the first --scenes val scenes), which also
+evaluated instead (`validation.validation_summary` on the first --scenes val scenes), which also
 serves runs trained before forecasting metrics were logged.
 """
 from __future__ import annotations
@@ -34,10 +34,11 @@ def records_from_jsonl(workdir: str) -> list[dict]:
 
 
 def records_from_checkpoints(config, workdir: str, max_scenes: int) -> list[dict]:
-  """`eval_lib.validation_summary` of every checkpoint kept in WORKDIR, by step."""
+  """`validation.validation_summary` of every checkpoint kept in WORKDIR, by step."""
+  import jax
   import jax.numpy as jnp
 
-  from ilvm_jax import checkpoints, eval_lib, train_lib
+  from ilvm_jax import checkpoints, eval_lib, train_lib, validation
   from ilvm_jax.data import loader
   from ilvm_jax.model.ilvm import build_model
   train_lib.setup_prng(config.train)
@@ -52,11 +53,8 @@ def records_from_checkpoints(config, workdir: str, max_scenes: int) -> list[dict
   eval_lib.restore_params(model, config, workdir, eval_lib._batch1(first))  # shape check
   out = []
   for step in steps:
-    params = train_lib.load_params(workdir, config, step)
-    params = {k: v for k, v in params.items()} if isinstance(params, dict) else params
-    import jax
-    params = jax.tree.map(jnp.asarray, params)
-    out.append({"step": int(step), **eval_lib.validation_summary(
+    params = jax.tree.map(jnp.asarray, train_lib.load_params(workdir, config, step))
+    out.append({"step": int(step), **validation.validation_summary(
         model, params, config, config.data.data_dir, max_scenes)})
   return out
 

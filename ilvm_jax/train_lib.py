@@ -24,7 +24,7 @@ Loop (`train_and_evaluate`)
   (step, loss, every loss term, beta, KL, gradient / parameter / update norms, steps_per_s),
   the same scalars as TensorBoard events in WORKDIR/tensorboard (`train.tensorboard`,
   `ilvm_jax.metric_writer`), and a tqdm progress bar on stderr. Every `train.val_eval_every`
-  steps and at the end, `eval_lib.validation_summary` on the first `train.val_eval_scenes`
+  steps and at the end, `validation.validation_summary` on the first `train.val_eval_scenes`
   val scenes: detection AP and, at the recall point, ILVM's and constant velocity's
   minSFDE and SCR_5s (keys `val_*`; `python -m ilvm_jax.curves` plots them).
 * Health: a non-finite loss or gradient stops the run with `NonFiniteError` naming the step
@@ -66,7 +66,7 @@ import optax
 from flax import struct
 from jax.sharding import Mesh
 
-from ilvm_jax import (checkpoints, distributed, eval_lib, losses, metric_writer, schedules,
+from ilvm_jax import (checkpoints, distributed, losses, metric_writer, schedules, validation,
                       workdir_lock)
 from ilvm_jax.geometry import BevGrid
 
@@ -435,19 +435,6 @@ def evaluate_split(model, config, params, data_dir: str, split: str, mesh: Mesh,
   return {k: v / n for k, v in sums.items()}
 
 
-def validation_detection(model, config, params, data_dir: str, max_scenes: int) -> dict:
-  """Detection AP (IoU 0.5 / 0.7, visible actors) and the highest recall on the first
-  `max_scenes` (-1: all) validation scenes; {} when the split has no scene."""
-  from ilvm_jax import eval_detection
-  from ilvm_jax.types import ValidationError
-  try:
-    records = eval_detection.detection_records(model, {"params": params}, config, data_dir,
-                                               "val", max_scenes=max_scenes, progress=False)
-  except ValidationError:
-    return {}
-  return eval_detection.detection_summary(records)
-
-
 @workdir_lock.exclusive_workdir("training", validate=validate_train_config)
 def train_and_evaluate(config, workdir: str) -> dict:
   """Trains `config` in `workdir` (resuming from its checkpoints) and validates.
@@ -500,7 +487,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
   val_every = int(config.train.val_eval_every)
 
   def log_validation(step: int, write: bool = True) -> dict:
-    summary = eval_lib.validation_summary(model, distributed.host_local(state.params), config,
+    summary = validation.validation_summary(model, distributed.host_local(state.params), config,
                                           data_dir, int(config.train.val_eval_scenes))
     if write:
       writer.write({"step": step, **{f"val_{k}": v for k, v in summary.items()}})
@@ -558,7 +545,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
     for k in ("min_sfde", "scr_5s", "cv_min_sfde", "cv_scr_5s"):
       if k in summary:
         val[f"{k}_first{int(config.train.val_eval_scenes)}"] = summary[k]
-    val.update(validation_detection(model, config, distributed.host_local(state.params),
+    val.update(validation.validation_detection(model, config, distributed.host_local(state.params),
                                     data_dir, -1))   # detection AP on every val scene
   if is_main:
     writer.close()

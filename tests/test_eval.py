@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ilvm_jax import eval_lib, inference, train_lib
+from ilvm_jax import eval_lib, inference, train_lib, validation
 from ilvm_jax.data import loader
 from ilvm_jax.metrics import collision
 from ilvm_jax.model.ilvm import ILVM, build_model, sample_scenes
@@ -222,7 +222,7 @@ def test_validation_summary_equals_evaluate_on_the_same_scenes(setup):
   c = make_config(config, config.data.data_dir, use_gt_boxes=True, num_samples=3,
                   split="val", max_scenes=2)
   m = eval_lib.evaluate(c, workdir, progress=False)
-  v = eval_lib.validation_summary(model, params["params"], c, c.data.data_dir, 2)
+  v = validation.validation_summary(model, params["params"], c, c.data.data_dir, 2)
   assert m["num_tp_actors"] > 0
   for key in ("min_sfde", "mean_sfde", "scr_5s", "det_ap_iou05", "det_ap_iou07"):
     assert v[key] == pytest.approx(m[key], rel=1e-6, abs=1e-9), key
