@@ -545,8 +545,8 @@ def train_and_evaluate(config, workdir: str) -> dict:
     for k in ("min_sfde", "scr_5s", "cv_min_sfde", "cv_scr_5s"):
       if k in summary:
         val[f"{k}_first{int(config.train.val_eval_scenes)}"] = summary[k]
-    val.update(validation.validation_detection(model, config, distributed.host_local(state.params),
-                                    data_dir, -1))   # detection AP on every val scene
+    val.update(validation.validation_detection(   # detection AP on every val scene
+        model, config, distributed.host_local(state.params), data_dir, -1))
   if is_main:
     writer.close()
     summary = ", ".join(f"{k}={v:.4g}" for k, v in val.items()
