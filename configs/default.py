@@ -108,6 +108,8 @@ def get_config() -> ml_collections.ConfigDict:
   m.actor_cnn_filters = (32, 64, 64, 128)
   m.actor_feature_dim = 128    # paper: 512
   m.sim_hidden = 64
+  m.sim_neighbours = 0         # SIM graph: 0 fully connected (paper); k: the k nearest actors
+  m.sim_radius_m = 0.0         # SIM graph: 0 no limit; r: no messages between actors > r m apart
   m.latent_dim = 64
   m.future_embed = "mlp"       # mlp | gru  (encoder's ground-truth future embedding)
   m.future_embed_dim = 64      # paper: 64

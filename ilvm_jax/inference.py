@@ -29,7 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ilvm_jax.model import detection as det_lib
-from ilvm_jax.model.ilvm import ILVM, sample_scenes
+from ilvm_jax.model.ilvm import ILVM
+from ilvm_jax.model.sampling import sample_scenes
 from ilvm_jax.model.latent import actor_to_ego
 
 

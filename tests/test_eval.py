@@ -20,7 +20,8 @@ import pytest
 from ilvm_jax import eval_lib, inference, train_lib, validation
 from ilvm_jax.data import loader
 from ilvm_jax.metrics import collision
-from ilvm_jax.model.ilvm import ILVM, build_model, sample_scenes
+from ilvm_jax.model.ilvm import ILVM, build_model
+from ilvm_jax.model.sampling import sample_scenes
 from ilvm_jax.model.latent import actor_to_ego
 from ilvm_jax.types import ValidationError
 

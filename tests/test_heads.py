@@ -20,7 +20,7 @@ import pytest
 
 from configs import test as test_config
 from ilvm_jax.heads import AUTOREGRESSIVE_HEADS, HEADS, IMPLICIT_HEADS, gaussian, make_head
-from ilvm_jax.heads.autoregressive import knn
+from ilvm_jax.model.graph import knn
 from ilvm_jax.heads.latent_head import LatentHead
 
 CFG = test_config.get_config().model

@@ -13,7 +13,7 @@ from configs import paper as paper_config
 from configs import test as test_config
 from ilvm_jax.data import hdmap
 from ilvm_jax.data import lidar as lidar_lib
-from ilvm_jax.model import ilvm, latent
+from ilvm_jax.model import ilvm, latent, sampling
 from ilvm_jax.model.roi import rotated_roi_align
 from ilvm_jax.types import Actors, Ego, Scene
 
@@ -173,18 +173,18 @@ RNG = jax.random.PRNGKey(11)
 
 def test_sampler_chunked_vmapped_and_looped_agree():
   s = 5
-  whole = ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, s, s)
-  chunked = ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, s, 2)   # 3 chunks, 1 padded
+  whole = sampling.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, s, s)
+  chunked = sampling.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, s, 2)   # 3 chunks, 1 padded
   assert whole.shape == (s, B, N, T, 2)
   np.testing.assert_allclose(np.asarray(chunked), np.asarray(whole), rtol=1e-5, atol=1e-4)
   mu, sigma = jax.jit(lambda: MODEL.apply(VARS, X, XY, YAW, V, method=ilvm.ILVM.prior))()
   decode = jax.jit(lambda z: MODEL.apply(VARS, X, z, XY, YAW, V, method=ilvm.ILVM.decode))
-  for k, key in enumerate(ilvm.sample_keys(RNG, s)):       # one sample at a time
+  for k, key in enumerate(sampling.sample_keys(RNG, s)):       # one sample at a time
     z = latent.sample_diag_gaussian(key, mu, sigma)
     y = decode(z)
     np.testing.assert_allclose(np.asarray(whole[k]), np.asarray(y), rtol=1e-5, atol=1e-4)
   # Deterministic: same inputs and key -> bitwise the same samples.
-  again = ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, s, s)
+  again = sampling.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, s, s)
   np.testing.assert_array_equal(np.asarray(again), np.asarray(whole))
   # Samples differ from each other (the latent carries the stochasticity) ...
   assert float(jnp.abs(whole[0] - whole[1])[V].max()) > 1e-5
@@ -194,14 +194,14 @@ def test_sampler_chunked_vmapped_and_looped_agree():
 
 def test_sampler_rejects_bad_sizes_and_auto_chunks():
   with pytest.raises(ValueError, match="sample_chunk"):
-    ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 4, -1)
+    sampling.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 4, -1)
   with pytest.raises(ValueError, match="num_samples"):
-    ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 0, 2)
-  assert ilvm.auto_chunk(48) == 14 and ilvm.auto_chunk(64) == 8 and ilvm.auto_chunk(500) == 1
-  assert ilvm.auto_chunk(64, num_scenes=4) == 2
-  auto = ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 3, 0)
+    sampling.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 0, 2)
+  assert sampling.auto_chunk(48) == 14 and sampling.auto_chunk(64) == 8 and sampling.auto_chunk(500) == 1
+  assert sampling.auto_chunk(64, num_scenes=4) == 2
+  auto = sampling.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 3, 0)
   np.testing.assert_allclose(np.asarray(auto), np.asarray(
-      ilvm.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 3, 1)), rtol=1e-5, atol=1e-4)
+      sampling.sample_scenes(MODEL, VARS, X, XY, YAW, V, RNG, 3, 1)), rtol=1e-5, atol=1e-4)
 
 
 def test_forecasting_only_init_matches_sampler_params():

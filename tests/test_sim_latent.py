@@ -13,7 +13,7 @@ from hypothesis import given, settings, strategies as st
 
 from configs import test as test_config
 from ilvm_jax import geometry
-from ilvm_jax.model import latent, sim
+from ilvm_jax.model import graph, latent, sim
 
 CFG = test_config.get_config().model
 N = 6           # actors (valid ones first in the base scene)
@@ -222,7 +222,7 @@ def test_masked_max_matches_reference_and_empty_is_zero():
   m = rng.normal(size=(2, 5, 5, 3)).astype(np.float32)
   mask = rng.random((2, 5, 5)) < 0.5
   mask[1, :, 2] = False
-  got = np.asarray(sim.masked_max(jnp.asarray(m), jnp.asarray(mask)))
+  got = np.asarray(graph.masked_max(jnp.asarray(m), jnp.asarray(mask)))
   for b in range(2):
     for v in range(5):
       rows = m[b, mask[b, :, v], v]
@@ -232,7 +232,7 @@ def test_masked_max_matches_reference_and_empty_is_zero():
 
 
 def test_edge_mask_has_no_self_loops_and_ignores_padding():
-  m = np.asarray(sim.edge_mask(jnp.array([True, False, True])))
+  m = np.asarray(graph.edge_mask(jnp.array([True, False, True])))
   np.testing.assert_array_equal(m, [[False, False, True], [False, False, False],
                                     [True, False, False]])
 

@@ -46,39 +46,10 @@ from ilvm_jax import geometry
 from ilvm_jax.heads import gaussian
 from ilvm_jax.heads.base import (HeadBase, actor_mean, base_metrics, masked, sanitize_inputs,
                                  sanitize_target, waypoint_sum)
+from ilvm_jax.model.graph import gather_neighbours, knn
 
 POS_SCALE_M = 10.0   # positions entering networks are divided by this
 STEP_SCALE_M = 5.0   # displacements: network mean output times this; inputs divided by it
-_FAR_M = 1e9         # distance given to non-neighbours in the kNN selection
-
-
-# ---------------------------------------------------------------- neighbours
-def knn(xy_m, valid, k: int):
-  """The k nearest other valid actors of every actor, nearest first.
-
-  Args:
-    xy_m: (..., N, 2) current centres, metres. valid: (..., N) bool. k: neighbours (static).
-  Returns:
-    idx (..., N, k) int32 indices into N, slot_valid (..., N, k) bool (False for empty
-    slots: fewer than k other valid actors, or a padded receiver).
-  """
-  n = xy_m.shape[-2]
-  d = jnp.linalg.norm(masked(xy_m[..., :, None, :] - xy_m[..., None, :, :],
-                             ~jnp.eye(n, dtype=bool)), axis=-1)
-  ok = valid[..., :, None] & valid[..., None, :] & ~jnp.eye(n, dtype=bool)
-  d = jnp.where(ok, d, _FAR_M)
-  kk = min(int(k), n)
-  neg, idx = jax.lax.top_k(-d, kk)
-  slot = (-neg < _FAR_M) & valid[..., None]
-  if kk < k:
-    pad = [(0, 0)] * (idx.ndim - 1) + [(0, k - kk)]
-    idx, slot = jnp.pad(idx, pad), jnp.pad(slot, pad)
-  return idx.astype(jnp.int32), slot
-
-
-def gather_neighbours(a, idx):
-  """a (..., N, F), idx (..., N, k) -> (..., N, k, F): row idx[n, j] of a for each n, j."""
-  return jnp.take_along_axis(a[..., None, :, :], idx[..., None], axis=-2)
 
 
 def own_features(p, p_prev, prev_valid, t, num_future: int):

@@ -15,7 +15,7 @@ import flax.linen as nn
 
 from ilvm_jax.heads import gaussian
 from ilvm_jax.heads.base import Mlp, masked
-from ilvm_jax.model.latent import TRAJ_SCALE_M
+from ilvm_jax.model.latent import TRAJ_SCALE_M, sim_graph
 from ilvm_jax.model.sim import SIM
 
 
@@ -32,7 +32,7 @@ class GaussianSimDecoder(nn.Module):
   def __call__(self, x, z, xy_m, yaw_rad, valid):
     c = self.config
     h0 = Mlp((c.sim_hidden, c.sim_hidden), name="h0")(masked(x, valid), masked(z, valid))
-    o = SIM(c.sim_hidden, 5 * self.num_future, name="sim")(h0, xy_m, yaw_rad, valid)
+    o = SIM(c.sim_hidden, 5 * self.num_future, name="sim", **sim_graph(c))(h0, xy_m, yaw_rad, valid)
     raw = o.reshape(o.shape[:-1] + (self.num_future, 5))
     mu, sigma, rho = gaussian.from_raw(raw, mean_scale_m=TRAJ_SCALE_M,
                                        sigma_min_m=self.sigma_min_m)

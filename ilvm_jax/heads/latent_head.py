@@ -42,7 +42,7 @@ from ilvm_jax.heads.explicit_decoder import GaussianSimDecoder
 from ilvm_jax.heads.mlp_decoder import MlpDecoder
 from ilvm_jax.heads.mlp_latent import MlpEncoder, MlpPrior
 from ilvm_jax.model import latent
-from ilvm_jax.model.ilvm import auto_chunk
+from ilvm_jax.model.sampling import auto_chunk
 
 PRIOR_KINDS = ("sim", "mlp", "fixed")
 ENCODER_KINDS = ("sim", "mlp")

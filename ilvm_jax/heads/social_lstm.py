@@ -21,15 +21,9 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
-from ilvm_jax.heads.autoregressive import ArHeadBase, gather_neighbours
+from ilvm_jax.heads.autoregressive import ArHeadBase
 from ilvm_jax.heads.base import masked
-
-
-def masked_max_slots(a, mask):
-  """(..., N, k, F), (..., N, k) -> (..., N, F): max over valid slots, 0 where none."""
-  low = jnp.finfo(a.dtype).min
-  pooled = jnp.max(jnp.where(mask[..., None], a, low), axis=-2)
-  return jnp.where(jnp.any(mask, -1)[..., None], pooled, 0.0)
+from ilvm_jax.model.graph import gather_neighbours, masked_max
 
 
 class SocialLstmStep(nn.Module):
@@ -42,7 +36,7 @@ class SocialLstmStep(nn.Module):
     h_nb = gather_neighbours(h, ctx["idx"])                              # (..., N, k, H)
     msg = nn.relu(nn.Dense(self.hidden, name="pool_h")(h_nb)
                   + nn.Dense(self.hidden, use_bias=False, name="pool_rel")(nbr))
-    social = masked_max_slots(msg, nbr_mask)
+    social = masked_max(msg, nbr_mask, axis=-2)
     inp = jnp.concatenate([nn.relu(nn.Dense(self.hidden, name="own")(own)), social], -1)
     (c, h), _ = nn.LSTMCell(self.hidden, name="lstm")((c, h), inp)
     c, h = masked(c, ctx["valid"]), masked(h, ctx["valid"])

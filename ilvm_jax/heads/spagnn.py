@@ -18,7 +18,7 @@ from __future__ import annotations
 from ilvm_jax.heads import gaussian
 from ilvm_jax.heads.base import (HeadBase, Mlp, actor_mean, base_metrics, masked,
                                  sanitize_inputs, sanitize_target, waypoint_sum)
-from ilvm_jax.model.latent import TRAJ_SCALE_M
+from ilvm_jax.model.latent import TRAJ_SCALE_M, sim_graph
 from ilvm_jax.model.sim import SIM
 
 
@@ -30,8 +30,9 @@ class SpagnnHead(HeadBase):
     if rounds < 1:
       raise ValueError(f"config key 'model.heads.spagnn_rounds': {rounds}, want >= 1")
     self.h0 = Mlp((m.sim_hidden, m.sim_hidden))
-    self.sims = [SIM(m.sim_hidden, m.sim_hidden) for _ in range(rounds - 1)] + [
-        SIM(m.sim_hidden, 5 * int(self.num_future))]
+    g = sim_graph(m)
+    self.sims = [SIM(m.sim_hidden, m.sim_hidden, **g) for _ in range(rounds - 1)] + [
+        SIM(m.sim_hidden, 5 * int(self.num_future), **g)]
 
   def distribution(self, x, xy_m, yaw_rad, valid):
     """-> mu (B, N, T, 2) m, sigma (B, N, T, 2) m, rho (B, N, T) per waypoint."""

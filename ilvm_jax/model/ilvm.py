@@ -9,8 +9,8 @@ Training (`ILVM.__call__`) pools actor features at the GROUND-TRUTH boxes (optio
 perturbed like detections: `_perturb_poses`, `_perturb_actor_set`) and decodes one
 posterior latent per scene drawn with the 'latent' rng stream; inference pools them at
 detected boxes (`ILVM.actor_features` with detection poses) and draws S scene samples from
-the prior with `sample_scenes`, which starts from the actor features, so perception runs
-once however large S is (Alg. 2).
+the prior with `ilvm_jax.model.sampling.sample_scenes`, which starts from the actor
+features, so perception runs once however large S is (Alg. 2).
 
 `model_config` / `data_config` are `config.model` / `config.data` (a ConfigDict is frozen to
 a FrozenConfigDict on construction, so the module compares and hashes by value and can be a
@@ -18,7 +18,6 @@ static jit argument across re-creations).
 """
 from __future__ import annotations
 
-import functools
 import math
 from typing import Any
 
@@ -414,76 +413,3 @@ def without_training_noise(model: ILVM) -> ILVM:
 def build_model(config) -> ILVM:
   """ILVM from a full config (`config.model`, `config.data`)."""
   return ILVM(config.model, config.data)
-
-
-EDGE_BUDGET = 32768  # edges (samples x N x N) per decoding chunk, see `auto_chunk`
-
-
-def auto_chunk(num_actors: int, num_scenes: int = 1, edge_budget: int = EDGE_BUDGET) -> int:
-  """Samples per chunk so that a chunk holds about `edge_budget` edges
-  (samples x num_scenes x N x N; num_scenes = the product of the batch shape).
-
-  Measured on the 2-core CPU (python -m ilvm_jax.bench sampling, S = 1000): at N = 48,
-  chunks of 8-50 samples (18k-115k edges) were equally fast, 100+ slower; at N = 64, 8
-  samples (33k edges) took about half the time of 25 (102k edges): the (chunk, N, N, 64)
-  f32 edge tensors should stay near the per-core cache size (~8 MiB at 32k edges).
-  """
-  return max(1, int(edge_budget) // (max(1, int(num_scenes)) * max(1, int(num_actors)) ** 2))
-
-
-def sample_keys(rng, num_samples: int):
-  """The per-sample keys `sample_scenes` uses: sample s decodes z_s drawn with keys[s]."""
-  return jax.random.split(rng, num_samples)
-
-
-@functools.partial(jax.jit, static_argnames=("model", "num_samples", "chunk"))
-def sample_scenes(model: ILVM, params, x, xy_m, yaw_rad, valid, rng, num_samples: int,
-                  chunk: int | None = None):
-  """S scene samples from the prior, decoded in parallel (Alg. 2), from ACTOR FEATURES.
-
-  Perception (backbone, detection, RoI features) is not part of this function: run
-  `ILVM.actor_features` once and sample as many scenes as needed from its `x`.
-
-  The prior runs once; sample s draws Z^s = mu + sigma * eps with `sample_keys(rng, S)[s]`
-  (so chunked, vmapped and looped sampling are bitwise comparable) and decodes it. S is
-  processed in `ceil(S / chunk)` sequential chunks (`lax.map`) of `chunk` samples each
-  (`vmap`): peak memory scales with `chunk`, not S, because the decoder's (chunk, ..., N, N,
-  hidden) edge tensors are reused across chunks. The last chunk is padded with repeats
-  of the last key and the padding dropped. Terms that do not depend on Z (the pose part of
-  the edge MLP, W_x x in H0) are computed once by construction (see latent.py / sim.py).
-
-  Args:
-    model: the ILVM module (static). params: its variables ({'params': ...}), at least
-      the prior and decoder.
-    x: (..., N, D) actor features; xy_m (..., N, 2), yaw_rad (..., N) boxes (ego frame);
-      valid (..., N) bool.
-    rng: a PRNG key. num_samples: S (static). chunk: samples per chunk (static); None or
-      0 (config `model.sample_chunk = 0`): `auto_chunk(N, batch size)`.
-  Returns:
-    (S, ..., N, T, 2) waypoints in each actor's frame, metres (0 for padded actors).
-  """
-  if not chunk:
-    chunk = auto_chunk(valid.shape[-1], math.prod(valid.shape[:-1]))
-  if num_samples < 1 or chunk < 1:
-    raise ValueError(f"sample_scenes: num_samples={num_samples} must be >= 1 and chunk={chunk} "
-                     ">= 1 or 0 for auto (config key 'model.sample_chunk')")
-  mu, sigma = model.apply(params, x, xy_m, yaw_rad, valid, method=ILVM.prior)
-  keys = sample_keys(rng, num_samples)
-  chunk = min(chunk, num_samples)
-  n_chunks = -(-num_samples // chunk)
-  pad = n_chunks * chunk - num_samples
-  if pad:
-    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)])
-  keys = keys.reshape((n_chunks, chunk) + keys.shape[1:])
-
-  def decode_one(key):
-    z = sample_diag_gaussian(key, mu, sigma)
-    return model.apply(params, x, z, xy_m, yaw_rad, valid, method=ILVM.decode)
-
-  decode_chunk = jax.vmap(decode_one)
-  if n_chunks == 1:
-    y = decode_chunk(keys[0])[None]
-  else:
-    y = jax.lax.map(decode_chunk, keys)
-  y = y.reshape((n_chunks * chunk,) + y.shape[2:])
-  return y[:num_samples]

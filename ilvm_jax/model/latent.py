@@ -89,15 +89,23 @@ class _Mlp2(nn.Module):
     return nn.Dense(self.out, name="out")(nn.relu(y))
 
 
+def sim_graph(config) -> dict:
+  """The SIM graph keys of a model config (`sim_neighbours`, `sim_radius_m`) as SIM
+  attributes."""
+  return {"neighbours": int(config.sim_neighbours), "radius_m": float(config.sim_radius_m)}
+
+
 class _GaussianSims(nn.Module):
   """Two SIMs over the same H0: means and sigmas of a diagonal Gaussian per actor."""
   hidden: int
   latent_dim: int
+  graph: tuple = ()   # SIM graph attributes as sorted (name, value) pairs (`sim_graph`)
 
   @nn.compact
   def __call__(self, h0, xy_m, yaw_rad, valid):
-    mu = SIM(self.hidden, self.latent_dim, name="sim_mu")(h0, xy_m, yaw_rad, valid)
-    raw = SIM(self.hidden, self.latent_dim, name="sim_sigma")(h0, xy_m, yaw_rad, valid)
+    g = dict(self.graph)
+    mu = SIM(self.hidden, self.latent_dim, name="sim_mu", **g)(h0, xy_m, yaw_rad, valid)
+    raw = SIM(self.hidden, self.latent_dim, name="sim_sigma", **g)(h0, xy_m, yaw_rad, valid)
     sigma = jnp.where(valid[..., None], positive_sigma(raw), 1.0)
     return mu, sigma
 
@@ -118,7 +126,8 @@ class Prior(nn.Module):
     c = self.config
     x = _zero_padded(x, valid)
     h0 = _Mlp2(c.sim_hidden, c.sim_hidden, name="h0")(x)
-    return _GaussianSims(c.sim_hidden, c.latent_dim, name="latent")(h0, xy_m, yaw_rad, valid)
+    return _GaussianSims(c.sim_hidden, c.latent_dim, tuple(sorted(sim_graph(c).items())),
+                         name="latent")(h0, xy_m, yaw_rad, valid)
 
 
 class FutureEmbed(nn.Module):
@@ -171,7 +180,8 @@ class Encoder(nn.Module):
     x = _zero_padded(x, valid)
     y = FutureEmbed(c.future_embed, c.get("future_embed_dim", 64), name="future")(future_m, fv)
     h0 = _Mlp2(c.sim_hidden, c.sim_hidden, name="h0")(x, y)
-    return _GaussianSims(c.sim_hidden, c.latent_dim, name="latent")(h0, xy_m, yaw_rad, valid)
+    return _GaussianSims(c.sim_hidden, c.latent_dim, tuple(sorted(sim_graph(c).items())),
+                         name="latent")(h0, xy_m, yaw_rad, valid)
 
 
 class Decoder(nn.Module):
@@ -191,5 +201,6 @@ class Decoder(nn.Module):
     c = self.config
     x, z = _zero_padded(x, valid), _zero_padded(z, valid)
     h0 = _Mlp2(c.sim_hidden, c.sim_hidden, name="h0")(x, z)
-    o = SIM(c.sim_hidden, 2 * self.num_future, name="sim")(h0, xy_m, yaw_rad, valid)
+    o = SIM(c.sim_hidden, 2 * self.num_future, name="sim", **sim_graph(c))(h0, xy_m, yaw_rad,
+                                                                           valid)
     return o.reshape(o.shape[:-1] + (self.num_future, 2)) * TRAJ_SCALE_M

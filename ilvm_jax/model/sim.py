@@ -26,6 +26,12 @@ Choices where the paper is silent (Alg. 1 / supplementary "Scene Interaction Mod
 * Inputs of padded actors (h, xy, yaw) are replaced by zeros before use, so padding may hold
   ANY values (even NaN / inf) without touching valid outputs or gradients; padded actors
   never send messages and their outputs are exactly 0.
+* The last edge layer's bias is added after the max (`_LastEdgeLayer`): the same value, one
+  pass over the edge tensor fewer.
+* Beyond the paper, `neighbours = k` (config `model.sim_neighbours`) replaces the fully
+  connected graph by each receiver's k nearest other actors (`graph.knn`, messages
+  (..., N, k, E)), and `radius_m` (`model.sim_radius_m`) drops pairs farther apart; both 0
+  by default (the paper's graph). With k >= N - 1 the kNN graph is the full graph.
 * GRU: `flax.linen.GRUCell` with the incoming h as carry and a_v as input; the carry width is
   the width of h (the caller's H).
 """
@@ -35,8 +41,10 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from ilvm_jax import geometry
+from ilvm_jax.model import graph
 
 POSE_SCALE_M = 10.0  # edge-feature distances (dx, dy, dist) are divided by this
+_POSE_SCALE = (1 / POSE_SCALE_M, 1 / POSE_SCALE_M, 1.0, 1.0, 1 / POSE_SCALE_M)
 
 
 def pairwise_poses(xy_m, yaw_rad):
@@ -52,31 +60,28 @@ def pairwise_poses(xy_m, yaw_rad):
   rel = geometry.relative_pose(
       xy_m[..., :, None, :], yaw_rad[..., :, None],   # sender u along axis -3
       xy_m[..., None, :, :], yaw_rad[..., None, :])   # receiver v along axis -2
-  scale = jnp.asarray([1 / POSE_SCALE_M, 1 / POSE_SCALE_M, 1.0, 1.0, 1 / POSE_SCALE_M],
-                      rel.dtype)
-  return rel * scale
+  return _scaled(rel)
 
 
-def edge_mask(valid):
-  """(..., N) bool -> (..., N_u, N_v) bool: u and v valid and u != v."""
-  n = valid.shape[-1]
-  not_self = ~jnp.eye(n, dtype=bool)
-  return valid[..., :, None] & valid[..., None, :] & not_self
+def _scaled(rel):
+  """Divides the distances of (..., 5) relative poses by POSE_SCALE_M."""
+  return rel * jnp.asarray(_POSE_SCALE, rel.dtype)
 
 
-def masked_max(messages, mask):
-  """Feature-wise max over senders, 0 where there is none.
+class _LastEdgeLayer(nn.Module):
+  """The edge MLP's last layer as (x @ kernel, bias), parameters named as `nn.Dense`'s.
 
-  Args:
-    messages: (..., N_u, N_v, F).
-    mask: (..., N_u, N_v) bool, which messages exist.
-  Returns:
-    (..., N_v, F); rows with no True in the mask are exactly 0 (value and gradient finite).
-  """
-  low = jnp.finfo(messages.dtype).min
-  pooled = jnp.max(jnp.where(mask[..., None], messages, low), axis=-3)
-  has_any = jnp.any(mask, axis=-2)[..., None]
-  return jnp.where(has_any, pooled, 0.0)
+  The bias is the same for every sender, so the SIM adds it after the max over senders:
+  max_u(a_u + b) == max_u(a_u) + b exactly (rounding is monotone), one full pass over the
+  (..., N, N, hidden) messages fewer."""
+  features: int
+
+  @nn.compact
+  def __call__(self, x):
+    kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                        (x.shape[-1], self.features))
+    bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+    return jnp.dot(x, kernel), bias
 
 
 class SIM(nn.Module):
@@ -87,11 +92,16 @@ class SIM(nn.Module):
     out_dim: output width per actor.
     edge_layers: layers of the message MLP (paper: 3).
     out_layers: layers of the output MLP (paper: 2).
+    neighbours: 0 (the paper): fully connected; k > 0: each actor receives from its k
+      nearest other actors only (`graph.knn`), so the edge work grows as N k, not N^2.
+    radius_m: 0: no limit; > 0: no messages between actors farther apart than this.
   """
   hidden: int
   out_dim: int
   edge_layers: int = 3
   out_layers: int = 2
+  neighbours: int = 0
+  radius_m: float = 0.0
 
   @nn.compact
   def __call__(self, h, xy_m, yaw_rad, valid):
@@ -106,22 +116,38 @@ class SIM(nn.Module):
     Returns:
       (..., N, out_dim) outputs, 0 for padded actors.
     """
-    if self.edge_layers < 1 or self.out_layers < 1:
-      raise ValueError("SIM: edge_layers and out_layers must be >= 1")
+    if self.edge_layers < 1 or self.out_layers < 1 or self.neighbours < 0:
+      raise ValueError("SIM: edge_layers and out_layers must be >= 1, neighbours >= 0 "
+                       "(config key 'model.sim_neighbours')")
     valid = valid.astype(bool)
     h = jnp.where(valid[..., None], h, 0.0)
     xy_m = jnp.where(valid[..., None], xy_m, 0.0)
     yaw_rad = jnp.where(valid, yaw_rad, 0.0)
 
     # First edge layer, factorised: W_a h_u + W_b h_v + W_c T + b.
-    pose = pairwise_poses(xy_m, yaw_rad)                                  # (..., N, N, 5)
     send = nn.Dense(self.hidden, name="edge_in_sender")(h)                # (..., N, E)
     recv = nn.Dense(self.hidden, use_bias=False, name="edge_in_receiver")(h)
-    rel = nn.Dense(self.hidden, use_bias=False, name="edge_in_pose")(pose)  # (..., N, N, E)
-    e = send[..., :, None, :] + recv[..., None, :, :] + rel
-    for k in range(1, self.edge_layers):
+    w_pose = nn.Dense(self.hidden, use_bias=False, name="edge_in_pose")
+    if self.neighbours:   # (..., N_v, k, E): slot j of receiver v holds sender idx[v, j]
+      idx, mask = graph.knn(xy_m, valid, self.neighbours, self.radius_m)
+      pose = geometry.relative_pose(
+          graph.gather_neighbours(xy_m, idx),
+          graph.gather_neighbours(yaw_rad[..., None], idx)[..., 0],
+          xy_m[..., :, None, :], yaw_rad[..., :, None])
+      pose = _scaled(pose)
+      e = graph.gather_neighbours(send, idx) + recv[..., :, None, :] + w_pose(pose)
+      sender_axis = -2
+    else:                 # (..., N_u, N_v, E)
+      mask = graph.edge_mask(valid, xy_m, self.radius_m)
+      e = send[..., :, None, :] + recv[..., None, :, :] + w_pose(pairwise_poses(xy_m, yaw_rad))
+      sender_axis = -3
+    for k in range(1, self.edge_layers - 1):
       e = nn.Dense(self.hidden, name=f"edge_{k}")(nn.relu(e))
-    agg = masked_max(e, edge_mask(valid))                                 # (..., N, E)
+    if self.edge_layers > 1:
+      e, bias = _LastEdgeLayer(self.hidden, name=f"edge_{self.edge_layers - 1}")(nn.relu(e))
+    else:
+      bias = 0.0
+    agg = graph.masked_max(e, mask, sender_axis, offset=bias)                 # (..., N, E)
 
     h_new, _ = nn.GRUCell(features=h.shape[-1], name="gru")(h, agg)
     o = h_new

@@ -1,0 +1,180 @@
+"""The scene sampler at scale (ilvm_jax/model/sampling.py) and the sparse SIM graph
+(`model.sim_neighbours`, `model.sim_radius_m`; ilvm_jax/model/graph.py)."""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from configs import test as test_config
+from ilvm_jax import geometry
+from ilvm_jax.model import graph, ilvm, sampling, sim
+
+CFG = test_config.get_config()
+MODEL = ilvm.build_model(CFG)
+N, NV, D = 21, 13, int(CFG.model.actor_feature_dim)
+FAST = settings(max_examples=6, deadline=None, derandomize=True)
+
+
+def _scene(seed=0, n=N, nv=NV):
+  """One scene: nv valid actors at random slots of n; padded slots hold NaN / garbage."""
+  r = np.random.default_rng(seed)
+  valid = np.zeros(n, bool)
+  valid[r.permutation(n)[:nv]] = True
+  x = r.normal(size=(n, D)).astype(np.float32)
+  xy = np.stack([r.uniform(-40, 40, n), r.uniform(-20, 20, n)], -1).astype(np.float32)
+  yaw = r.uniform(-math.pi, math.pi, n).astype(np.float32)
+  x[~valid], xy[~valid], yaw[~valid] = np.nan, 1e6, np.inf
+  return tuple(jnp.asarray(a) for a in (x, xy, yaw, valid))
+
+
+SCENE = _scene()
+VALID = np.asarray(SCENE[3])
+VARS = jax.jit(lambda: MODEL.init(jax.random.PRNGKey(0), *_scene(1), method=ilvm.ILVM.forecast)
+               )()
+RNG = jax.random.PRNGKey(5)
+
+
+def _sample(s, chunk=0, bucket=8, scene=SCENE, model=MODEL):
+  return np.asarray(sampling.sample_scenes(model, VARS, *scene, RNG, s, chunk, bucket))
+
+
+# ---------------------------------------------------------------- sizes and chunks
+def test_bucket_size_chunk_rule_and_balance():
+  assert [sampling.bucket_size(v, 48) for v in (0, 1, 8, 9, 37, 40, 41, 48)] == [
+      8, 8, 8, 16, 40, 40, 48, 48]
+  assert sampling.bucket_size(5, 4) == 4 and sampling.bucket_size(37, 48, 0) == 48
+  assert sampling.balanced_chunk(15, 14) == 8 and sampling.balanced_chunk(1000, 14) == 14
+  assert sampling.balanced_chunk(3, 8) == 3 and sampling.balanced_chunk(16, 8) == 8
+  budget = sampling.EDGE_BUDGET
+  assert sampling.auto_chunk(40) == max(1, budget // 1600)
+  assert sampling.auto_chunk(40, num_scenes=4) == max(1, budget // 6400)
+  assert sampling.auto_chunk(256, neighbours=16) == max(1, budget // (256 * 16))
+  assert sampling.auto_chunk(10, neighbours=16) == sampling.auto_chunk(10)  # k >= N: dense
+  assert sampling.auto_chunk(100_000) == 1
+  c = sampling.auto_chunk(40)
+  assert sampling.auto_chunk(40, num_samples=c + 1) == -(-(c + 1) // 2)
+
+
+# ---------------------------------------------------------------- the same samples
+def test_bucketing_gives_the_same_samples_and_zero_padding():
+  """Decoding only the bucketed slots (13 valid of 21 -> 16) gives the samples of decoding
+  every slot (the noise is drawn for the caller's slots), to float rounding: XLA:CPU picks
+  kernels by shape, so 16 and 21 rows may round differently in the last bit."""
+  s = 7
+  full = _sample(s, 0, bucket=0)
+  bucketed = _sample(s, 0, bucket=8)
+  assert bucketed.shape == full.shape == (s, N, CFG.data.num_future, 2)
+  assert np.isfinite(bucketed).all() and np.all(bucketed[:, ~VALID] == 0)
+  np.testing.assert_allclose(bucketed, full, rtol=1e-5, atol=1e-4)
+  assert np.abs(bucketed[0] - bucketed[1])[VALID].max() > 1e-4     # the latent is used
+  # Same bucket, other slot order of the valid actors within it: bitwise the same.
+  np.testing.assert_array_equal(_sample(s, 0, bucket=N), full)
+
+
+@pytest.mark.parametrize("chunk", [1, 2, 3])
+def test_chunks_give_the_same_samples(chunk):
+  """Any chunk (the last one padded or not) gives the samples of one chunk: bitwise where
+  the shapes are the same (a rerun), to float rounding across chunk sizes (XLA:CPU picks
+  its dot kernels by shape)."""
+  one = _sample(7, 7)
+  np.testing.assert_allclose(_sample(7, chunk), one, rtol=1e-5, atol=1e-5)
+  np.testing.assert_array_equal(_sample(7, chunk), _sample(7, chunk))
+
+
+def test_sampler_inside_jit_matches_and_is_deterministic():
+  """Inside a trace `valid` is abstract: no bucketing, the same samples."""
+  jitted = jax.jit(lambda x, xy, yaw, v: sampling.sample_scenes(MODEL, VARS, x, xy, yaw, v,
+                                                                RNG, 5, 2))
+  np.testing.assert_allclose(np.asarray(jitted(*SCENE)), _sample(5, 2), rtol=1e-5, atol=1e-4)
+  np.testing.assert_array_equal(_sample(5, 2), _sample(5, 2))
+
+
+def test_batched_scenes_bucket_to_the_largest():
+  a, b = _scene(2), _scene(3, nv=5)
+  batch = tuple(jnp.stack([u, v]) for u, v in zip(a, b))
+  got = np.asarray(sampling.sample_scenes(MODEL, VARS, *batch, RNG, 4, 0))
+  ref = np.asarray(sampling.sample_scenes(MODEL, VARS, *batch, RNG, 4, 0, 0))
+  assert got.shape == (4, 2, N, CFG.data.num_future, 2)
+  np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-4)
+  assert np.all(got[:, 1][:, ~np.asarray(b[3])] == 0)
+
+
+# ---------------------------------------------------------------- the kNN graph
+H = 16
+SIM_DENSE = sim.SIM(hidden=H, out_dim=5)
+SIM_P = SIM_DENSE.init(jax.random.PRNGKey(1), jnp.zeros((N, H)), SCENE[1], SCENE[2], SCENE[3])
+HS = jax.random.normal(jax.random.PRNGKey(2), (N, H))
+
+
+def _sim(neighbours=0, radius_m=0.0, h=HS, scene=SCENE):
+  mod = sim.SIM(hidden=H, out_dim=5, neighbours=neighbours, radius_m=radius_m)
+  return np.asarray(jax.jit(mod.apply)(SIM_P, h, scene[1], scene[2], scene[3]))
+
+
+def test_knn_graph_with_every_neighbour_is_the_full_graph():
+  dense = _sim()
+  for k in (NV - 1, N, 40):
+    np.testing.assert_allclose(_sim(k), dense, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(_sim(0, radius_m=1e4), dense, rtol=1e-5, atol=1e-5)
+  assert np.abs(_sim(2) - dense)[VALID].max() > 1e-4        # k = 2 is another graph
+  assert np.all(_sim(2)[~VALID] == 0) and np.isfinite(_sim(2)).all()
+
+
+def test_knn_receiver_hears_only_its_k_nearest_within_radius():
+  k, xy = 3, np.asarray(SCENE[1])
+  idx, slot = graph.knn(SCENE[1], SCENE[3], k)
+  v = int(np.flatnonzero(VALID)[0])
+  heard = set(np.asarray(idx[v])[np.asarray(slot[v])].tolist())
+  far = [u for u in np.flatnonzero(VALID) if u != v and u not in heard]
+  h2 = HS.at[np.asarray(far)].add(10.0)          # change every actor v does not hear
+  np.testing.assert_array_equal(_sim(k, h=h2)[v], _sim(k)[v])
+  assert np.abs(_sim(k, h=HS.at[sorted(heard)[0]].add(10.0))[v] - _sim(k)[v]).max() > 1e-4
+  # A radius below the nearest neighbour's distance leaves v alone: its message is 0.
+  d = np.linalg.norm(xy[VALID] - xy[v], axis=-1)
+  r = float(np.sort(d)[1]) * 0.5
+  alone = _sim(k, radius_m=r)[v]
+  h_other = HS.at[np.flatnonzero(VALID)[1:]].add(10.0)
+  np.testing.assert_array_equal(_sim(k, radius_m=r, h=h_other)[v], alone)
+  _, slot_r = graph.knn(SCENE[1], SCENE[3], k, radius_m=r)
+  assert not bool(slot_r[v].any())
+
+
+@FAST
+@given(st.permutations(list(range(N))), st.floats(-math.pi, math.pi), st.floats(-50, 50))
+def test_knn_sim_permutation_and_se2_invariance(perm, theta, shift):
+  """Relabelling the actors permutes the outputs; a rigid motion of the scene changes nothing
+  (up to exact distance ties, absent in random scenes)."""
+  perm = np.asarray(perm)
+  base = _sim(4)
+  x, xy, yaw, v = SCENE
+  moved = geometry.from_frame(jnp.where(v[:, None], xy, 0.0), jnp.asarray([shift, -shift]),
+                              jnp.asarray(theta))
+  scene2 = (x[perm], moved[perm], (yaw + theta)[perm], v[perm])
+  got = _sim(4, h=HS[perm], scene=scene2)
+  np.testing.assert_allclose(got, base[perm], rtol=1e-4, atol=2e-4)
+
+
+def test_masked_max_axes():
+  m = jnp.arange(24.0).reshape(2, 3, 4)
+  mask = jnp.asarray([[True, False, True], [False, False, False]])
+  got = np.asarray(graph.masked_max(m, mask, axis=-2, offset=1.0))
+  np.testing.assert_array_equal(got, [[9.0, 10.0, 11.0, 12.0], [0.0, 0.0, 0.0, 0.0]])
+  with pytest.raises(ValueError, match="axis"):
+    graph.masked_max(m, mask, axis=-1)
+
+
+def test_sparse_model_samples():
+  """A model with `sim_neighbours` = 4 samples finite, bucketed, chunk-invariant scenes."""
+  cfg = test_config.get_config()
+  cfg.model.sim_neighbours = 4
+  model = ilvm.build_model(cfg)
+  a = _sample(6, 2, model=model)
+  b = _sample(6, 6, model=model)
+  np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+  assert np.isfinite(a).all() and np.all(a[:, ~VALID] == 0)
+  assert np.abs(a - _sample(6, 6))[:, VALID].max() > 1e-4    # another graph than dense
