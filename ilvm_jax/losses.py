@@ -18,7 +18,8 @@ depend on the batch size or traffic density, and document the choice):
     negatives) divided by the number of selected cells in the batch; ("focal"): CenterNet's
     focal loss summed over all non-ignored cells divided by the number of heat-map peaks.
   * L_reg: smooth-L1 summed over the 6 box parameters and over positive cells, divided by the
-    number of positive cells in the batch (max 1).
+    number of positive cells in the batch (max 1); with `train.det_iou_weight` > 0 plus that
+    weight x the mean of 1 - rotated IoU of the decoded boxes over the same cells.
   * Huber: summed over waypoints and (x, y) (as in the paper), averaged over the valid actors
     of the batch (max 1).
   * KL: summed over latent dimensions, averaged over the valid actors of the batch (max 1).
@@ -85,9 +86,39 @@ def focal_heatmap_loss(logits, heat, ignore=None, *, gamma: float = 2.0, beta: f
   return jnp.sum(pos + neg) / jnp.maximum(num_peaks, 1), num_peaks
 
 
+def _cell_boxes(params, cell_m: float):
+  """(..., 6) box parameters (`model.detection.encode_boxes`) -> (..., 5) boxes
+  [x, y, length, width, yaw] relative to their cell centre, metres. A (cos, sin) of (0, 0)
+  reads as heading 0 with no gradient (arctan2's is 0 / 0 there)."""
+  from ilvm_jax.model.detection import LOG_SIZE_CLIP
+  c, s = params[..., 4], params[..., 5]
+  ok = c * c + s * s > 1e-12
+  size = jnp.exp(jnp.clip(params[..., 2:4], -LOG_SIZE_CLIP, LOG_SIZE_CLIP))
+  yaw = jnp.arctan2(jnp.where(ok, s, 0.0), jnp.where(ok, c, 1.0))
+  return jnp.concatenate([params[..., 0:2] * cell_m, size, yaw[..., None]], -1)
+
+
+def box_iou_loss(pred, target, mask, cell_m: float):
+  """Mean of 1 - rotated IoU between predicted and target boxes over the `mask` cells.
+
+  Args:
+    pred, target: (..., 6) box parameters; mask: (...) bool; cell_m: feature cell size.
+  Returns:
+    scalar; 0 with no masked cell. Masked-out cells are replaced by the unit box first, so
+    whatever they hold cannot reach the loss or its gradient.
+  """
+  from ilvm_jax.model.detection import rotated_iou_aligned
+  unit = jnp.asarray([0.0, 0.0, 0.0, 0.0, 1.0, 0.0], pred.dtype)
+  pred = jnp.where(mask[..., None], pred, unit)
+  target = jnp.where(mask[..., None], target, unit)
+  iou = rotated_iou_aligned(_cell_boxes(target, cell_m), _cell_boxes(pred, cell_m))
+  return jnp.sum(jnp.where(mask, 1.0 - iou, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+
 def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=None, *,
                    alpha: float, neg_ratio: int = 3, min_negatives: int = 32,
-                   cls_loss: str = "bce", reg_min_heat: float = 0.0):
+                   cls_loss: str = "bce", reg_min_heat: float = 0.0, iou_weight: float = 0.0,
+                   cell_m: float = 1.0):
   """Detection loss: classification (focal on the heat map, or BCE with hard negative
   mining) + alpha x box regression at the positive cells.
 
@@ -113,9 +144,12 @@ def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=
     cls_loss: "bce" | "focal" (static; config key train.det_cls_loss).
     reg_min_heat: with "focal", the heat a positive cell needs to be regressed (static;
       config key train.det_reg_min_heat).
+    iou_weight: weight of `box_iou_loss` (1 - rotated IoU of the decoded boxes) at the
+      regressed cells, added to the smooth-L1 regression (config key train.det_iou_weight;
+      0: off). cell_m: the feature cell size the offsets are coded in.
   Returns:
-    (loss, terms): loss = cls + alpha * reg; terms has 'det_cls', 'det_reg',
-    'num_positives', 'num_negatives' (batch totals).
+    (loss, terms): loss = cls + alpha * (reg + iou_weight * iou); terms has 'det_cls',
+    'det_reg', ('det_iou'), 'num_positives', 'num_negatives' (batch totals).
   """
   b = logits.shape[0]
   positive = positive.reshape(b, -1)
@@ -151,6 +185,10 @@ def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=
   terms = {"det_cls": cls, "det_reg": reg,
            "num_positives": total_pos.astype(jnp.float32),
            "num_negatives": jnp.sum(hard_neg).astype(jnp.float32)}
+  if iou_weight > 0:
+    iou = box_iou_loss(pred, tgt, positive, cell_m)
+    terms["det_iou"] = iou
+    reg = reg + iou_weight * iou
   return cls + alpha * reg, terms
 
 
@@ -211,7 +249,8 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
               lam: float,
               huber_delta: float, neg_ratio: int = 3, min_negatives: int = 32,
               velocity_weight: float = 1.0, det_cls_loss: str = "bce",
-              det_reg_min_heat: float = 0.0):
+              det_reg_min_heat: float = 0.0, det_iou_weight: float = 0.0,
+              det_cell_m: float = 1.0):
   """The full objective L = L_det + lambda * L_forecast.
 
   Args:
@@ -229,7 +268,8 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
   det, det_terms = detection_loss(outputs["det_logits"], outputs["det_box_params"], cls_target,
                                   box_target, positive, ignore, alpha=alpha,
                                   neg_ratio=neg_ratio, min_negatives=min_negatives,
-                                  cls_loss=det_cls_loss, reg_min_heat=det_reg_min_heat)
+                                  cls_loss=det_cls_loss, reg_min_heat=det_reg_min_heat,
+                                  iou_weight=det_iou_weight, cell_m=det_cell_m)
   fc, fc_terms = forecast_loss(outputs["traj"], outputs["target"], outputs["target_valid"],
                                outputs["actor_valid"], outputs["prior_mu"],
                                outputs["prior_sigma"], outputs["post_mu"], outputs["post_sigma"],
@@ -247,8 +287,9 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
 
 
 def ilvm_loss_from_config(outputs, cls_target, box_target, positive, ignore=None, *, beta,
-                          train_config):
-  """`ilvm_loss` with the weights of a `config.train` ConfigDict."""
+                          train_config, det_cell_m: float = 1.0):
+  """`ilvm_loss` with the weights of a `config.train` ConfigDict (`det_cell_m`: the
+  detection grid's cell size)."""
   return ilvm_loss(outputs, cls_target, box_target, positive, ignore, beta=beta,
                    alpha=float(train_config.alpha), lam=float(train_config.lam),
                    huber_delta=float(train_config.huber_delta),
@@ -256,4 +297,5 @@ def ilvm_loss_from_config(outputs, cls_target, box_target, positive, ignore=None
                    min_negatives=int(train_config.get("min_hard_negatives", 32)),
                    velocity_weight=float(train_config.get("velocity_weight", 1.0)),
                    det_cls_loss=str(train_config.det_cls_loss),
-                   det_reg_min_heat=float(train_config.det_reg_min_heat))
+                   det_reg_min_heat=float(train_config.det_reg_min_heat),
+                   det_iou_weight=float(train_config.det_iou_weight), det_cell_m=det_cell_m)

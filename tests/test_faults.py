@@ -627,3 +627,23 @@ def test_bench_missing_config_file(tmp_path):
   assert_one_line(res, "ilvm_jax.bench train_step", "error", "no such config file",
                   str(missing))
   assert not missing.exists()
+
+
+def test_bench_sampling_bad_peer(tmp_path):
+  """A peer interpreter that is missing, or cannot import torch, fails in one line before any
+  timing; so does a missing peer script."""
+  script = tmp_path / "peer.py"
+  res = run(["-m", "ilvm_jax.bench", "sampling", "--peer", sys.executable, "--peer_script",
+             str(script)], timeout=120)
+  assert_one_line(res, "ilvm_jax.bench sampling", "error", "no peer script", "--peer_script")
+  script.write_text("")
+  missing = tmp_path / "no_python"
+  res = run(["-m", "ilvm_jax.bench", "sampling", "--peer", str(missing), "--peer_script",
+             str(script)], timeout=120)
+  assert_one_line(res, "ilvm_jax.bench sampling", "error", "cannot run", "--peer")
+  fake = tmp_path / "python_without_torch"
+  fake.write_text("#!/bin/sh\nexec python3 -S -c 'import torch'\n")
+  fake.chmod(0o755)
+  res = run(["-m", "ilvm_jax.bench", "sampling", "--peer", str(fake), "--peer_script",
+             str(script)], timeout=120)
+  assert_one_line(res, "ilvm_jax.bench sampling", "error", "cannot import torch", "--peer")

@@ -322,3 +322,31 @@ def test_model_noise_keys_are_validated(key, value):
   c.model[key] = value
   with pytest.raises(ValueError, match=f"model.{key}"):
     train_lib.validate_train_config(c)
+
+
+def test_box_iou_loss_values_and_finite_gradients():
+  """1 - rotated IoU of the decoded boxes: 0 for a perfect box, 0.4 for a 4 x 2 m box 1 m
+  too far forward (IoU 6 / 10); padding (NaN) and a (cos, sin) of (0, 0) leave it finite."""
+  tgt = jnp.asarray([[0.0, 0.0, np.log(4.0), np.log(2.0), 1.0, 0.0]] * 3, jnp.float32)
+  pred = tgt.at[1, 0].set(0.5)                      # 0.5 cells of 2 m: 1 m along the box
+  pred = pred.at[2].set(jnp.nan)
+  mask = jnp.asarray([True, True, False])
+  val = losses.box_iou_loss(pred, tgt, mask, cell_m=2.0)
+  np.testing.assert_allclose(float(val), 0.4 / 2, atol=1e-5)    # mean of 0 and 0.4
+  np.testing.assert_allclose(float(losses.box_iou_loss(pred[:1], tgt[:1], mask[:1], 2.0)), 0.0,
+                             atol=1e-5)
+  g = jax.grad(lambda p: losses.box_iou_loss(p, tgt, mask, 2.0))(pred.at[0, 4:].set(0.0))
+  assert np.isfinite(np.asarray(g)).all() and np.all(np.asarray(g)[2] == 0)
+  assert float(losses.box_iou_loss(pred, tgt, jnp.zeros(3, bool), 2.0)) == 0.0
+  # In the detection loss: the term appears, weighted, only when asked for.
+  logits = jnp.zeros((1, 3, 1))
+  box, box_t = pred[None, :, None, :], tgt[None, :, None, :]
+  pos = mask[None, :, None]
+  base, t0 = losses.detection_loss(logits, jnp.nan_to_num(box), pos.astype(jnp.float32), box_t,
+                                   pos, alpha=1.0, cls_loss="focal")
+  with_iou, t1 = losses.detection_loss(logits, jnp.nan_to_num(box), pos.astype(jnp.float32),
+                                       box_t, pos, alpha=1.0, cls_loss="focal", iou_weight=2.0,
+                                       cell_m=2.0)
+  assert "det_iou" not in t0
+  np.testing.assert_allclose(float(with_iou - base), 2.0 * float(t1["det_iou"]), rtol=1e-5)
+  np.testing.assert_allclose(float(t1["det_iou"]), 0.2, atol=1e-5)

@@ -22,8 +22,9 @@ after each cell. ru_maxrss only grows, and the cells run from small to large, so
 own peak is at most its figure.
 
 Also reported, from the same process: the f32 2048^2 matmul rate (fastest of 10 runs, at
-the start and at the end, the larger one used), XLA's FLOP count of the sampler
-(`cost_analysis` of one chunk) and the achieved fraction of that peak. The last line
+the start and at the end, the larger one used), XLA's FLOP count of the sampler (prior once
+plus S decodes, from `cost_analysis` of two single-chunk programs) and the achieved
+fraction of that peak. The last line
 printed is one JSON object. Perception is not included (the sampler starts from features).
 """
 from __future__ import annotations
@@ -89,15 +90,26 @@ def _params(model, scene):
   return jax.jit(lambda: model.init(jax.random.PRNGKey(0), *scene, method=ILVM.forecast))()
 
 
-def flops_per_sample(model, params, scene, chunk: int, bucket: int) -> float | None:
-  """XLA's FLOP estimate per sample, from a single-chunk program (S = chunk): XLA counts
-  a while loop's body once, so the chunked S = 1000 program cannot be asked directly."""
+def sampler_flops(model, params, scene, chunk: int, bucket: int) -> tuple[float, float] | None:
+  """(prior FLOPs, FLOPs per sample) from XLA's estimates of two single-chunk programs
+  (S = chunk and 2 chunk): XLA counts a while loop's body once, so the chunked program cannot
+  be asked directly, and the prior runs once per call, not once per sample."""
   from ilvm_jax.model import sampling
   perm, kept = sampling.slot_order(scene[3], bucket)
-  lowered = sampling._sample.lower(model, params, *scene, jnp.asarray(perm),  # noqa: SLF001
-                                   jax.random.PRNGKey(0), chunk, chunk, kept)
-  flops = cost_flops(lowered.compile())
-  return flops / chunk if flops else None
+  flops = []
+  for s in (chunk, 2 * chunk):
+    lowered = sampling._sample.lower(model, params, *scene, jnp.asarray(perm),  # noqa: SLF001
+                                     jax.random.PRNGKey(0), s, s, kept)
+    flops.append(cost_flops(lowered.compile()))
+  if not all(flops):
+    return None
+  per_sample = (flops[1] - flops[0]) / chunk
+  return flops[0] - chunk * per_sample, per_sample
+
+
+def _flops(counts, num_samples: int) -> float | None:
+  """FLOPs of one call with S = num_samples from `sampler_flops`' counts."""
+  return counts[0] + num_samples * counts[1] if counts else None
 
 
 def _sampler(model, params, scene, key, bucket: int = 8):
@@ -111,6 +123,21 @@ class PeerError(RuntimeError):
   def __init__(self, what: str, where: str):
     super().__init__(what)
     self.what, self.where = what, where
+
+
+def check_peer(python: str, script: str) -> None:
+  """Fails in one line, before any timing, unless `python` runs and imports torch and the
+  peer script exists."""
+  if not os.path.isfile(script):
+    raise PeerError(f"no peer script {script}", "--peer_script")
+  try:
+    res = subprocess.run([python, "-c", "import torch, numpy"], capture_output=True, text=True,
+                         check=False)
+  except OSError as e:
+    raise PeerError(f"cannot run {python}: {e.strerror}", "--peer") from None
+  if res.returncode != 0:
+    tail = (res.stderr.strip().splitlines() or ["no output"])[-1]
+    raise PeerError(f"{python} cannot import torch and numpy: {tail}", "--peer")
 
 
 def run_peer(python: str, script: str, samples, budget: int, actors: int, threads: int,
@@ -141,10 +168,10 @@ def scale_table(args, peak: float) -> list[dict]:
       scene = _scene(n, n, args.feature_dim, seed=n)
       params = _params(model, scene)
       sample = _sampler(model, params, scene, jax.random.PRNGKey(1))
-      fps = flops_per_sample(model, params, scene, auto_chunk(n, neighbours=k), 8)
+      counts = sampler_flops(model, params, scene, auto_chunk(n, neighbours=k), 8)
       for s in args.scale_samples:
         t = _time(lambda: sample(s), max(1, args.repeats // 2))
-        frac = fps * s / t / 1e9 / peak if fps else None
+        frac = _flops(counts, s) / t / 1e9 / peak if counts else None
         rows.append({"graph": f"knn{k}" if k else "dense", "N": n, "S": s,
                      "seconds": round(t, 4), "fraction_of_peak": frac and round(frac, 3),
                      "peak_rss_gib": round(_rss_gib(), 3)})
@@ -171,8 +198,8 @@ def main(argv=None) -> None:
   p.add_argument("--scale_samples", type=int, nargs="+", default=[15, 100, 1000])
   p.add_argument("--neighbours", type=int, default=16)
   args = p.parse_args(argv)
-  if args.peer and not os.path.isfile(args.peer_script):
-    p.error(f"--peer_script: no file {args.peer_script}")
+  if args.peer:
+    check_peer(args.peer, args.peer_script)
   if not 0 < args.actors <= args.budget:
     p.error(f"--actors {args.actors} must be in 1..--budget {args.budget}")
 
@@ -207,7 +234,7 @@ def main(argv=None) -> None:
   for chunk in args.chunks:
     sweep[chunk] = _time(lambda: sample(1000, chunk), args.repeats)
     print(f"{chunk:>6} {sweep[chunk]:>10.4f}", flush=True)
-  fps = flops_per_sample(model, params, scene, auto_chunk(kept, 1, 8), 8)
+  counts = sampler_flops(model, params, scene, auto_chunk(kept, 1, 8), 8)
   t_min = min(_times(lambda: sample(1000), args.repeats)) if 1000 in args.samples else None
 
   out = {"matmul_gflops_start": round(peak, 1), "num_valid": args.actors,
@@ -246,13 +273,14 @@ def main(argv=None) -> None:
   print(f"\nmatmul 2048^2 f32 again at the end: {peak_end:.1f} GFLOP/s (the machine is shared)")
   out.update({"matmul_gflops_end": round(peak_end, 1), "matmul_gflops": round(peak, 1),
               "peak_rss_gib_end": round(_rss_gib(), 3)})
-  if fps and t_min is not None:
-    t1000 = seconds["bucketed"][1000]
-    out.update({"gflop_s1000": round(fps * 1000 / 1e9, 2),
-                "fraction_of_matmul_peak": round(fps * 1000 / t1000 / 1e9 / peak, 3),
-                "fraction_of_matmul_peak_min": round(fps * 1000 / t_min / 1e9 / peak, 3),
-                "floor_seconds_s1000": round(fps * 1000 / 1e9 / peak, 4)})
-    print(f"XLA flops for S=1000: {fps * 1000 / 1e9:.1f} GFLOP -> "
+  if counts and t_min is not None:
+    t1000, flops = seconds["bucketed"][1000], _flops(counts, 1000)
+    out.update({"gflop_s1000": round(flops / 1e9, 2),
+                "gflop_prior": round(counts[0] / 1e9, 4),
+                "fraction_of_matmul_peak": round(flops / t1000 / 1e9 / peak, 3),
+                "fraction_of_matmul_peak_min": round(flops / t_min / 1e9 / peak, 3),
+                "floor_seconds_s1000": round(flops / 1e9 / peak, 4)})
+    print(f"XLA flops for S=1000: {flops / 1e9:.1f} GFLOP (prior {counts[0] / 1e9:.3f}) -> "
           f"{out['fraction_of_matmul_peak']:.0%} of the matmul peak (fastest run "
           f"{out['fraction_of_matmul_peak_min']:.0%}); floor {out['floor_seconds_s1000']:.3f} s")
   print(json.dumps(out))

@@ -155,7 +155,8 @@ class LatentHead(HeadBase):
     if chunk < 0:
       raise ValueError(f"config key 'model.sample_chunk': {chunk}, want >= 0 (0: auto)")
     if not chunk:
-      chunk = auto_chunk(batch_shape[-1], math.prod(batch_shape[:-1]))
+      chunk = auto_chunk(batch_shape[-1], math.prod(batch_shape[:-1]),
+                         neighbours=int(self.model_config.sim_neighbours))
     return max(1, min(chunk, num_samples))
 
   def sample_with_noise(self, x, xy_m, yaw_rad, valid, noise):
