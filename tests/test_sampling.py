@@ -159,6 +159,17 @@ def test_knn_sim_permutation_and_se2_invariance(perm, theta, shift):
   np.testing.assert_allclose(got, base[perm], rtol=1e-4, atol=2e-4)
 
 
+def test_knn_sim_broadcasts_extra_sample_axes():
+  """h with extra leading sample axes against one scene's poses (the heads' decoders): each
+  sample's output is that of the SIM run on it alone."""
+  hs = jnp.stack([HS, HS * 0.5 + 1.0, -HS])
+  mod = sim.SIM(hidden=H, out_dim=5, neighbours=3)
+  got = np.asarray(jax.jit(mod.apply)(SIM_P, hs, SCENE[1], SCENE[2], SCENE[3]))
+  assert got.shape == (3, N, 5)
+  for i in range(3):
+    np.testing.assert_allclose(got[i], _sim(3, h=hs[i]), rtol=1e-5, atol=1e-5)
+
+
 def test_masked_max_axes():
   m = jnp.arange(24.0).reshape(2, 3, 4)
   mask = jnp.asarray([[True, False, True], [False, False, False]])

@@ -62,7 +62,11 @@ def knn(xy_m, valid, k: int, radius_m: float = 0.0):
 
 
 def gather_neighbours(a, idx):
-  """a (..., N, F), idx (..., N, k) -> (..., N, k, F): row idx[n, j] of a for each n, j."""
+  """a (..., N, F), idx (..., N, k) -> (..., N, k, F): row idx[n, j] of a for each n, j.
+  The leading axes broadcast (a decoder's extra sample axes against one scene's graph)."""
+  lead = jnp.broadcast_shapes(a.shape[:-2], idx.shape[:-2])
+  a = jnp.broadcast_to(a, lead + a.shape[-2:])
+  idx = jnp.broadcast_to(idx, lead + idx.shape[-2:])
   return jnp.take_along_axis(a[..., None, :, :], idx[..., None], axis=-2)
 
 
