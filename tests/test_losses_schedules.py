@@ -224,7 +224,8 @@ def test_total_loss_combination_and_jit():
   cfg = default_config.get_config().train
   loss, terms = losses.ilvm_loss_from_config(*args, beta=0.05, train_config=cfg)
   np.testing.assert_allclose(terms["forecast"], terms["huber"] + 0.05 * terms["kl"], rtol=1e-6)
-  np.testing.assert_allclose(terms["det"], terms["det_cls"] + cfg.alpha * terms["det_reg"], rtol=1e-6)
+  reg = terms["det_reg"] + cfg.det_iou_weight * terms.get("det_iou", 0.0)
+  np.testing.assert_allclose(terms["det"], terms["det_cls"] + cfg.alpha * reg, rtol=1e-6)
   np.testing.assert_allclose(loss, terms["det"] + cfg.lam * terms["forecast"], rtol=1e-6)
   jl, _ = jax.jit(lambda *a: losses.ilvm_loss_from_config(*a, beta=0.05, train_config=cfg))(*args)
   np.testing.assert_allclose(jl, loss, rtol=1e-5)
