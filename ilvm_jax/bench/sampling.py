@@ -217,15 +217,15 @@ def main(argv=None) -> None:
   kept = bucket_size(args.actors, args.budget)
   variants = {"bucketed": (_sampler(model, params, scene, key, 8), kept),
               "no_bucket": (_sampler(model, params, scene, key, 0), args.budget)}
-  seconds, rss_s1000 = {}, None
+  seconds, rss_s1000, t_min = {}, None, None
   print(f"\n{'sampler':>10} {'N run':>6} {'S':>6} {'chunk':>6} {'seconds':>10} {'samples/s':>10}")
   for name, (sample, n_run) in variants.items():
     seconds[name] = {}
     for s in args.samples:
-      t = _time(lambda: sample(s), args.repeats)
-      seconds[name][s] = t
+      times = _times(lambda: sample(s), args.repeats)
+      seconds[name][s] = t = statistics.median(times)
       if s == 1000 and name == "bucketed":
-        rss_s1000 = _rss_gib()
+        rss_s1000, t_min = _rss_gib(), min(times)
       print(f"{name:>10} {n_run:>6} {s:>6} {auto_chunk(n_run, 1, s):>6} {t:>10.4f} "
             f"{s / t:>10.0f}", flush=True)
   sample = variants["bucketed"][0]
@@ -235,7 +235,6 @@ def main(argv=None) -> None:
     sweep[chunk] = _time(lambda: sample(1000, chunk), args.repeats)
     print(f"{chunk:>6} {sweep[chunk]:>10.4f}", flush=True)
   counts = sampler_flops(model, params, scene, auto_chunk(kept, 1, 8), 8)
-  t_min = min(_times(lambda: sample(1000), args.repeats)) if 1000 in args.samples else None
 
   out = {"matmul_gflops_start": round(peak, 1), "num_valid": args.actors,
          "budget": args.budget, "kept": kept, "feature_dim": args.feature_dim,
