@@ -62,7 +62,8 @@ def perceive(model: ILVM, params, lidar, map, score_threshold=0.0):  # noqa: A00
   m = model.model_config
   feats, logits, box = model.apply(params, lidar, map, method=_backbone_and_head)
   det = det_lib.detect(logits, box, model.detection_grid(), max_detections=int(m.max_detections),
-                       nms_iou=float(m.nms_iou), score_threshold=score_threshold)
+                       nms_iou=float(m.nms_iou), score_threshold=score_threshold,
+                       templates=model.size_templates())
   return det, feats
 
 
