@@ -119,6 +119,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.future_embed = "mlp"       # mlp | gru  (encoder's ground-truth future embedding)
   m.future_embed_dim = 64      # paper: 64
   m.nms_iou = 0.1
+  m.det_vote_iou = 0.5         # box voting over candidates with IoU > this (0: off; detection.py)
   m.max_detections = 64
   m.sample_chunk = 0           # S decoded in chunks of this many samples; 0: auto (ilvm.auto_chunk)
   # Forecasting heads on cached actor features (ilvm_jax/heads: ablations M1-M5, baselines).

@@ -98,21 +98,36 @@ def _cell_boxes(params, cell_m: float):
   return jnp.concatenate([params[..., 0:2] * cell_m, size, yaw[..., None]], -1)
 
 
-def box_iou_loss(pred, target, mask, cell_m: float):
+def box_iou_loss(pred, target, mask, cell_m: float, max_cells: int = 0):
   """Mean of 1 - rotated IoU between predicted and target boxes over the `mask` cells.
 
   Args:
     pred, target: (..., 6) box parameters; mask: (...) bool; cell_m: feature cell size.
+    max_cells: > 0: the IoU is computed on only the first `max_cells` masked cells (in
+      flattened order) gathered out of the grid, not on every cell: the rotated IoU of a
+      whole 1 m grid costs ~0.1 s per step on a 2-core host, most of it on cells that are
+      masked out. 0: every cell. Exact as long as no more cells are masked.
   Returns:
     scalar; 0 with no masked cell. Masked-out cells are replaced by the unit box first, so
     whatever they hold cannot reach the loss or its gradient.
   """
   from ilvm_jax.model.detection import rotated_iou_aligned
+  if 0 < max_cells < mask.size:
+    idx = jnp.nonzero(mask.reshape(-1), size=max_cells, fill_value=0)[0]
+    taken = jnp.arange(max_cells) < jnp.sum(mask)
+    pred = pred.reshape(-1, pred.shape[-1])[idx]
+    target = target.reshape(-1, target.shape[-1])[idx]
+    mask = taken
   unit = jnp.asarray([0.0, 0.0, 0.0, 0.0, 1.0, 0.0], pred.dtype)
   pred = jnp.where(mask[..., None], pred, unit)
   target = jnp.where(mask[..., None], target, unit)
   iou = rotated_iou_aligned(_cell_boxes(target, cell_m), _cell_boxes(pred, cell_m))
   return jnp.sum(jnp.where(mask, 1.0 - iou, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+
+# Regressed cells per example the IoU term is computed on (`box_iou_loss` max_cells): a
+# visible actor has ~5 cells with heat >= 0.5 on the 1 m grid, so 512 holds ~100 actors.
+IOU_CELLS_PER_EXAMPLE = 512
 
 
 def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=None, *,
@@ -169,10 +184,12 @@ def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=
     cls, _ = focal_heatmap_loss(logits, heat, None if ignore is None
                                 else ignore.reshape(b, -1))
     hard_neg = jnp.zeros_like(negative)
-    if reg_min_heat > 0:
+    near_centre = reg_min_heat > 0
+    if near_centre:
       positive = positive & (heat >= reg_min_heat)
       num_pos = jnp.sum(positive, -1)
   elif cls_loss == "bce":
+    near_centre = False
     bce = sigmoid_bce(logits, positive.astype(jnp.float32))  # (B, M)
     num_neg = jnp.minimum(jnp.maximum(neg_ratio * num_pos, min_negatives),
                           jnp.sum(negative, -1))
@@ -203,7 +220,8 @@ def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=
     pred_box = pred_box.at[..., 2:4].add(shift)
     tgt_box = tgt_box.at[..., 2:4].add(shift)
   if iou_weight > 0:
-    iou = box_iou_loss(pred_box, tgt_box, positive, cell_m)
+    iou = box_iou_loss(pred_box, tgt_box, positive, cell_m,
+                       max_cells=IOU_CELLS_PER_EXAMPLE * b if near_centre else 0)
     terms["det_iou"] = iou
     reg = reg + iou_weight * iou
   return cls + alpha * reg, terms

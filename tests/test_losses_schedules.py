@@ -133,6 +133,33 @@ def test_hard_negative_count_and_hardest_selected():
   assert float(terms["num_negatives"]) == 40
 
 
+def test_size_template_loss_trains_the_class_and_the_iou_reads_the_target_template():
+  """The size cross-entropy is small for a confident right class, large for a wrong one;
+  the IoU term (both boxes decoded with the target's template) does not depend on the class
+  logits, and at the exact box with the right class the box terms vanish."""
+  templates = np.asarray([(4.0, 1.8), (12.0, 2.5)], np.float32)
+  m = 6
+  pos = np.zeros((1, m, 1), bool)
+  pos[0, [1, 4]] = True
+  box_t = np.zeros((1, m, 1, 8), np.float32)
+  box_t[0, [1, 4], 0] = [[0.2, -0.1, 0.05, 0.0, 1.0, 0.0, 0.0, 1.0],
+                         [0.0, 0.3, -0.1, 0.02, 0.0, 1.0, 1.0, 0.0]]
+  args = dict(alpha=1.0, cls_loss="focal", iou_weight=1.0, cell_m=1.0, templates=templates)
+  heat, logits = jnp.asarray(pos, jnp.float32)[..., 0], jnp.zeros((1, m, 1))
+  right = jnp.asarray(box_t).at[..., 6:].multiply(20.0)
+  wrong = jnp.asarray(box_t).at[..., 6:].set(20.0 * (1.0 - box_t[..., 6:]))
+  f = lambda b: losses.detection_loss(logits, b, heat, jnp.asarray(box_t), jnp.asarray(pos),
+                                      **args)[1]
+  t_right, t_wrong = f(right), f(wrong)
+  assert float(t_right["det_size"]) < 1e-6 and float(t_wrong["det_size"]) > 10.0
+  assert float(t_right["det_reg"]) < 1e-9 and float(t_right["det_iou"]) < 1e-5
+  np.testing.assert_allclose(t_right["det_iou"], t_wrong["det_iou"], atol=1e-6)
+  g = jax.grad(lambda b: losses.detection_loss(logits, b, heat, jnp.asarray(box_t),
+                                               jnp.asarray(pos), **args)[1]["det_iou"])(
+      right.at[..., 0].add(0.3))
+  assert np.all(np.asarray(g[..., 6:]) == 0) and np.abs(np.asarray(g[..., 0])).max() > 0
+
+
 def test_ignored_cells_never_enter_the_loss_or_the_mining():
   """Ignored cells with the largest losses: the loss equals the one of the same batch with
   those cells removed, and they are never mined as negatives."""
@@ -323,6 +350,28 @@ def test_model_noise_keys_are_validated(key, value):
   c.model[key] = value
   with pytest.raises(ValueError, match=f"model.{key}"):
     train_lib.validate_train_config(c)
+
+
+def test_box_iou_loss_on_gathered_cells_equals_every_cell():
+  """max_cells gathers the masked cells: the same loss and gradient as on every cell while
+  they fit; beyond it only the first max_cells masked cells count."""
+  rng = np.random.default_rng(5)
+  tgt = jnp.asarray(np.c_[rng.normal(size=(2, 50, 2)).reshape(-1, 2) * 0.3,
+                          np.full((100, 1), np.log(4.5)), np.full((100, 1), np.log(1.9)),
+                          np.ones((100, 1)), np.zeros((100, 1))].reshape(2, 50, 6), jnp.float32)
+  pred = tgt + jnp.asarray(rng.normal(size=(2, 50, 6)) * 0.1, jnp.float32)
+  mask = jnp.asarray(rng.random((2, 50)) < 0.2)
+  n = int(mask.sum())
+  f = lambda p, k: losses.box_iou_loss(p, tgt, mask, 1.0, max_cells=k)
+  v0, g0 = jax.value_and_grad(f)(pred, 0)
+  v1, g1 = jax.value_and_grad(f)(pred, n + 3)
+  np.testing.assert_allclose(v1, v0, rtol=1e-6)
+  np.testing.assert_allclose(g1, g0, atol=1e-6)
+  first = np.flatnonzero(np.asarray(mask).reshape(-1))[:4]
+  only = np.zeros(100, bool)
+  only[first] = True
+  np.testing.assert_allclose(f(pred, 4), losses.box_iou_loss(pred, tgt, only.reshape(2, 50), 1.0),
+                             rtol=1e-6)
 
 
 def test_box_iou_loss_values_and_finite_gradients():

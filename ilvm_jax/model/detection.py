@@ -357,14 +357,46 @@ def nms(boxes, scores, iou_threshold: float, max_out: int, *, valid=None, top_k:
   return indices, out_valid
 
 
+def vote_boxes(kept, candidates, weights, vote_iou: float):
+  """Box voting: each kept box becomes the weighted mean of the candidates overlapping it by
+  IoU > `vote_iou` (itself included), so the neighbouring cells' regressions of one car
+  average out instead of the single top cell deciding the box.
+
+  Means are taken over centres, log sizes and headings (each candidate's (cos, sin) flipped
+  to the kept box's half-plane first, so a reversed regression does not cancel it).
+
+  Args:
+    kept: (D, 5), candidates: (K, 5) boxes in BOX_COLUMNS order; weights: (K,) >= 0.
+  Returns:
+    (D, 5) voted boxes (a kept box overlapped by no weighted candidate stays as it is).
+  """
+  ov = rotated_iou(kept, candidates)                                         # (D, K)
+  w = jnp.where(ov > vote_iou, weights[None, :], 0.0)
+  total = jnp.sum(w, -1, keepdims=True)
+  norm = w / jnp.maximum(total, 1e-12)
+  xy = norm @ candidates[:, 0:2]
+  log_size = norm @ jnp.log(candidates[:, 2:4])
+  flip = jnp.where(jnp.cos(candidates[None, :, 4] - kept[:, None, 4]) >= 0, 1.0, -1.0)
+  c = jnp.sum(norm * flip * jnp.cos(candidates[None, :, 4]), -1)
+  s = jnp.sum(norm * flip * jnp.sin(candidates[None, :, 4]), -1)
+  voted = jnp.concatenate([xy, jnp.exp(log_size), jnp.arctan2(s, c)[:, None]], -1)
+  return jnp.where(total > 0, voted, kept)
+
+
 def detect(logits, box_params, feature_grid: BevGrid, *, max_detections: int, nms_iou: float,
-           score_threshold: float, top_k: int = 256, templates=None):
-  """Head outputs -> detections after score thresholding and rotated NMS (jittable).
+           score_threshold: float, top_k: int = 256, templates=None, vote_iou: float = 0.0):
+  """Head outputs -> detections after score thresholding, rotated NMS and optional box
+  voting (jittable).
+
+  Voting (`vote_iou` > 0, config key `model.det_vote_iou`) reads the `top_k` highest
+  scores whatever the threshold, weighted by score: the boxes kept at a threshold are
+  then the same at every lower one (the prefix property `inference` relies on).
 
   Args:
     logits: (B, fx, fy). box_params: (B, fx, fy, 6 + K).
     feature_grid: the grid of the head's outputs. templates: as `decode_boxes`.
-    max_detections (D), nms_iou, score_threshold (on sigmoid scores, kept if >=), top_k.
+    max_detections (D), nms_iou, score_threshold (on sigmoid scores, kept if >=), top_k,
+    vote_iou (static; 0: no voting).
   Returns:
     dict of xy_m (B, D, 2), yaw_rad, length_m, width_m, score (B, D) and valid (B, D) bool,
     sorted by decreasing score; invalid rows are zeros (length/width 1 m, so that boxes of
@@ -380,9 +412,14 @@ def detect(logits, box_params, feature_grid: BevGrid, *, max_detections: int, nm
     boxes = pack_boxes(xy, yaw, length, width)
     idx, ok = nms(boxes, score, nms_iou, max_detections, valid=score >= score_threshold,
                   top_k=top_k)
-    g = lambda a, fill: jnp.where(ok.reshape(ok.shape + (1,) * (a.ndim - 1)), a[idx], fill)
-    return dict(xy_m=g(xy, 0.0), yaw_rad=g(yaw, 0.0), length_m=g(length, 1.0),
-                width_m=g(width, 1.0), score=g(score, 0.0), valid=ok)
+    kept = boxes[idx]
+    if vote_iou > 0:
+      top_score, top_idx = jax.lax.top_k(score, min(int(top_k), score.shape[0]))
+      kept = vote_boxes(kept, boxes[top_idx], top_score, vote_iou)
+    g = lambda a, fill: jnp.where(ok.reshape(ok.shape + (1,) * (a.ndim - 1)), a, fill)
+    return dict(xy_m=g(kept[:, 0:2], 0.0), yaw_rad=g(kept[:, 4], 0.0),
+                length_m=g(kept[:, 2], 1.0), width_m=g(kept[:, 3], 1.0),
+                score=g(score[idx], 0.0), valid=ok)
 
   return jax.vmap(one)(xy, yaw, length, width, score)
 
