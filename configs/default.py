@@ -83,11 +83,6 @@ def get_config() -> ml_collections.ConfigDict:
   m.det_neck_filters = 64      # 2 or 1: a neck up-samples to it (model/backbone.py)
   m.det_neck_kernel = 3
   m.det_head_kernel = 3        # the detection head's first conv (model/detection.py)
-  # Size templates (length_m, width_m): the head classifies the box among them and regresses
-  # log residuals (model/detection.py); () regresses the size directly. These are the SUMO
-  # fleet's six vTypes (data/sumo/traffic.FLEET); another dataset lists its own.
-  m.det_size_templates = ((3.8, 1.65), (4.6, 1.80), (5.0, 1.95), (5.5, 2.05), (8.5, 2.50),
-                          (12.0, 2.55))
   m.roi_behind_m = 10.0
   m.roi_ahead_m = 70.0
   m.roi_side_m = 40.0
@@ -147,7 +142,6 @@ def get_config() -> ml_collections.ConfigDict:
   t.det_cls_loss = "focal"     # bce (hard negative mining, the paper) | focal (heat map)
   t.det_reg_min_heat = 0.5     # focal: boxes regressed where heat >= this (0: all box cells)
   t.det_iou_weight = 1.0       # + this x (1 - rotated IoU) of the regressed boxes (0: off)
-  t.det_size_weight = 1.0      # + this x the size-template cross-entropy (model.det_size_templates)
   t.lam = 0.5                  # forecasting weight
   t.velocity_weight = 1.0      # auxiliary velocity of the local actor features (roi.LocalFeatures)
   t.beta = 0.05                # KL weight (peak of the cyclic schedule)

@@ -133,7 +133,7 @@ IOU_CELLS_PER_EXAMPLE = 512
 def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=None, *,
                    alpha: float, neg_ratio: int = 3, min_negatives: int = 32,
                    cls_loss: str = "bce", reg_min_heat: float = 0.0, iou_weight: float = 0.0,
-                   cell_m: float = 1.0, templates=None, size_weight: float = 1.0):
+                   cell_m: float = 1.0):
   """Detection loss: classification (focal on the heat map, or BCE with hard negative
   mining) + alpha x box regression at the positive cells.
 
@@ -148,10 +148,9 @@ def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=
 
   Args:
     logits: (B, fx, fy) classification logits.
-    box_params: (B, fx, fy, 6 + K) predicted box parameters (PIXOR coding and K size-class
-      logits, see model.detection).
+    box_params: (B, fx, fy, 6) predicted box parameters (PIXOR coding, see model.detection).
     cls_target: (B, fx, fy) heat map in [0, 1] (`detection_targets`; read by "focal").
-    box_target: (B, fx, fy, 6 + K) box targets (read only at positive cells).
+    box_target: (B, fx, fy, 6) box targets (read only at positive cells).
     positive: (B, fx, fy) bool.
     ignore: optional (B, fx, fy) bool, cells excluded from the classification loss.
     alpha: box regression weight (paper: 0.1).
@@ -163,14 +162,9 @@ def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=
     iou_weight: weight of `box_iou_loss` (1 - rotated IoU of the decoded boxes) at the
       regressed cells, added to the smooth-L1 regression (config key train.det_iou_weight;
       0: off). cell_m: the feature cell size the offsets are coded in.
-    templates: None or (K, 2) size templates (`model.detection.size_templates`, static):
-      the size-class cross-entropy at the regressed cells, weight `size_weight` (config key
-      train.det_size_weight), joins the regression; the IoU term decodes both boxes with
-      the target's template, so it trains the residuals, the cross-entropy the class.
   Returns:
-    (loss, terms): loss = cls + alpha * (reg + size_weight * size + iou_weight * iou); terms
-    has 'det_cls', 'det_reg', ('det_size'), ('det_iou'), 'num_positives', 'num_negatives'
-    (batch totals).
+    (loss, terms): loss = cls + alpha * (reg + iou_weight * iou); terms has 'det_cls',
+    'det_reg', ('det_iou'), 'num_positives', 'num_negatives' (batch totals).
   """
   b = logits.shape[0]
   positive = positive.reshape(b, -1)
@@ -204,23 +198,12 @@ def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=
   pred = jnp.where(pos6, box_params.reshape(b, -1, box_params.shape[-1]), 0.0)
   tgt = jnp.where(pos6, box_target.reshape(b, -1, box_target.shape[-1]), 0.0)
   total_pos = jnp.sum(num_pos)
-  per_pos = lambda per_cell: jnp.sum(jnp.where(positive, per_cell, 0.0)) / jnp.maximum(
-      total_pos, 1)
-  reg = per_pos(jnp.sum(smooth_l1(pred[..., :6] - tgt[..., :6]), -1))
+  reg = jnp.sum(jnp.where(pos6, smooth_l1(pred - tgt), 0.0)) / jnp.maximum(total_pos, 1)
   terms = {"det_cls": cls, "det_reg": reg,
            "num_positives": total_pos.astype(jnp.float32),
            "num_negatives": jnp.sum(hard_neg).astype(jnp.float32)}
-  pred_box, tgt_box = pred[..., :6], tgt[..., :6]
-  if templates is not None:
-    onehot = tgt[..., 6:]
-    size = per_pos(-jnp.sum(onehot * jax.nn.log_softmax(pred[..., 6:], -1), -1))
-    terms["det_size"] = size
-    reg = reg + size_weight * size
-    shift = onehot @ jnp.log(jnp.asarray(templates, jnp.float32))               # (B, M, 2)
-    pred_box = pred_box.at[..., 2:4].add(shift)
-    tgt_box = tgt_box.at[..., 2:4].add(shift)
   if iou_weight > 0:
-    iou = box_iou_loss(pred_box, tgt_box, positive, cell_m,
+    iou = box_iou_loss(pred, tgt, positive, cell_m,
                        max_cells=IOU_CELLS_PER_EXAMPLE * b if near_centre else 0)
     terms["det_iou"] = iou
     reg = reg + iou_weight * iou
@@ -285,7 +268,7 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
               huber_delta: float, neg_ratio: int = 3, min_negatives: int = 32,
               velocity_weight: float = 1.0, det_cls_loss: str = "bce",
               det_reg_min_heat: float = 0.0, det_iou_weight: float = 0.0,
-              det_cell_m: float = 1.0, det_templates=None, det_size_weight: float = 1.0):
+              det_cell_m: float = 1.0):
   """The full objective L = L_det + lambda * L_forecast.
 
   Args:
@@ -304,8 +287,7 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
                                   box_target, positive, ignore, alpha=alpha,
                                   neg_ratio=neg_ratio, min_negatives=min_negatives,
                                   cls_loss=det_cls_loss, reg_min_heat=det_reg_min_heat,
-                                  iou_weight=det_iou_weight, cell_m=det_cell_m,
-                                  templates=det_templates, size_weight=det_size_weight)
+                                  iou_weight=det_iou_weight, cell_m=det_cell_m)
   fc, fc_terms = forecast_loss(outputs["traj"], outputs["target"], outputs["target_valid"],
                                outputs["actor_valid"], outputs["prior_mu"],
                                outputs["prior_sigma"], outputs["post_mu"], outputs["post_sigma"],
@@ -323,9 +305,9 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
 
 
 def ilvm_loss_from_config(outputs, cls_target, box_target, positive, ignore=None, *, beta,
-                          train_config, det_cell_m: float = 1.0, det_templates=None):
+                          train_config, det_cell_m: float = 1.0):
   """`ilvm_loss` with the weights of a `config.train` ConfigDict (`det_cell_m`: the
-  detection grid's cell size; `det_templates`: the size templates or None)."""
+  detection grid's cell size)."""
   return ilvm_loss(outputs, cls_target, box_target, positive, ignore, beta=beta,
                    alpha=float(train_config.alpha), lam=float(train_config.lam),
                    huber_delta=float(train_config.huber_delta),
@@ -334,6 +316,4 @@ def ilvm_loss_from_config(outputs, cls_target, box_target, positive, ignore=None
                    velocity_weight=float(train_config.get("velocity_weight", 1.0)),
                    det_cls_loss=str(train_config.det_cls_loss),
                    det_reg_min_heat=float(train_config.det_reg_min_heat),
-                   det_iou_weight=float(train_config.det_iou_weight), det_cell_m=det_cell_m,
-                   det_templates=det_templates,
-                   det_size_weight=float(train_config.det_size_weight))
+                   det_iou_weight=float(train_config.det_iou_weight), det_cell_m=det_cell_m)

@@ -140,15 +140,12 @@ def detection_grid(config) -> BevGrid:
 
 def compute_loss(params, batch, key, *, model, config, beta):
   """(loss, terms) of the model on a batch, latents sampled with `key`."""
-  from ilvm_jax.model.detection import detection_targets, size_templates
+  from ilvm_jax.model.detection import detection_targets
   outputs = model.apply({"params": params}, batch, rngs={"latent": key})
   grid = detection_grid(config)
-  templates = size_templates(config.model)
-  cls_t, box_t, pos, ignore = detection_targets(batch.actors, grid, int(config.data.min_points),
-                                                templates)
+  cls_t, box_t, pos, ignore = detection_targets(batch.actors, grid, int(config.data.min_points))
   return losses.ilvm_loss_from_config(outputs, cls_t, box_t, pos, ignore, beta=beta,
-                                      train_config=config.train, det_cell_m=grid.cell_m,
-                                      det_templates=templates)
+                                      train_config=config.train, det_cell_m=grid.cell_m)
 
 
 def train_step(state: TrainState, batch, *, model, config):
@@ -186,7 +183,7 @@ STEP_TRAIN_KEYS = ("alpha", "lam", "beta", "beta_cycle_steps", "beta_warmup_step
                    "beta_ramp_fraction", "huber_delta", "hard_negative_ratio",
                    "min_hard_negatives", "grad_clip_norm", "learning_rate",
                    "lr_warmup_steps", "lr_final_fraction", "velocity_weight", "det_cls_loss",
-                   "det_reg_min_heat", "det_iou_weight", "det_size_weight")
+                   "det_reg_min_heat", "det_iou_weight")
 
 
 def step_config(config) -> ml_collections.FrozenConfigDict:
@@ -198,8 +195,7 @@ def step_config(config) -> ml_collections.FrozenConfigDict:
   d = config.data
   return ml_collections.FrozenConfigDict({
       "data": {k: d[k] for k in ("length_m", "width_m", "cell_m", "min_points")},
-      "model": {"det_stride": config.model.det_stride,
-                "det_size_templates": tuple(config.model.det_size_templates)},
+      "model": {"det_stride": config.model.det_stride},
       "train": dict({k: config.train[k] for k in STEP_TRAIN_KEYS if k in config.train},
                     lr_decay_steps=schedules.lr_decay_steps(config.train))})
 

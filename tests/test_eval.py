@@ -24,10 +24,10 @@ from ilvm_jax.model.ilvm import ILVM, build_model
 from ilvm_jax.model.sampling import sample_scenes
 from ilvm_jax.model.latent import actor_to_ego
 from ilvm_jax.types import ValidationError
+from tests.helpers import JAX_CACHE
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CACHE = os.path.expanduser(os.environ.get("ILVM_TEST_JAX_CACHE",
-                                          "~/.cache/ilvm_jax/jax_cache_tests"))
+CACHE = JAX_CACHE
 
 
 def make_config(tiny_config, data_dir, **eval_overrides):

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from ilvm_jax import experiments as ex
+from tests.helpers import JAX_CACHE
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CACHE = os.path.expanduser(os.environ.get("ILVM_TEST_JAX_CACHE",
-                                          "~/.cache/ilvm_jax/jax_cache_tests"))
+CACHE = JAX_CACHE
 
 
 def make_config(tiny_config, data_dir):

@@ -11,9 +11,9 @@ import pytest
 
 from ilvm_jax import experiments as ex
 from ilvm_jax.planning import open_loop
+from tests.helpers import JAX_CACHE
 
-CACHE = os.path.expanduser(os.environ.get("ILVM_TEST_JAX_CACHE",
-                                          "~/.cache/ilvm_jax/jax_cache_tests"))
+CACHE = JAX_CACHE
 ORACLE = "ground-truth future (oracle forecast)"
 REFERENCE_LABELS = [label for _, label in ex.PLANNING_REFERENCES]
 

@@ -31,10 +31,10 @@ import numpy as np
 import pytest
 
 from ilvm_jax.data import loader, stats, store, synthetic
+from tests.helpers import JAX_CACHE
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CACHE = os.path.expanduser(os.environ.get("ILVM_TEST_JAX_CACHE",
-                                          "~/.cache/ilvm_jax/jax_cache_tests"))
+CACHE = JAX_CACHE
 TRAIN = dict(num_steps=4, checkpoint_every=2, log_every=2, keep_checkpoints=3,
              val_eval_every=0)
 

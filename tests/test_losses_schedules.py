@@ -133,33 +133,6 @@ def test_hard_negative_count_and_hardest_selected():
   assert float(terms["num_negatives"]) == 40
 
 
-def test_size_template_loss_trains_the_class_and_the_iou_reads_the_target_template():
-  """The size cross-entropy is small for a confident right class, large for a wrong one;
-  the IoU term (both boxes decoded with the target's template) does not depend on the class
-  logits, and at the exact box with the right class the box terms vanish."""
-  templates = np.asarray([(4.0, 1.8), (12.0, 2.5)], np.float32)
-  m = 6
-  pos = np.zeros((1, m, 1), bool)
-  pos[0, [1, 4]] = True
-  box_t = np.zeros((1, m, 1, 8), np.float32)
-  box_t[0, [1, 4], 0] = [[0.2, -0.1, 0.05, 0.0, 1.0, 0.0, 0.0, 1.0],
-                         [0.0, 0.3, -0.1, 0.02, 0.0, 1.0, 1.0, 0.0]]
-  args = dict(alpha=1.0, cls_loss="focal", iou_weight=1.0, cell_m=1.0, templates=templates)
-  heat, logits = jnp.asarray(pos, jnp.float32)[..., 0], jnp.zeros((1, m, 1))
-  right = jnp.asarray(box_t).at[..., 6:].multiply(20.0)
-  wrong = jnp.asarray(box_t).at[..., 6:].set(20.0 * (1.0 - box_t[..., 6:]))
-  f = lambda b: losses.detection_loss(logits, b, heat, jnp.asarray(box_t), jnp.asarray(pos),
-                                      **args)[1]
-  t_right, t_wrong = f(right), f(wrong)
-  assert float(t_right["det_size"]) < 1e-6 and float(t_wrong["det_size"]) > 10.0
-  assert float(t_right["det_reg"]) < 1e-9 and float(t_right["det_iou"]) < 1e-5
-  np.testing.assert_allclose(t_right["det_iou"], t_wrong["det_iou"], atol=1e-6)
-  g = jax.grad(lambda b: losses.detection_loss(logits, b, heat, jnp.asarray(box_t),
-                                               jnp.asarray(pos), **args)[1]["det_iou"])(
-      right.at[..., 0].add(0.3))
-  assert np.all(np.asarray(g[..., 6:]) == 0) and np.abs(np.asarray(g[..., 0])).max() > 0
-
-
 def test_ignored_cells_never_enter_the_loss_or_the_mining():
   """Ignored cells with the largest losses: the loss equals the one of the same batch with
   those cells removed, and they are never mined as negatives."""

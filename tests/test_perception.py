@@ -167,57 +167,6 @@ def test_decode_inverts_encode(x, y, yaw, length, width):
   np.testing.assert_allclose(err, 0.0, atol=1e-5)
 
 
-TEMPLATES = det.size_templates(CFG.model)
-
-
-@settings(max_examples=30, deadline=None)
-@given(x=st.floats(-70, 70), y=st.floats(-38, 38), yaw=st.floats(-3.1, 3.1),
-       length=st.floats(2.0, 15.0), width=st.floats(1.0, 3.0))
-def test_decode_inverts_encode_with_size_templates(x, y, yaw, length, width):
-  """The one-hot of the nearest template (as logits) and the residuals decode back to the
-  box; the class is the template nearest in log size."""
-  grid = bb.feature_grid(_grid())
-  centres = jnp.asarray(grid.cell_centres())
-  fx, fy = grid.shape
-  xy = jnp.broadcast_to(jnp.array([x, y], jnp.float32), (1, fx, fy, 2))
-  full = lambda v: jnp.full((1, fx, fy), v, jnp.float32)
-  params = det.encode_boxes(xy, full(yaw), full(length), full(width), centres,
-                            cell_m=grid.cell_m, templates=TEMPLATES)
-  k = TEMPLATES.shape[0]
-  assert params.shape == (1, fx, fy, 6 + k)
-  want = np.argmin(np.abs(np.log(length) - np.log(TEMPLATES[:, 0]))
-                   + np.abs(np.log(width) - np.log(TEMPLATES[:, 1])))
-  np.testing.assert_array_equal(np.argmax(np.asarray(params[..., 6:]), -1), want)
-  np.testing.assert_allclose(np.asarray(params[..., 6:]).sum(-1), 1.0)
-  dxy, dyaw, dl, dw = det.decode_boxes(params, grid, TEMPLATES)
-  np.testing.assert_allclose(dxy, xy, atol=1e-4)
-  np.testing.assert_allclose(np.asarray(dl), length, rtol=1e-5)
-  np.testing.assert_allclose(np.asarray(dw), width, rtol=1e-5)
-
-
-def test_size_templates_decode_by_the_argmax_class_and_bad_config_is_named():
-  grid = bb.feature_grid(_grid())
-  fx, fy = grid.shape
-  k = TEMPLATES.shape[0]
-  params = jnp.zeros((1, fx, fy, 6 + k)).at[..., 4].set(1.0)
-  params = params.at[..., 2].set(np.log(1.1)).at[..., 6 + k - 1].set(2.0)   # the last one
-  _, _, dl, dw = det.decode_boxes(params, grid, TEMPLATES)
-  np.testing.assert_allclose(np.asarray(dl), 1.1 * TEMPLATES[-1, 0], rtol=1e-5)
-  np.testing.assert_allclose(np.asarray(dw), TEMPLATES[-1, 1], rtol=1e-5)
-  m = CFG.model.copy_and_resolve_references()
-  m.det_size_templates = ()
-  assert det.size_templates(m) is None
-  for bad in (((4.5,),), ((4.5, -1.0),)):
-    m.det_size_templates = bad
-    with pytest.raises(ValueError, match="model.det_size_templates"):
-      det.size_templates(m)
-
-
-def test_size_templates_are_the_sumo_fleet():
-  from ilvm_jax.data.sumo.traffic import FLEET
-  np.testing.assert_allclose(TEMPLATES, [(v.length_m, v.width_m) for v in FLEET], rtol=1e-6)
-
-
 # ------------------------------------------------------------------------------ rotated IoU
 
 
@@ -582,10 +531,3 @@ def test_detection_head_shapes():
   params = _init(head, x)
   logits, box = jax.jit(head.apply)(params, x)
   assert logits.shape == (2, 9, 5) and box.shape == (2, 9, 5, 6)
-  # With K size templates: K more outputs, residuals and class logits starting at 0.
-  head = det.DetectionHead(CFG.model.det_hidden, CFG.model.groups, num_sizes=6)
-  params = _init(head, x)
-  bias = np.asarray(params["params"]["out"]["bias"])
-  assert bias.shape == (13,) and np.all(bias[3:5] == 0) and np.all(bias[7:] == 0)
-  logits, box = jax.jit(head.apply)(params, x)
-  assert logits.shape == (2, 9, 5) and box.shape == (2, 9, 5, 12)

@@ -20,6 +20,7 @@ import pytest
 from configs import test as test_config
 from ilvm_jax import metric_writer, train_lib
 from ilvm_jax.data import loader, store, synthetic
+from tests.helpers import JAX_CACHE
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -39,11 +40,8 @@ def synth_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cache_dir():
-  """A persistent compilation cache kept across test sessions (entries are keyed by the
-  program, jax version and flags, so stale ones are never used): repeated runs of this file
-  skip nearly all XLA compilation. Override with ILVM_TEST_JAX_CACHE."""
-  return os.path.expanduser(os.environ.get("ILVM_TEST_JAX_CACHE",
-                                           "~/.cache/ilvm_jax/jax_cache_tests"))
+  """The persistent test compilation cache (`tests.helpers.JAX_CACHE`)."""
+  return JAX_CACHE
 
 
 CONFIG_OVERRIDES = [  # the synthetic grid, shared by make_config and write_config_file

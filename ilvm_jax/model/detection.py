@@ -12,14 +12,6 @@ Box parameterisation (per feature cell, 6 numbers, PIXOR-style):
     log(length_m), log(width_m)                        natural log of the size in metres
     cos(yaw), sin(yaw)                                 heading, decoded with atan2
 
-With size templates (config `model.det_size_templates`, K (length_m, width_m) pairs) the
-head also outputs K size-class logits (channels 6..6+K of the box parameters), and the two
-size numbers become log residuals from the template: log(length_m / L_k), log(width_m / W_k),
-k the template nearest the box in log size (`size_class`). A fleet's sizes are
-multi-modal (a 12 m bus, a 3.8 m hatchback); one regressed log size averages the modes
-where the LiDAR cannot tell them apart, a classification picks one (docs/results.md,
-"Size templates"). K = 0 is the plain 6-number coding.
-
 `cos(yaw), sin(yaw)` (not `cos 2yaw`): the heading matters for forecasting (the actor frame),
 so the head must tell front from back. Decoding clips the log sizes to [-6, 6] (0.0025 m to
 403 m) so that an untrained head cannot overflow `exp`; encode/decode invert each other
@@ -53,44 +45,21 @@ PRIOR_WIDTH_M = 1.9
 HEATMAP_SIGMA_CELLS = 5.0 / 6.0
 
 
-def size_templates(model_config):
-  """(K, 2) float32 (length_m, width_m) of `model.det_size_templates`, or None when empty."""
-  t = tuple(model_config.get("det_size_templates", ()))
-  if not t:
-    return None
-  arr = np.asarray(t, np.float32)
-  if arr.ndim != 2 or arr.shape[1] != 2 or not np.all(arr > 0):
-    raise ValueError(f"config key 'model.det_size_templates': want (length_m, width_m) pairs "
-                     f"> 0, got {t!r}")
-  return arr
-
-
-def size_class(length_m, width_m, templates):
-  """Index (...) int32 of the template nearest each box in log size (L1 of log length and
-  log width). templates: (K, 2)."""
-  lt = jnp.log(jnp.asarray(templates, jnp.float32))
-  d = (jnp.abs(jnp.log(length_m)[..., None] - lt[:, 0])
-       + jnp.abs(jnp.log(width_m)[..., None] - lt[:, 1]))
-  return jnp.argmin(d, axis=-1).astype(jnp.int32)
-
-
 class DetectionHead(nn.Module):
-  """Two conv layers: 3x3 conv (`det_hidden`) + GroupNorm + ReLU, then a 1x1 conv to 7 + K
-  outputs (the logit, then the 6 box parameters and K size-class logits; biases start at the
-  prior probability and, without templates, the prior box size).
+  """Two conv layers: 3x3 conv (`det_hidden`) + GroupNorm + ReLU, then a 1x1 conv to 7 outputs
+  (the logit, then the 6 box parameters; biases start at the prior probability and the prior
+  box size).
 
   Attributes:
     hidden: hidden width (config.model.det_hidden).
     groups: GroupNorm groups (config.model.groups).
     kernel: the first conv's kernel size (config.model.det_head_kernel).
-    num_sizes: K size templates (0: none).
 
-  __call__(features (B, fx, fy, C)) -> (logits (B, fx, fy), box_params (B, fx, fy, 6 + K)).
+  __call__(features (B, fx, fy, C)) -> (logits (B, fx, fy), box_params (B, fx, fy, 6)).
   """
   hidden: int
   groups: int = 8
   kernel: int = 3
-  num_sizes: int = 0
 
   @nn.compact
   def __call__(self, features):
@@ -100,63 +69,44 @@ class DetectionHead(nn.Module):
 
     def bias_init(key, shape, dtype=jnp.float32):
       del key
-      b = jnp.zeros(shape, dtype).at[0].set(bias0)
-      if self.num_sizes:  # residuals from the templates start at 0
-        return b
-      return b.at[3].set(np.log(PRIOR_LENGTH_M)).at[4].set(np.log(PRIOR_WIDTH_M))
+      return (jnp.zeros(shape, dtype).at[0].set(bias0).at[3].set(np.log(PRIOR_LENGTH_M))
+              .at[4].set(np.log(PRIOR_WIDTH_M)))
 
-    out = nn.Conv(7 + self.num_sizes, (1, 1), bias_init=bias_init, name="out")(x)
+    out = nn.Conv(7, (1, 1), bias_init=bias_init, name="out")(x)
     return out[..., 0], out[..., 1:]
 
 
 # ------------------------------------------------------------------------------- box coding
 
 
-def encode_boxes(xy_m, yaw_rad, length_m, width_m, cell_centres_xy, *, cell_m, templates=None):
-  """Boxes -> (..., 6 + K) parameters relative to cells.
+def encode_boxes(xy_m, yaw_rad, length_m, width_m, cell_centres_xy, *, cell_m):
+  """Boxes -> (..., 6) parameters relative to cells.
 
   Args:
     xy_m: (..., 2) box centres. yaw_rad, length_m, width_m: (...).
     cell_centres_xy: (..., 2) centres of the cells the boxes are coded at (broadcast).
     cell_m: the feature cell size (feature_grid.cell_m).
-    templates: None, or (K, 2) size templates (`size_templates`).
   Returns:
-    (..., 6 + K): dx, dy (in cells), log length, log width, cos yaw, sin yaw; with templates
-    the sizes are log residuals from the nearest template and its one-hot (K) follows.
+    (..., 6): dx, dy (in cells), log length, log width, cos yaw, sin yaw.
   """
   d = (xy_m - cell_centres_xy) / cell_m
-  log_l, log_w = jnp.log(length_m), jnp.log(width_m)
-  extra = []
-  if templates is not None:
-    k = size_class(length_m, width_m, templates)
-    lt = jnp.log(jnp.asarray(templates, jnp.float32))[k]                       # (..., 2)
-    log_l, log_w = log_l - lt[..., 0], log_w - lt[..., 1]
-    extra = [jax.nn.one_hot(k, templates.shape[0], dtype=d.dtype)]
   return jnp.concatenate([
-      d, log_l[..., None], log_w[..., None],
-      jnp.cos(yaw_rad)[..., None], jnp.sin(yaw_rad)[..., None]] + extra, axis=-1)
+      d, jnp.log(length_m)[..., None], jnp.log(width_m)[..., None],
+      jnp.cos(yaw_rad)[..., None], jnp.sin(yaw_rad)[..., None]], axis=-1)
 
 
-def template_log_size(box_params, templates):
-  """(..., 2) log (length, width) of the template each cell's size logits pick (argmax)."""
-  k = jnp.argmax(box_params[..., 6:], axis=-1)
-  return jnp.log(jnp.asarray(templates, jnp.float32))[k]
-
-
-def decode_boxes(box_params, feature_grid: BevGrid, templates=None):
-  """(..., fx, fy, 6 + K) parameters -> boxes in the ego frame (templates: as encode_boxes).
+def decode_boxes(box_params, feature_grid: BevGrid):
+  """(..., fx, fy, 6) parameters -> boxes in the ego frame.
 
   Returns:
     xy (..., fx, fy, 2) metres, yaw (..., fx, fy) rad in (-pi, pi], length, width (...) m.
   """
   centres = jnp.asarray(feature_grid.cell_centres())
   xy = centres + box_params[..., 0:2] * feature_grid.cell_m
-  log_size = box_params[..., 2:4]
-  if templates is not None:
-    log_size = log_size + template_log_size(box_params, templates)
-  size = jnp.exp(jnp.clip(log_size, -LOG_SIZE_CLIP, LOG_SIZE_CLIP))
+  length = jnp.exp(jnp.clip(box_params[..., 2], -LOG_SIZE_CLIP, LOG_SIZE_CLIP))
+  width = jnp.exp(jnp.clip(box_params[..., 3], -LOG_SIZE_CLIP, LOG_SIZE_CLIP))
   yaw = jnp.arctan2(box_params[..., 5], box_params[..., 4])
-  return xy, yaw, size[..., 0], size[..., 1]
+  return xy, yaw, length, width
 
 
 def pack_boxes(xy_m, yaw_rad, length_m, width_m):
@@ -167,7 +117,7 @@ def pack_boxes(xy_m, yaw_rad, length_m, width_m):
 # ---------------------------------------------------------------------------------- targets
 
 
-def detection_targets(actors, feature_grid: BevGrid, min_points: int = 1, templates=None):
+def detection_targets(actors, feature_grid: BevGrid, min_points: int = 1):
   """Classification and box targets on the feature grid (jittable).
 
   Only visible actors (`Actors.visible(min_points)`, config key `data.min_points`) are
@@ -190,10 +140,9 @@ def detection_targets(actors, feature_grid: BevGrid, min_points: int = 1, templa
       (uses xy_m, yaw_rad, length_m, width_m, valid, num_points_last).
     feature_grid: the detection grid (fx, fy).
     min_points: the visibility rule (static).
-    templates: None or (K, 2) size templates (static numpy; `encode_boxes`).
   Returns:
     heat (B, fx, fy) f32 in [0, 1] (exactly 1 at visible actors' centre cells),
-    box_target (B, fx, fy, 6 + K) f32 (zeros at negatives), positive (B, fx, fy) bool (cells
+    box_target (B, fx, fy, 6) f32 (zeros at negatives), positive (B, fx, fy) bool (cells
     that regress a box), ignore (B, fx, fy) bool (never positive, never a heat peak).
   """
   fx, fy = feature_grid.shape
@@ -229,10 +178,10 @@ def detection_targets(actors, feature_grid: BevGrid, min_points: int = 1, templa
   take = lambda a: jnp.take_along_axis(a, best, axis=1)                        # (B, N) -> (B, F)
   bxy = jnp.stack([take(xy[..., 0]), take(xy[..., 1])], -1)
   box = encode_boxes(bxy, take(yaw), take(length), take(width), centres[None],
-                     cell_m=feature_grid.cell_m, templates=templates)
+                     cell_m=feature_grid.cell_m)
   box = jnp.where(positive[..., None], box, 0.0)
   b = xy.shape[0]
-  return (heat.reshape(b, fx, fy), box.reshape(b, fx, fy, -1), positive.reshape(b, fx, fy),
+  return (heat.reshape(b, fx, fy), box.reshape(b, fx, fy, 6), positive.reshape(b, fx, fy),
           ignore.reshape(b, fx, fy))
 
 
@@ -384,7 +333,7 @@ def vote_boxes(kept, candidates, weights, vote_iou: float):
 
 
 def detect(logits, box_params, feature_grid: BevGrid, *, max_detections: int, nms_iou: float,
-           score_threshold: float, top_k: int = 256, templates=None, vote_iou: float = 0.0):
+           score_threshold: float, top_k: int = 256, vote_iou: float = 0.0):
   """Head outputs -> detections after score thresholding, rotated NMS and optional box
   voting (jittable).
 
@@ -393,8 +342,8 @@ def detect(logits, box_params, feature_grid: BevGrid, *, max_detections: int, nm
   then the same at every lower one (the prefix property `inference` relies on).
 
   Args:
-    logits: (B, fx, fy). box_params: (B, fx, fy, 6 + K).
-    feature_grid: the grid of the head's outputs. templates: as `decode_boxes`.
+    logits: (B, fx, fy). box_params: (B, fx, fy, 6).
+    feature_grid: the grid of the head's outputs.
     max_detections (D), nms_iou, score_threshold (on sigmoid scores, kept if >=), top_k,
     vote_iou (static; 0: no voting).
   Returns:
@@ -403,7 +352,7 @@ def detect(logits, box_params, feature_grid: BevGrid, *, max_detections: int, nm
     padding stay well defined).
   """
   b = logits.shape[0]
-  xy, yaw, length, width = decode_boxes(box_params, feature_grid, templates)
+  xy, yaw, length, width = decode_boxes(box_params, feature_grid)
   xy, yaw = xy.reshape(b, -1, 2), yaw.reshape(b, -1)
   length, width = length.reshape(b, -1), width.reshape(b, -1)
   score = jax.nn.sigmoid(logits.reshape(b, -1))

@@ -62,8 +62,7 @@ class ILVM(nn.Module):
   def setup(self):
     m = self.model_config
     self.backbone = backbone_lib.Backbone(m)
-    self.det_head = DetectionHead(int(m.det_hidden), int(m.groups), int(m.det_head_kernel),
-                                  len(m.det_size_templates))
+    self.det_head = DetectionHead(int(m.det_hidden), int(m.groups), int(m.det_head_kernel))
     self.actor_cnn = ActorCNN(tuple(m.actor_cnn_filters), int(m.actor_feature_dim),
                               int(m.groups))
     if int(m.get("local_roi_size", 0)) > 0:
@@ -83,11 +82,6 @@ class ILVM(nn.Module):
     return backbone_lib.detection_grid(bev_grid(self.data_config),
                                        self.model_config.det_stride)
 
-  def size_templates(self):
-    """(K, 2) size templates of the detection head, or None (`model.det_size_templates`)."""
-    from ilvm_jax.model.detection import size_templates
-    return size_templates(self.model_config)
-
   def actor_features(self, lidar, map, xy_m, yaw_rad, valid):  # noqa: A002
     """Perception: backbone, detection head, and actor features pooled at given boxes.
 
@@ -97,7 +91,7 @@ class ILVM(nn.Module):
         detections at inference), ego frame. valid: (B, N) bool.
     Returns:
       x (B, N, actor_feature_dim) (0 for padded actors), and
-      (det_logits (B, fx, fy), det_box_params (B, fx, fy, 6 + K)).
+      (det_logits (B, fx, fy), det_box_params (B, fx, fy, 6)).
     """
     x, _, det = self.actor_features_and_velocity(lidar, map, xy_m, yaw_rad, valid)
     return x, det
@@ -210,7 +204,7 @@ class ILVM(nn.Module):
     Needs the 'latent' rng stream (`rngs={'latent': key}`) for the posterior sample.
 
     Returns:
-      dict with det_logits (B, fx, fy), det_box_params (B, fx, fy, 6 + K),
+      dict with det_logits (B, fx, fy), det_box_params (B, fx, fy, 6),
       traj (B, N, T, 2) decoded from a posterior sample, actor frame, metres;
       target (B, N, T, 2) ground-truth future in the actor frame (0 where invalid);
       target_valid (B, N, T) bool (future_valid and actor valid);
