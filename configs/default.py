@@ -180,6 +180,7 @@ def get_config() -> ml_collections.ConfigDict:
   e.collision_iou = 1e-3
   e.max_scenes = -1            # -1: every scene of the split
   e.use_gt_boxes = False       # oracle: forecast from ground-truth boxes (all actors TP)
+  e.detection_only = False     # only the detection metrics of the split (no forecasting)
   e.score_threshold = -1.0     # >= 0: use it instead of calibrating at recall_point
   e.calibration_split = "val"  # split of data.data_dir where the recall point is calibrated
   e.num_figures = 3            # scenes drawn (two most distinct samples, fan)

@@ -46,22 +46,48 @@ def detection_records(model, params, config, data_dir: str, split: str, *,
   Raises:
     ValidationError naming the directory when the split has no scene.
   """
-  from tqdm import tqdm
-
   from ilvm_jax.data import loader
   paths = loader.scenes_for_split(data_dir, split, config.data)
   if max_scenes >= 0:
     paths = paths[:max_scenes]
   ds = loader.SceneDataset(paths, config.data, 1, int(config.seed), shuffle=False)
-  records = []
-  for i in tqdm(range(len(ds)), desc=f"detect ({split})", unit="scene",
+  return dataset_records(model, params, ds, int(config.data.min_points), split,
+                         progress=progress)[0]
+
+
+def dataset_records(model, params, ds, min_points: int, name: str = "", *,
+                    progress: bool = True) -> tuple[list, list]:
+  """(records, return counts (N,) per scene) of every scene of a batch-1 `SceneDataset`."""
+  from tqdm import tqdm
+  records, points = [], []
+  for i in tqdm(range(len(ds)), desc=f"detect ({name})", unit="scene",
                 disable=not progress, file=sys.stderr, dynamic_ncols=True):
     scene = ds.scene(i)
     det, _ = inference.perceive(model, params, scene.lidar[None], scene.map[None])
     det = unbatch(det)
     records.append(((det_boxes(det), det["score"], det["valid"]),
-                    gt_record(scene.actors, config.data.min_points)))
-  return records
+                    gt_record(scene.actors, min_points)))
+    points.append(np.asarray(scene.actors.num_points_last))
+  return records, points
+
+
+def detection_metrics(records, gt_num_points) -> tuple[dict, dict]:
+  """The detection part of metrics.json: AP at IoU 0.5 / 0.7, the curve's highest recall
+  (IoU 0.5), num_gt, AP and num_gt per distance and return-count band; and the curves
+  ({'iou05', 'iou07'} -> detection_ap dict, 'bands' -> `band_aps` at IoU 0.5) for figures."""
+  ap05, ap07 = detection_ap(records, 0.5), detection_ap(records, 0.7)
+  bands = band_aps(records, gt_num_points)
+  out = dict(num_gt=int(ap05["num_gt"]), det_ap_iou05=float(ap05["ap"]),
+             det_ap_iou07=float(ap07["ap"]),
+             det_max_recall_iou05=float(ap05["recall"][-1]) if ap05["recall"].size else 0.0,
+             det_num_ignored_iou05=int(ap05["num_ignored"]),
+             det_num_ignored_iou07=int(ap07["num_ignored"]))
+  for kind, by_iou in bands.items():
+    for iou, per_band in by_iou.items():
+      out[f"det_ap_{iou}_by_{kind}"] = {b: r["ap"] for b, r in per_band.items()}
+    out[f"det_num_gt_by_{kind}"] = {b: int(r["num_gt"]) for b, r in by_iou["iou05"].items()}
+  curves = dict(iou05=ap05, iou07=ap07, bands={k: v["iou05"] for k, v in bands.items()})
+  return out, curves
 
 
 def detection_summary(records) -> dict:

@@ -70,8 +70,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ilvm_jax import inference, metrics
-from ilvm_jax.eval_detection import (MATCH_IOU, band_aps, calibrate_threshold, det_boxes,
-                                     detection_ap, gt_record, unbatch)
+from ilvm_jax.eval_detection import (MATCH_IOU, calibrate_threshold, dataset_records,
+                                     det_boxes, detection_metrics, gt_record,
+                                     threshold_at_recall, unbatch)
 from ilvm_jax.metrics import collision
 from ilvm_jax.types import ValidationError
 
@@ -488,6 +489,9 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
   params, step = restore_params(model, config, workdir, _batch1(first))
   variables = {"params": params}
 
+  if bool(e.detection_only):
+    return _evaluate_detection(model, variables, config, ds, step, data_dir, len(paths),
+                               workdir, progress)
   use_gt = bool(e.get("use_gt_boxes", False))
   if use_gt:
     calib = dict(score_threshold=None, recall_point_achieved=None,
@@ -509,9 +513,7 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
   num_tp, num_fp, num_fn = c["num_tp"], c["num_fp"], c["num_fn"]
   num_ignored, num_ignored_gt = c["num_ignored"], c["num_ignored_gt"]
   num_s = int(e.num_samples)
-  ap05 = detection_ap(det_records, 0.5)
-  ap07 = detection_ap(det_records, 0.7)
-  bands = band_aps(det_records, det_points)
+  det_metrics, curves = detection_metrics(det_records, det_points)
   rows = reduce_rows(per_scene, config)
   result: dict[str, Any] = dict(rows["ilvm"])
   result.pop("hit_rate")
@@ -519,27 +521,43 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
   result.update(
       mode="gt_boxes" if use_gt else "detections", checkpoint_step=step, data_dir=data_dir,
       split=e.split, num_scenes=len(paths), num_samples=num_s, num_tp_actors=num_tp,
-      num_fp=num_fp, num_fn=num_fn, num_ignored=num_ignored, num_gt=int(ap05["num_gt"]),
-      num_ignored_gt=num_ignored_gt, min_points=int(config.data.min_points),
-      det_ap_iou05=float(ap05["ap"]), det_ap_iou07=float(ap07["ap"]),
-      det_num_ignored_iou05=int(ap05["num_ignored"]),
-      det_num_ignored_iou07=int(ap07["num_ignored"]),
+      num_fp=num_fp, num_fn=num_fn, num_ignored=num_ignored,
+      num_ignored_gt=num_ignored_gt, min_points=int(config.data.min_points), **det_metrics,
       det_precision=num_tp / kept if kept else None,
       det_recall=num_tp / (num_tp + num_fn) if num_tp + num_fn else None,
       recall_point=float(e.recall_point), **calib, rows=rows,
       hit_rate=rows["ilvm"]["hit_rate"])
-  for kind, by_iou in bands.items():
-    for iou, per_band in by_iou.items():
-      result[f"det_ap_{iou}_by_{kind}"] = {b: r["ap"] for b, r in per_band.items()}
-    result[f"det_num_gt_by_{kind}"] = {b: int(r["num_gt"])
-                                       for b, r in by_iou["iou05"].items()}
   out_dir = os.path.join(workdir, "eval")
   os.makedirs(out_dir, exist_ok=True)
-  result["figures"] = viz.write_figures(out_dir, fig_scenes, ap05, ap07, result, config,
-                                        band_curves={k: v["iou05"] for k, v in bands.items()})
+  result["figures"] = viz.write_figures(out_dir, fig_scenes, curves["iou05"], curves["iou07"],
+                                        result, config, band_curves=curves["bands"])
   with open(os.path.join(out_dir, "metrics.json"), "w") as f:
     json.dump(result, f, indent=1, default=_json_default)
   print(format_table(result), flush=True)
+  return result
+
+
+def _evaluate_detection(model, variables, config, ds, step, data_dir, num_scenes, workdir,
+                        progress) -> dict:
+  """`eval.detection_only`: detection metrics of the split and its own recall point, no
+  forecasting (minutes less); WORKDIR/eval/metrics.json, one printed line."""
+  e = config.eval
+  records, points = dataset_records(model, variables, ds, int(config.data.min_points), e.split,
+                                    progress=progress)
+  result, _ = detection_metrics(records, points)
+  result.update(mode="detection_only", checkpoint_step=step, data_dir=data_dir, split=e.split,
+                num_scenes=num_scenes, min_points=int(config.data.min_points),
+                recall_point=float(e.recall_point),
+                **threshold_at_recall(records, float(e.recall_point)))
+  out_dir = os.path.join(workdir, "eval")
+  os.makedirs(out_dir, exist_ok=True)
+  with open(os.path.join(out_dir, "metrics.json"), "w") as f:
+    json.dump(result, f, indent=1, default=_json_default)
+  print(f"{e.split}: {num_scenes} scenes, {result['num_gt']} visible vehicles, "
+        f"AP@0.5 {result['det_ap_iou05']:.4f}, AP@0.7 {result['det_ap_iou07']:.4f}, "
+        f"highest recall {result['det_max_recall_iou05']:.4f}; at the {e.recall_point} "
+        f"recall point (this split): recall {result['recall_point_achieved']:.4f}, "
+        f"precision {result['recall_point_precision']:.4f}", flush=True)
   return result
 
 

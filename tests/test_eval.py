@@ -194,6 +194,23 @@ def test_evaluate_detections_mode(setup):
     assert os.path.getsize(os.path.join(workdir, "eval", f)) > 1000, f
 
 
+def test_evaluate_detection_only_equals_the_full_evaluation(setup, capsys):
+  """eval.detection_only: the full run's detection numbers (same split), its own recall
+  point, no forecasting rows."""
+  config, workdir, _, _, _ = setup
+  full = eval_lib.evaluate(config, workdir, progress=False)
+  c = config.copy_and_resolve_references()
+  c.eval.detection_only = True
+  d = eval_lib.evaluate(c, workdir, progress=False)
+  assert "AP@0.5" in capsys.readouterr().out
+  on_disk = json.load(open(os.path.join(workdir, "eval", "metrics.json")))
+  assert on_disk["mode"] == "detection_only" and "rows" not in on_disk
+  for key in ("det_ap_iou05", "det_ap_iou07", "num_gt", "det_ap_iou05_by_distance",
+              "det_num_gt_by_return_count", "det_num_ignored_iou05", "num_scenes"):
+    assert d[key] == full[key], key
+  assert 0.0 <= d["recall_point_achieved"] <= d["det_max_recall_iou05"] + 1e-12
+
+
 def test_evaluate_gt_boxes_one_and_many_samples(setup):
   config, workdir, _, _, _ = setup
   c1 = make_config(config, config.data.data_dir, use_gt_boxes=True, num_samples=1,
