@@ -69,7 +69,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ilvm_jax import inference, metrics
+from ilvm_jax import inference, kinematics, metrics
 from ilvm_jax.eval_detection import (MATCH_IOU, calibrate_threshold, dataset_records,
                                      det_boxes, detection_metrics, gt_record,
                                      threshold_at_recall, unbatch)
@@ -229,23 +229,6 @@ def _gt_collision_counts(gt, gt_yaw, length, width, mask, iou_eps):
   return collision_counts(first, np.any(mask, -1), num_t)
 
 
-def constant_velocity_forecast(xy0, past_xy_m, past_valid, past_dt_s: float,
-                               future_dt_s: float, num_future: int):
-  """(1, N, T, 2) deterministic constant-velocity forecast in the ego frame.
-
-  Args:
-    xy0: (N, 2) start positions (detected centres), metres.
-    past_xy_m: (N, P, 2), past_valid (N, P): the matched ground-truth past (0.1 s steps).
-  Returns:
-    xy0 + v (k + 1) future_dt_s for k < T, v = (past[-1] - past[-2]) / past_dt_s, 0 when
-    either step is unlabelled.
-  """
-  ok = np.asarray(past_valid[:, -1] & past_valid[:, -2], bool)
-  v = np.where(ok[:, None], (past_xy_m[:, -1] - past_xy_m[:, -2]) / past_dt_s, 0.0)
-  t = future_dt_s * np.arange(1, num_future + 1)
-  return (np.asarray(xy0, np.float64)[:, None, :] + v[:, None, :] * t[None, :, None])[None]
-
-
 def scene_rows(pred, boxes, tp, matched, actors, config, num_fp: int, num_fn: int) -> dict:
   """All rows' per-scene metrics of one scene.
 
@@ -269,9 +252,10 @@ def scene_rows(pred, boxes, tp, matched, actors, config, num_fp: int, num_fn: in
   chunk = int(e.get("scr_chunk", 100))
   exact = str(e.get("collision_exact", "numpy"))
 
-  cv = constant_velocity_forecast(
-      xy0, np.asarray(actors.past_xy_m)[idx], np.asarray(actors.past_valid)[idx] & tp[:, None],
-      float(d.sim.step_s), float(d.future_dt_s), num_t)
+  vel, _ = kinematics.last_step_velocity(np.asarray(actors.past_xy_m)[idx],
+                                         np.asarray(actors.past_valid)[idx] & tp[:, None],
+                                         float(d.sim.step_s))
+  cv = kinematics.constant_velocity(xy0, vel, float(d.future_dt_s), num_t)[None]
   forecasts = {"ilvm": np.asarray(pred, np.float64), "ground_truth": gt[None],
                "constant_velocity": cv}
   rows = {}

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ilvm_jax import eval_lib, inference, train_lib, validation
+from ilvm_jax import eval_lib, inference, kinematics, train_lib, validation
 from ilvm_jax.data import loader
 from ilvm_jax.metrics import collision
 from ilvm_jax.model.ilvm import ILVM, build_model
@@ -97,15 +97,19 @@ def test_forecast_detections_matches_model_actor_features(setup):
 # ------------------------------------------------------------------------------ helpers
 
 
-def test_constant_velocity_forecast_by_hand():
+def test_constant_velocity_by_hand():
   past = np.zeros((2, 3, 2))
   past[0, -2], past[0, -1] = [0.0, 0.0], [1.0, 0.5]       # 10 m/s, 5 m/s
   pv = np.array([[True, True, True], [True, False, True]])  # actor 1: no velocity
-  out = eval_lib.constant_velocity_forecast(np.array([[2.0, 0.0], [5.0, 5.0]]), past, pv,
-                                            0.1, 0.5, 3)
-  assert out.shape == (1, 2, 3, 2)
-  np.testing.assert_allclose(out[0, 0], [[7.0, 2.5], [12.0, 5.0], [17.0, 7.5]])
-  np.testing.assert_allclose(out[0, 1], [[5.0, 5.0]] * 3)
+  vel, ok = kinematics.last_step_velocity(past, pv, 0.1)
+  np.testing.assert_allclose(vel, [[10.0, 5.0], [0.0, 0.0]])
+  assert list(ok) == [True, False]
+  out = kinematics.constant_velocity(np.array([[2.0, 0.0], [5.0, 5.0]]), vel, 0.5, 3)
+  assert out.shape == (2, 3, 2)
+  np.testing.assert_allclose(out[0], [[7.0, 2.5], [12.0, 5.0], [17.0, 7.5]])
+  np.testing.assert_allclose(out[1], [[5.0, 5.0]] * 3)
+  vel, ok = kinematics.last_step_velocity(past[:, :1], pv[:, :1], 0.1)   # one past step
+  assert not ok.any() and not vel.any()
 
 
 def test_most_distinct_pair():

@@ -120,7 +120,7 @@ def test_candidate_set_size_and_speed_profiles():
 
 
 def _static_forecast(scene, num_s=1, noise_m=0.0, seed=0):
-  fc = open_loop.reference_forecast(scene, "no_forecast")
+  fc = open_loop.reference_forecast(scene, "no_forecast", CFG.data)
   rng = np.random.default_rng(seed)
   traj = np.repeat(fc.traj_m, num_s, 0) + rng.normal(0, noise_m, (num_s,) + fc.traj_m.shape[1:])
   return Forecast(traj_m=traj, valid=fc.valid, xy_m=fc.xy_m, yaw_rad=fc.yaw_rad,
@@ -161,7 +161,7 @@ def test_expected_collision_is_the_fraction_of_colliding_samples():
 def test_costs_are_invariant_to_sample_order():
   scene = road_scene(9.0, [dict(x=25.0, y=0.0, speed=3.0), dict(x=15.0, y=LANE_M, speed=8.0),
                            dict(x=60.0, y=-LANE_M, yaw=math.pi, speed=8.0)])
-  cv = open_loop.reference_forecast(scene, "constant_velocity")
+  cv = open_loop.reference_forecast(scene, "constant_velocity", CFG.data)
   rng = np.random.default_rng(3)
   traj = cv.traj_m + np.cumsum(rng.normal(0, 0.8, (8,) + cv.traj_m.shape[1:]), 2)
   fc = Forecast(traj_m=traj, valid=cv.valid, xy_m=cv.xy_m, yaw_rad=cv.yaw_rad,
@@ -228,7 +228,7 @@ def test_oracle_planner_never_collides_when_a_free_path_exists():
   collided_somewhere = False
   scenes = _blocked_scenes()
   for scene in scenes:
-    fc = open_loop.reference_forecast(scene, "oracle")
+    fc = open_loop.reference_forecast(scene, "oracle", CFG.data)
     p = open_loop.plan_scene(scene, fc, None, CFG)
     free = ~open_loop.candidate_collisions(scene, p.candidates, pc)  # the evaluation's metric
     assert free.any()

@@ -50,7 +50,7 @@ def main() -> None:
   num_s = int(config.planning.num_samples)
   scene, _ = bench_scene(args.actors, config.data)
   rng = np.random.default_rng(1)
-  cv = open_loop.reference_forecast(scene, "constant_velocity")
+  cv = open_loop.reference_forecast(scene, "constant_velocity", config.data)
   t = cv.traj_m.shape[2]
   noise = np.cumsum(rng.normal(0.0, 0.3, (num_s, args.actors, t, 2)), 2)
   fc = Forecast(traj_m=cv.traj_m + noise, valid=cv.valid, xy_m=cv.xy_m, yaw_rad=cv.yaw_rad,

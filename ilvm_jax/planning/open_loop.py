@@ -39,7 +39,7 @@ import os
 
 import numpy as np
 
-from ilvm_jax import geometry
+from ilvm_jax import geometry, kinematics
 from ilvm_jax.metrics.collision import boxes_overlap
 from ilvm_jax.planning import candidates as cand_lib
 from ilvm_jax.planning.planner import Forecast, Plan, plan
@@ -171,8 +171,10 @@ def _forward_fill(values, valid, initial):
   return out
 
 
-def reference_forecast(scene: Scene, name: str) -> Forecast:
-  """One-sample Forecast of the scene's actors by a reference forecaster (module docstring)."""
+def reference_forecast(scene: Scene, name: str, data_config) -> Forecast:
+  """One-sample Forecast of the scene's actors by a reference forecaster (module docstring);
+  `data_config` (config.data) gives the past step (sim.step_s) and the waypoint step
+  (future_dt_s)."""
   a = scene.actors
   xy = np.asarray(a.xy_m, np.float64)
   yaw = np.asarray(a.yaw_rad, np.float64)
@@ -184,20 +186,14 @@ def reference_forecast(scene: Scene, name: str) -> Forecast:
     traj = np.where(fut_valid[..., None], np.asarray(a.future_xy_m, np.float64), _FAR_M)
     fyaw = _forward_fill(np.asarray(a.future_yaw_rad), fut_valid, yaw)
     return Forecast(traj_m=traj[None], yaw_future_rad=fyaw[None], **common)
-  dt = 0.5 * (np.arange(t) + 1)
   if name == "constant_velocity":
-    past = np.asarray(a.past_xy_m, np.float64)
-    pv = np.asarray(a.past_valid, bool)
     speed = np.asarray(a.speed_mps, np.float64)
     heading_v = speed[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)
-    if past.shape[1] >= 2:
-      disp_v = (past[:, -1] - past[:, -2]) / 0.1
-      ok = (pv[:, -1] & pv[:, -2]
-            & (np.linalg.norm(disp_v, axis=-1) <= speed + _CV_JUMP_TOL_MPS))
-      vel = np.where(ok[:, None], disp_v, heading_v)
-    else:
-      vel = heading_v
-    traj = xy[:, None] + vel[:, None] * dt[None, :, None]
+    disp_v, ok = kinematics.last_step_velocity(a.past_xy_m, a.past_valid,
+                                               float(data_config.sim.step_s))
+    ok &= np.linalg.norm(disp_v, axis=-1) <= speed + _CV_JUMP_TOL_MPS
+    vel = np.where(ok[:, None], disp_v, heading_v)
+    traj = kinematics.constant_velocity(xy, vel, float(data_config.future_dt_s), t)
     return Forecast(traj_m=traj[None], **common)
   if name == "no_forecast":
     traj = np.broadcast_to(xy[:, None], (n, t, 2))
@@ -206,8 +202,8 @@ def reference_forecast(scene: Scene, name: str) -> Forecast:
   raise ValueError(f"reference forecaster {name!r}, want one of {REFERENCE_FORECASTERS}")
 
 
-def reference_forecasts(scenes, name: str) -> list[Forecast]:
-  return [reference_forecast(s, name) for s in scenes]
+def reference_forecasts(scenes, name: str, data_config) -> list[Forecast]:
+  return [reference_forecast(s, name, data_config) for s in scenes]
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -294,7 +290,7 @@ def evaluate_planner(scenes, forecasts_per_scene, config, return_per_scene: bool
       loaded.append(s)
       sources.append(None)
   if isinstance(forecasts_per_scene, str):
-    forecasts_per_scene = reference_forecasts(loaded, forecasts_per_scene)
+    forecasts_per_scene = reference_forecasts(loaded, forecasts_per_scene, config.data)
   forecasts_per_scene = list(forecasts_per_scene)
   if len(forecasts_per_scene) != len(loaded):
     raise ValidationError(f"field 'forecasts_per_scene': {len(forecasts_per_scene)} entries "
