@@ -268,24 +268,15 @@ class ILVM(nn.Module):
     return (jnp.where(valid[..., None], xy + d_xy, xy), jnp.where(valid, new_yaw, yaw))
 
   def _augment_motion_roi(self, raw):
-    """Training-time augmentation of the motion stream's raw-LiDAR RoI (ours).
-
-    Measured (the motion stream trained alone on the RoIs of 250 training scenes at
-    ground-truth boxes, test split): without augmentation it fitted the training actors that
-    move 3-8 m/s to 0.08 m/s but missed the test ones by 2.2 m/s (visible actors), and those
-    above 8 m/s by 0.2 vs 3.1 m/s. Scenes cut every second from one simulation repeat the same
-    actors and places, and the stream memorised them. Config (model.*; 0 turns each off):
+    """Training-time augmentation of the motion stream's raw-LiDAR RoI (ours), against the
+    stream memorising the training actors (scenes cut every second from one simulation
+    repeat them). Config (model.*; 0 turns each off, the default: neither helped the full
+    model, docs/results.md "Motion RoI augmentation"):
     * motion_aug_drop: each RoI cell (all its channels) is zeroed with this probability
       (LiDAR sparsity; the velocity target is unchanged).
     * motion_aug_mirror: each actor's RoI is mirrored across its heading axis with this
       probability; the stream's velocity is mirrored back (v_y negated), so the supervised
       velocity is the mirrored world's. Its feature output is left as computed.
-    Trained alone on the same RoIs, drop 0.2 brought the test error of visible 3-8 m/s
-    actors from 2.24 to 1.75 m/s and above 8 m/s from 3.09 to 2.24 m/s (drop 0.2 and mirror
-    0.5 together: 1.61 and 2.15). In the full model one 2000-step run with drop 0.2 did not
-    show it: validation velocity loss 1.21 vs 1.16 without, test minSFDE 2.75 vs 2.52 m on
-    detections (one run each, same seed; run-to-run spread not measured). So both are off
-    by default (configs/default.py) and kept as options.
     Uses the 'latent' rng stream. raw (B, N, R_along, R_across, C) ->
     (augmented raw, mirrored (B, N) bool or None).
     """

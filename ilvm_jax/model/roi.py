@@ -204,28 +204,20 @@ class LocalFeatures(nn.Module):
   `losses.velocity_loss` (weight `train.velocity_weight`) against the velocity of the
   labelled past track (last 0.1 s).
 
-  Why (choices of ours, not the paper's): the paper's context RoI (80 x 80 m) is read at
-  2 m bins (40 x 40) and max-pooled, which its resolution affords. At the CPU default
-  (16 x 16 bins of 5 m) the actor falls between bins and the max-pool mixes it with every
-  other actor of the region, so the features barely say whether THIS actor moves: measured
-  on the default data after 1200 steps (oracle boxes, test split), actors that moved
-  20-100 m in 5 s were forecast to move 9.8 m on average (truth 33.8 m), and constant
-  velocity beat the model on minSFDE. The sweeps of the last second behind and ahead of the
-  actor are where its motion shows; flattening keeps where each cell lies relative to it,
-  and the velocity target (the detector-style auxiliary task of joint perception and
-  prediction models such as FaF / IntentNet) makes the backbone read the motion out of the
-  sweeps within a CPU-sized training run. `configs/paper.py` turns it off
-  (`local_roi_size = 0`). With the motion stream on (`model.motion_roi_size > 0`, the
-  default; `ilvm_jax/model/motion.py`) the supervised velocity is the motion stream's, read
-  from the raw sweeps, and this v is an unsupervised bottleneck of the local features.
+  Why (ours, not the paper's): at the CPU default the context RoI's 5 m bins are
+  max-pooled, so the actor falls between bins and its features barely say whether THIS
+  actor moves; the sweeps of the last second just behind and ahead of it are where its
+  motion shows, flattening keeps where each cell lies relative to it, and the velocity
+  target (the auxiliary task of FaF / IntentNet) makes the backbone read the motion within a
+  CPU-sized run. `configs/paper.py` turns it off (`local_roi_size = 0`). With the motion
+  stream on (`model.motion_roi_size > 0`, the default; `model/motion.py`) the supervised
+  velocity is the motion stream's and this v is an unsupervised bottleneck.
 
   Gradient share (`model.local_grad_scale`, default 0.1, applied in `ILVM.pool`): the
-  backbone receives only this fraction of the gradient that flows through the local RoI
-  (the forward pass is unchanged). With the full gradient the forecasting and velocity
-  terms, concentrated on the cells at the actors, which are the detector's positive cells,
-  stalled the detector: its classification loss stayed at 0.56 over 1600 steps (AP@0.5
-  0.001) where it fell to 0.46-0.51 by step 400-1200 without local features; with 0.1 it
-  fell as without them (0.512 at step 400, same batches).
+  backbone receives only this fraction of the gradient through the local RoI (the forward
+  pass is unchanged); with the full gradient the forecasting and velocity terms, which
+  land on the detector's positive cells, stalled the detector. Measurements of both in
+  docs/results.md, "Local actor features".
 
   __call__(local (B, N, r, r, C)) -> (x (B, N, feature_dim), velocity_mps (B, N, 2)).
   """
