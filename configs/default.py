@@ -83,8 +83,6 @@ def get_config() -> ml_collections.ConfigDict:
   m.det_neck_filters = 64      # 2 or 1: a neck up-samples to it (model/backbone.py)
   m.det_neck_kernel = 3
   m.det_head_kernel = 3        # the detection head's first conv (model/detection.py)
-  m.det_quality = False        # an IoU-quality output; detections rank by score^(1-a) * IoU^a
-  m.det_quality_power = 0.5    # a (model/detection.py detect)
   m.roi_behind_m = 10.0
   m.roi_ahead_m = 70.0
   m.roi_side_m = 40.0
@@ -144,7 +142,6 @@ def get_config() -> ml_collections.ConfigDict:
   t.det_cls_loss = "focal"     # bce (hard negative mining, the paper) | focal (heat map)
   t.det_reg_min_heat = 0.5     # focal: boxes regressed where heat >= this (0: all box cells)
   t.det_iou_weight = 1.0       # + this x (1 - rotated IoU) of the regressed boxes (0: off)
-  t.det_quality_weight = 1.0   # + this x BCE of the IoU-quality output (model.det_quality)
   t.lam = 0.5                  # forecasting weight
   t.velocity_weight = 1.0      # auxiliary velocity of the local actor features (roi.LocalFeatures)
   t.beta = 0.05                # KL weight (peak of the cyclic schedule)

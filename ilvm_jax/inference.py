@@ -63,8 +63,7 @@ def perceive(model: ILVM, params, lidar, map, score_threshold=0.0):  # noqa: A00
   feats, logits, box = model.apply(params, lidar, map, method=_backbone_and_head)
   det = det_lib.detect(logits, box, model.detection_grid(), max_detections=int(m.max_detections),
                        nms_iou=float(m.nms_iou), score_threshold=score_threshold,
-                       vote_iou=float(m.det_vote_iou),
-                       quality_power=float(m.det_quality_power))
+                       vote_iou=float(m.det_vote_iou))
   return det, feats
 
 

@@ -98,22 +98,20 @@ def _cell_boxes(params, cell_m: float):
   return jnp.concatenate([params[..., 0:2] * cell_m, size, yaw[..., None]], -1)
 
 
-def cell_ious(pred, target, mask, cell_m: float, max_cells: int = 0):
-  """Rotated IoU of the decoded predicted and target boxes at the `mask` cells.
+def box_iou_loss(pred, target, mask, cell_m: float, max_cells: int = 0):
+  """Mean of 1 - rotated IoU between predicted and target boxes over the `mask` cells.
 
   Args:
     pred, target: (..., 6) box parameters; mask: (...) bool; cell_m: feature cell size.
-    max_cells: > 0: only the first `max_cells` masked cells (in flattened order) are
-      gathered out of the grid and measured, not every cell: the rotated IoU of a whole 1 m
-      grid costs ~0.1 s per step on a 2-core host, most of it on cells that are masked out.
-      0: every cell. Exact as long as no more cells are masked.
+    max_cells: > 0: the IoU is computed on only the first `max_cells` masked cells (in
+      flattened order) gathered out of the grid, not on every cell: the rotated IoU of a
+      whole 1 m grid costs ~0.1 s per step on a 2-core host, most of it on cells that are
+      masked out. 0: every cell. Exact as long as no more cells are masked.
   Returns:
-    (iou (C,) or (...), mask of the same shape, idx (C,) flat cell indices or None without
-    gathering). Masked-out cells are replaced by the unit box first, so whatever they hold
-    cannot reach the IoU or its gradient.
+    scalar; 0 with no masked cell. Masked-out cells are replaced by the unit box first, so
+    whatever they hold cannot reach the loss or its gradient.
   """
   from ilvm_jax.model.detection import rotated_iou_aligned
-  idx = None
   if 0 < max_cells < mask.size:
     idx = jnp.nonzero(mask.reshape(-1), size=max_cells, fill_value=0)[0]
     taken = jnp.arange(max_cells) < jnp.sum(mask)
@@ -123,18 +121,8 @@ def cell_ious(pred, target, mask, cell_m: float, max_cells: int = 0):
   unit = jnp.asarray([0.0, 0.0, 0.0, 0.0, 1.0, 0.0], pred.dtype)
   pred = jnp.where(mask[..., None], pred, unit)
   target = jnp.where(mask[..., None], target, unit)
-  return rotated_iou_aligned(_cell_boxes(target, cell_m), _cell_boxes(pred, cell_m)), mask, idx
-
-
-def _masked_mean(values, mask):
-  return jnp.sum(jnp.where(mask, values, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
-
-
-def box_iou_loss(pred, target, mask, cell_m: float, max_cells: int = 0):
-  """Mean of 1 - rotated IoU between predicted and target boxes over the `mask` cells
-  (`cell_ious`); 0 with no masked cell."""
-  iou, mask, _ = cell_ious(pred, target, mask, cell_m, max_cells)
-  return _masked_mean(1.0 - iou, mask)
+  iou = rotated_iou_aligned(_cell_boxes(target, cell_m), _cell_boxes(pred, cell_m))
+  return jnp.sum(jnp.where(mask, 1.0 - iou, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
 
 
 # Regressed cells per example the IoU term is computed on (`box_iou_loss` max_cells): a
@@ -145,7 +133,7 @@ IOU_CELLS_PER_EXAMPLE = 512
 def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=None, *,
                    alpha: float, neg_ratio: int = 3, min_negatives: int = 32,
                    cls_loss: str = "bce", reg_min_heat: float = 0.0, iou_weight: float = 0.0,
-                   cell_m: float = 1.0, quality_weight: float = 1.0):
+                   cell_m: float = 1.0):
   """Detection loss: classification (focal on the heat map, or BCE with hard negative
   mining) + alpha x box regression at the positive cells.
 
@@ -160,10 +148,7 @@ def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=
 
   Args:
     logits: (B, fx, fy) classification logits.
-    box_params: (B, fx, fy, 6) predicted box parameters (PIXOR coding, see model.detection),
-      or (B, fx, fy, 7) with the IoU-quality logit last (`model.det_quality`): trained with
-      BCE against the (stop-gradient) IoU of the cell's decoded box with its target, weight
-      `quality_weight` (config key train.det_quality_weight).
+    box_params: (B, fx, fy, 6) predicted box parameters (PIXOR coding, see model.detection).
     cls_target: (B, fx, fy) heat map in [0, 1] (`detection_targets`; read by "focal").
     box_target: (B, fx, fy, 6) box targets (read only at positive cells).
     positive: (B, fx, fy) bool.
@@ -178,9 +163,8 @@ def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=
       regressed cells, added to the smooth-L1 regression (config key train.det_iou_weight;
       0: off). cell_m: the feature cell size the offsets are coded in.
   Returns:
-    (loss, terms): loss = cls + alpha * (reg + iou_weight * iou + quality_weight * quality);
-    terms has 'det_cls', 'det_reg', ('det_iou'), ('det_quality'), 'num_positives',
-    'num_negatives' (batch totals).
+    (loss, terms): loss = cls + alpha * (reg + iou_weight * iou); terms has 'det_cls',
+    'det_reg', ('det_iou'), 'num_positives', 'num_negatives' (batch totals).
   """
   b = logits.shape[0]
   positive = positive.reshape(b, -1)
@@ -214,21 +198,15 @@ def detection_loss(logits, box_params, cls_target, box_target, positive, ignore=
   pred = jnp.where(pos6, box_params.reshape(b, -1, box_params.shape[-1]), 0.0)
   tgt = jnp.where(pos6, box_target.reshape(b, -1, box_target.shape[-1]), 0.0)
   total_pos = jnp.sum(num_pos)
-  reg = jnp.sum(jnp.where(pos6, smooth_l1(pred[..., :6] - tgt), 0.0)) / jnp.maximum(total_pos, 1)
+  reg = jnp.sum(jnp.where(pos6, smooth_l1(pred - tgt), 0.0)) / jnp.maximum(total_pos, 1)
   terms = {"det_cls": cls, "det_reg": reg,
            "num_positives": total_pos.astype(jnp.float32),
            "num_negatives": jnp.sum(hard_neg).astype(jnp.float32)}
-  quality = box_params.shape[-1] == 7
-  if iou_weight > 0 or quality:
-    iou, m, idx = cell_ious(pred[..., :6], tgt, positive, cell_m,
-                            max_cells=IOU_CELLS_PER_EXAMPLE * b if near_centre else 0)
   if iou_weight > 0:
-    terms["det_iou"] = _masked_mean(1.0 - iou, m)
-    reg = reg + iou_weight * terms["det_iou"]
-  if quality:
-    q = pred[..., 6] if idx is None else pred[..., 6].reshape(-1)[idx]
-    terms["det_quality"] = _masked_mean(sigmoid_bce(q, jax.lax.stop_gradient(iou)), m)
-    reg = reg + quality_weight * terms["det_quality"]
+    iou = box_iou_loss(pred, tgt, positive, cell_m,
+                       max_cells=IOU_CELLS_PER_EXAMPLE * b if near_centre else 0)
+    terms["det_iou"] = iou
+    reg = reg + iou_weight * iou
   return cls + alpha * reg, terms
 
 
@@ -290,7 +268,7 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
               huber_delta: float, neg_ratio: int = 3, min_negatives: int = 32,
               velocity_weight: float = 1.0, det_cls_loss: str = "bce",
               det_reg_min_heat: float = 0.0, det_iou_weight: float = 0.0,
-              det_cell_m: float = 1.0, det_quality_weight: float = 1.0):
+              det_cell_m: float = 1.0):
   """The full objective L = L_det + lambda * L_forecast.
 
   Args:
@@ -309,8 +287,7 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
                                   box_target, positive, ignore, alpha=alpha,
                                   neg_ratio=neg_ratio, min_negatives=min_negatives,
                                   cls_loss=det_cls_loss, reg_min_heat=det_reg_min_heat,
-                                  iou_weight=det_iou_weight, cell_m=det_cell_m,
-                                  quality_weight=det_quality_weight)
+                                  iou_weight=det_iou_weight, cell_m=det_cell_m)
   fc, fc_terms = forecast_loss(outputs["traj"], outputs["target"], outputs["target_valid"],
                                outputs["actor_valid"], outputs["prior_mu"],
                                outputs["prior_sigma"], outputs["post_mu"], outputs["post_sigma"],
@@ -339,5 +316,4 @@ def ilvm_loss_from_config(outputs, cls_target, box_target, positive, ignore=None
                    velocity_weight=float(train_config.get("velocity_weight", 1.0)),
                    det_cls_loss=str(train_config.det_cls_loss),
                    det_reg_min_heat=float(train_config.det_reg_min_heat),
-                   det_iou_weight=float(train_config.det_iou_weight), det_cell_m=det_cell_m,
-                   det_quality_weight=float(train_config.det_quality_weight))
+                   det_iou_weight=float(train_config.det_iou_weight), det_cell_m=det_cell_m)

@@ -183,7 +183,7 @@ STEP_TRAIN_KEYS = ("alpha", "lam", "beta", "beta_cycle_steps", "beta_warmup_step
                    "beta_ramp_fraction", "huber_delta", "hard_negative_ratio",
                    "min_hard_negatives", "grad_clip_norm", "learning_rate",
                    "lr_warmup_steps", "lr_final_fraction", "velocity_weight", "det_cls_loss",
-                   "det_reg_min_heat", "det_iou_weight", "det_quality_weight")
+                   "det_reg_min_heat", "det_iou_weight")
 
 
 def step_config(config) -> ml_collections.FrozenConfigDict:

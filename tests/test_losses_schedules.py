@@ -347,25 +347,6 @@ def test_box_iou_loss_on_gathered_cells_equals_every_cell():
                              rtol=1e-6)
 
 
-def test_quality_loss_fits_the_box_iou_without_moving_the_box():
-  """The 7th box channel learns the IoU of the cell's decoded box (BCE against it, no
-  gradient into the box through the target)."""
-  tgt = jnp.asarray([[0.0, 0.0, np.log(4.0), np.log(2.0), 1.0, 0.0]] * 2, jnp.float32)
-  pred = tgt.at[1, 0].set(0.5)                                 # IoU 0.6 on 2 m cells
-  q = jnp.asarray([0.3, -0.2], jnp.float32)
-  box = jnp.concatenate([pred, q[:, None]], -1)[None, :, None]
-  pos = jnp.asarray([[[True], [True]]])
-  args = dict(alpha=1.0, cls_loss="focal", cell_m=2.0)
-  f = lambda bx: losses.detection_loss(jnp.zeros((1, 2, 1)), bx, pos.astype(jnp.float32),
-                                       tgt[None, :, None], pos, **args)
-  (_, terms) = f(box)
-  want = np.mean([losses.sigmoid_bce(q[0], 1.0), losses.sigmoid_bce(q[1], 0.6)])
-  np.testing.assert_allclose(float(terms["det_quality"]), want, rtol=1e-5)
-  assert "det_quality" not in f(box[..., :6])[1]
-  g = jax.grad(lambda bx: f(bx)[1]["det_quality"])(box)
-  assert np.all(np.asarray(g)[..., :6] == 0) and np.all(np.asarray(g)[..., 6] != 0)
-
-
 def test_box_iou_loss_values_and_finite_gradients():
   """1 - rotated IoU of the decoded boxes: 0 for a perfect box, 0.4 for a 4 x 2 m box 1 m
   too far forward (IoU 6 / 10); padding (NaN) and a (cos, sin) of (0, 0) leave it finite."""

@@ -429,28 +429,6 @@ def test_detect_with_voting_keeps_the_threshold_prefix_property():
   assert np.abs(np.asarray(low["xy_m"]) - np.asarray(plain["xy_m"])).max() > 1e-3
 
 
-def test_detect_ranks_by_classification_and_quality():
-  """With a quality channel the score is sigmoid(logit)^(1-a) sigmoid(quality)^a: a loose
-  but confident box falls behind a well placed one; a = 0 ranks by the logit alone."""
-  grid = bb.feature_grid(_grid())
-  fx, fy = grid.shape
-  params = jnp.zeros((1, fx, fy, 7)).at[..., 2].set(np.log(4.5)).at[..., 3].set(np.log(1.9))
-  params = params.at[..., 4].set(1.0).at[..., 6].set(-6.0)
-  logits = jnp.full((1, fx, fy), -9.0)
-  a, b = (2, 2), (fx - 3, fy - 3)
-  logits = logits.at[0, a[0], a[1]].set(3.0).at[0, b[0], b[1]].set(1.0)
-  params = params.at[0, a[0], a[1], 6].set(-3.0).at[0, b[0], b[1], 6].set(3.0)
-  centres = np.asarray(grid.cell_centres())
-  for power, first in ((0.5, b), (0.0, a)):
-    out = det.detect(logits, params, grid, max_detections=2, nms_iou=0.1, score_threshold=0.0,
-                     top_k=8, quality_power=power)
-    np.testing.assert_allclose(np.asarray(out["xy_m"])[0, 0], centres[first], atol=1e-5)
-  s = jax.nn.sigmoid(1.0) ** 0.5 * jax.nn.sigmoid(3.0) ** 0.5
-  out = det.detect(logits, params, grid, max_detections=2, nms_iou=0.1, score_threshold=0.0,
-                   top_k=8, quality_power=0.5)
-  np.testing.assert_allclose(float(out["score"][0, 0]), float(s), rtol=1e-6)
-
-
 def test_recall_threshold():
   scores = np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4])
   tp = np.array([True, False, True, True, False, True])
@@ -553,6 +531,3 @@ def test_detection_head_shapes():
   params = _init(head, x)
   logits, box = jax.jit(head.apply)(params, x)
   assert logits.shape == (2, 9, 5) and box.shape == (2, 9, 5, 6)
-  head = det.DetectionHead(CFG.model.det_hidden, CFG.model.groups, quality=True)
-  _, box = jax.jit(head.apply)(_init(head, x), x)
-  assert box.shape == (2, 9, 5, 7)

@@ -48,22 +48,18 @@ HEATMAP_SIGMA_CELLS = 5.0 / 6.0
 class DetectionHead(nn.Module):
   """Two conv layers: 3x3 conv (`det_hidden`) + GroupNorm + ReLU, then a 1x1 conv to 7 outputs
   (the logit, then the 6 box parameters; biases start at the prior probability and the prior
-  box size), 8 with the IoU-quality logit (`quality`, config key `model.det_quality`).
+  box size).
 
   Attributes:
     hidden: hidden width (config.model.det_hidden).
     groups: GroupNorm groups (config.model.groups).
     kernel: the first conv's kernel size (config.model.det_head_kernel).
-    quality: also predict the IoU of each cell's box with the car it regresses (`detect`
-      ranks by classification and quality together).
 
-  __call__(features (B, fx, fy, C)) -> (logits (B, fx, fy), box_params (B, fx, fy, 6), or
-  (B, fx, fy, 7) with the quality logit last).
+  __call__(features (B, fx, fy, C)) -> (logits (B, fx, fy), box_params (B, fx, fy, 6)).
   """
   hidden: int
   groups: int = 8
   kernel: int = 3
-  quality: bool = False
 
   @nn.compact
   def __call__(self, features):
@@ -76,7 +72,7 @@ class DetectionHead(nn.Module):
       return (jnp.zeros(shape, dtype).at[0].set(bias0).at[3].set(np.log(PRIOR_LENGTH_M))
               .at[4].set(np.log(PRIOR_WIDTH_M)))
 
-    out = nn.Conv(8 if self.quality else 7, (1, 1), bias_init=bias_init, name="out")(x)
+    out = nn.Conv(7, (1, 1), bias_init=bias_init, name="out")(x)
     return out[..., 0], out[..., 1:]
 
 
@@ -337,25 +333,19 @@ def vote_boxes(kept, candidates, weights, vote_iou: float):
 
 
 def detect(logits, box_params, feature_grid: BevGrid, *, max_detections: int, nms_iou: float,
-           score_threshold: float, top_k: int = 256, vote_iou: float = 0.0,
-           quality_power: float = 0.5):
+           score_threshold: float, top_k: int = 256, vote_iou: float = 0.0):
   """Head outputs -> detections after score thresholding, rotated NMS and optional box
   voting (jittable).
-
-  With an IoU-quality channel (box_params (..., 7)) the score that ranks, thresholds and
-  suppresses is sigmoid(logit)^(1 - a) * sigmoid(quality)^a, a = `quality_power` (config
-  key `model.det_quality_power`; CenterPoint's IoU rectification): a box placed well
-  outranks a confident but loose one, which is what AP at IoU 0.7 rewards.
 
   Voting (`vote_iou` > 0, config key `model.det_vote_iou`) reads the `top_k` highest
   scores whatever the threshold, weighted by score: the boxes kept at a threshold are
   then the same at every lower one (the prefix property `inference` relies on).
 
   Args:
-    logits: (B, fx, fy). box_params: (B, fx, fy, 6) or (B, fx, fy, 7) (quality last).
+    logits: (B, fx, fy). box_params: (B, fx, fy, 6).
     feature_grid: the grid of the head's outputs.
-    max_detections (D), nms_iou, score_threshold (on the scores, kept if >=), top_k,
-    vote_iou (static; 0: no voting), quality_power (static).
+    max_detections (D), nms_iou, score_threshold (on sigmoid scores, kept if >=), top_k,
+    vote_iou (static; 0: no voting).
   Returns:
     dict of xy_m (B, D, 2), yaw_rad, length_m, width_m, score (B, D) and valid (B, D) bool,
     sorted by decreasing score; invalid rows are zeros (length/width 1 m, so that boxes of
@@ -366,9 +356,6 @@ def detect(logits, box_params, feature_grid: BevGrid, *, max_detections: int, nm
   xy, yaw = xy.reshape(b, -1, 2), yaw.reshape(b, -1)
   length, width = length.reshape(b, -1), width.reshape(b, -1)
   score = jax.nn.sigmoid(logits.reshape(b, -1))
-  if box_params.shape[-1] == 7:
-    q = jax.nn.sigmoid(box_params[..., 6].reshape(b, -1))
-    score = score ** (1.0 - quality_power) * q ** quality_power
 
   def one(xy, yaw, length, width, score):
     boxes = pack_boxes(xy, yaw, length, width)

@@ -62,8 +62,7 @@ class ILVM(nn.Module):
   def setup(self):
     m = self.model_config
     self.backbone = backbone_lib.Backbone(m)
-    self.det_head = DetectionHead(int(m.det_hidden), int(m.groups), int(m.det_head_kernel),
-                                  bool(m.det_quality))
+    self.det_head = DetectionHead(int(m.det_hidden), int(m.groups), int(m.det_head_kernel))
     self.actor_cnn = ActorCNN(tuple(m.actor_cnn_filters), int(m.actor_feature_dim),
                               int(m.groups))
     if int(m.get("local_roi_size", 0)) > 0:
