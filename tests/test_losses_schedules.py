@@ -1,4 +1,5 @@
 """Losses and schedules on hand-computed small cases."""
+import functools
 import math
 
 import jax
@@ -335,41 +336,43 @@ def test_box_iou_loss_on_gathered_cells_equals_every_cell():
   pred = tgt + jnp.asarray(rng.normal(size=(2, 50, 6)) * 0.1, jnp.float32)
   mask = jnp.asarray(rng.random((2, 50)) < 0.2)
   n = int(mask.sum())
-  f = lambda p, k: losses.box_iou_loss(p, tgt, mask, 1.0, max_cells=k)
-  v0, g0 = jax.value_and_grad(f)(pred, 0)
-  v1, g1 = jax.value_and_grad(f)(pred, n + 3)
+  vg = jax.jit(jax.value_and_grad(
+      lambda p, m, k: losses.box_iou_loss(p, tgt, m, 1.0, max_cells=k)), static_argnums=2)
+  v0, g0 = vg(pred, mask, 0)
+  v1, g1 = vg(pred, mask, n + 3)
   np.testing.assert_allclose(v1, v0, rtol=1e-6)
   np.testing.assert_allclose(g1, g0, atol=1e-6)
   first = np.flatnonzero(np.asarray(mask).reshape(-1))[:4]
   only = np.zeros(100, bool)
   only[first] = True
-  np.testing.assert_allclose(f(pred, 4), losses.box_iou_loss(pred, tgt, only.reshape(2, 50), 1.0),
+  np.testing.assert_allclose(vg(pred, mask, 4)[0], vg(pred, jnp.asarray(only.reshape(2, 50)), 0)[0],
                              rtol=1e-6)
 
 
 def test_box_iou_loss_values_and_finite_gradients():
   """1 - rotated IoU of the decoded boxes: 0 for a perfect box, 0.4 for a 4 x 2 m box 1 m
   too far forward (IoU 6 / 10); padding (NaN) and a (cos, sin) of (0, 0) leave it finite."""
+  iou_loss = jax.jit(losses.box_iou_loss, static_argnames="cell_m")
   tgt = jnp.asarray([[0.0, 0.0, np.log(4.0), np.log(2.0), 1.0, 0.0]] * 3, jnp.float32)
   pred = tgt.at[1, 0].set(0.5)                      # 0.5 cells of 2 m: 1 m along the box
   pred = pred.at[2].set(jnp.nan)
   mask = jnp.asarray([True, True, False])
-  val = losses.box_iou_loss(pred, tgt, mask, cell_m=2.0)
+  val = iou_loss(pred, tgt, mask, cell_m=2.0)
   np.testing.assert_allclose(float(val), 0.4 / 2, atol=1e-5)    # mean of 0 and 0.4
-  np.testing.assert_allclose(float(losses.box_iou_loss(pred[:1], tgt[:1], mask[:1], 2.0)), 0.0,
+  np.testing.assert_allclose(float(iou_loss(pred[:1], tgt[:1], mask[:1], cell_m=2.0)), 0.0,
                              atol=1e-5)
-  g = jax.grad(lambda p: losses.box_iou_loss(p, tgt, mask, 2.0))(pred.at[0, 4:].set(0.0))
+  g = jax.jit(jax.grad(lambda p: losses.box_iou_loss(p, tgt, mask, 2.0)))(pred.at[0, 4:].set(0.0))
   assert np.isfinite(np.asarray(g)).all() and np.all(np.asarray(g)[2] == 0)
-  assert float(losses.box_iou_loss(pred, tgt, jnp.zeros(3, bool), 2.0)) == 0.0
+  assert float(iou_loss(pred, tgt, jnp.zeros(3, bool), cell_m=2.0)) == 0.0
   # In the detection loss: the term appears, weighted, only when asked for.
   logits = jnp.zeros((1, 3, 1))
   box, box_t = pred[None, :, None, :], tgt[None, :, None, :]
   pos = mask[None, :, None]
-  base, t0 = losses.detection_loss(logits, jnp.nan_to_num(box), pos.astype(jnp.float32), box_t,
-                                   pos, alpha=1.0, cls_loss="focal")
-  with_iou, t1 = losses.detection_loss(logits, jnp.nan_to_num(box), pos.astype(jnp.float32),
-                                       box_t, pos, alpha=1.0, cls_loss="focal", iou_weight=2.0,
-                                       cell_m=2.0)
+  loss = jax.jit(functools.partial(losses.detection_loss, alpha=1.0, cls_loss="focal"),
+                 static_argnames=("iou_weight", "cell_m"))
+  base, t0 = loss(logits, jnp.nan_to_num(box), pos.astype(jnp.float32), box_t, pos)
+  with_iou, t1 = loss(logits, jnp.nan_to_num(box), pos.astype(jnp.float32), box_t, pos,
+                      iou_weight=2.0, cell_m=2.0)
   assert "det_iou" not in t0
   np.testing.assert_allclose(float(with_iou - base), 2.0 * float(t1["det_iou"]), rtol=1e-5)
   np.testing.assert_allclose(float(t1["det_iou"]), 0.2, atol=1e-5)

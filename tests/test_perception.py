@@ -395,7 +395,7 @@ def test_vote_boxes_weighted_mean_of_overlapping_candidates():
                       [0.0, 3.0, 4.0, 2.0, 0.1],             # beside it: IoU 0
                       [30.0, 0.0, 4.0, 2.0, 0.0]])
   w = jnp.asarray([3.0, 1.0, 5.0, 0.0])
-  out = np.asarray(det.vote_boxes(kept, cand, w, 0.5))
+  out = np.asarray(jax.jit(det.vote_boxes, static_argnums=3)(kept, cand, w, 0.5))
   np.testing.assert_allclose(out[0, :2], [0.1, 0.05], atol=1e-5)
   np.testing.assert_allclose(out[0, 2], np.exp(0.75 * np.log(4.0) + 0.25 * np.log(5.0)),
                              rtol=1e-5)
@@ -418,8 +418,9 @@ def test_detect_with_voting_keeps_the_threshold_prefix_property():
   full = lambda v: jnp.full((1, fx, fy), v, jnp.float32)
   params = det.encode_boxes(jnp.asarray(near[None], jnp.float32), full(0.2), full(4.5),
                             full(1.9), jnp.asarray(centres), cell_m=grid.cell_m)
-  run = lambda thr, v: det.detect(logits, params, grid, max_detections=32, nms_iou=0.1,
-                                  score_threshold=thr, top_k=128, vote_iou=v)
+  run = jax.jit(lambda thr, v: det.detect(logits, params, grid, max_detections=32, nms_iou=0.1,
+                                          score_threshold=thr, top_k=128, vote_iou=v),
+                static_argnums=1)
   low, high, plain = run(0.0, 0.5), run(0.9, 0.5), run(0.0, 0.0)
   n = int(np.sum(high["valid"]))
   assert 0 < n < int(np.sum(low["valid"]))
