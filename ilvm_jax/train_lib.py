@@ -362,12 +362,12 @@ def validate_model_noise_config(m) -> None:
   """The motion stream and training-time perturbation keys of `config.model`
   (ILVM._perturb_poses / _perturb_actor_set / _augment_motion_roi, model/motion.py); raises
   naming the key."""
-  for key in ("pose_flip_prob", "graph_drop_prob", "graph_distractor_prob", "motion_aug_drop",
-              "motion_aug_mirror"):
+  from ilvm_jax.model.ilvm import NOISE_PROBABILITY_KEYS, NOISE_SCALE_KEYS
+  for key in NOISE_PROBABILITY_KEYS:
     v = m.get(key, 0.0)
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
       raise ValueError(f"config key 'model.{key}' must be a probability in [0, 1], got {v!r}")
-  for key in ("pose_noise_xy_m", "pose_noise_yaw_deg", "graph_distractor_offset_m"):
+  for key in NOISE_SCALE_KEYS + ("graph_distractor_offset_m",):
     v = m.get(key, 0.0)
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0.0:
       raise ValueError(f"config key 'model.{key}' must be a number >= 0, got {v!r}")

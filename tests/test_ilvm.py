@@ -460,3 +460,16 @@ def test_invisible_actors_are_not_forecasting_nodes():
   m = want[..., None, None]
   np.testing.assert_allclose(np.where(m, out["traj"], 0), np.where(m, ref["traj"], 0),
                              atol=1e-5)
+
+
+@pytest.mark.parametrize("key,value", [("graph_drop_prob", 1.5), ("motion_aug_mirror", True),
+                                       ("pose_noise_xy_m", -1.0),
+                                       ("graph_distractor_offset_m", -2.0),
+                                       ("motion_roi_size", 2.5)])
+def test_bad_training_noise_config_names_the_key(key, value):
+  from ilvm_jax import train_lib
+  m = CFG.model.to_dict()  # a plain dict: a ConfigDict would refuse another type itself
+  train_lib.validate_model_noise_config(m)
+  m[key] = value
+  with pytest.raises(ValueError, match=f"config key 'model.{key}'"):
+    train_lib.validate_model_noise_config(m)

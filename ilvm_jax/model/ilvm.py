@@ -386,9 +386,12 @@ def past_velocity(actors, past_dt_s: float, yaw_rad=None):
   return v, ok
 
 
-TRAINING_NOISE_KEYS = ("pose_noise_xy_m", "pose_noise_yaw_deg", "pose_flip_prob",
-                       "graph_drop_prob", "graph_distractor_prob", "motion_aug_drop",
-                       "motion_aug_mirror")
+# The training-time noise keys of config.model: probabilities, and scales (>= 0).
+NOISE_PROBABILITY_KEYS = ("pose_flip_prob", "graph_drop_prob", "graph_distractor_prob",
+                          "motion_aug_drop", "motion_aug_mirror")
+NOISE_SCALE_KEYS = ("pose_noise_xy_m", "pose_noise_yaw_deg")
+# What `without_training_noise` zeroes (the distractor offset is moot once its probability is 0).
+TRAINING_NOISE_KEYS = NOISE_SCALE_KEYS + NOISE_PROBABILITY_KEYS
 
 
 def without_training_noise(model: ILVM) -> ILVM:
