@@ -103,20 +103,20 @@ def warmup_cosine_lr(step, *, peak: float, warmup_steps: int, decay_steps: int,
 
 
 def lr_decay_steps(train_config) -> int:
-  """train.lr_decay_steps, where -1 means train.num_steps (0 when the key is absent)."""
-  d = int(train_config.get("lr_decay_steps", 0))
+  """train.lr_decay_steps, where -1 means train.num_steps."""
+  d = int(train_config.lr_decay_steps)
   return int(train_config.num_steps) if d == -1 else d
 
 
 def make_lr_schedule(train_config) -> Callable:
   """The learning-rate schedule of a `config.train`: `step -> lr`.
 
-  Reads train.learning_rate (peak), train.lr_warmup_steps (0 when absent),
-  train.lr_decay_steps (0 when absent; -1: train.num_steps) and train.lr_final_fraction.
+  Reads train.learning_rate (peak), train.lr_warmup_steps, train.lr_decay_steps (0: constant
+  after the warmup; -1: train.num_steps) and train.lr_final_fraction.
   Validates eagerly, naming the key.
   """
   peak = float(train_config.learning_rate)
-  warmup = int(train_config.get("lr_warmup_steps", 0))
+  warmup = int(train_config.lr_warmup_steps)
   decay = lr_decay_steps(train_config)
   final = float(train_config.get("lr_final_fraction", 0.05))
   if warmup < 0:

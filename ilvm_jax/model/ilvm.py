@@ -65,9 +65,9 @@ class ILVM(nn.Module):
     self.det_head = DetectionHead(int(m.det_hidden), int(m.groups), int(m.det_head_kernel))
     self.actor_cnn = ActorCNN(tuple(m.actor_cnn_filters), int(m.actor_feature_dim),
                               int(m.groups))
-    if int(m.get("local_roi_size", 0)) > 0:
+    if int(m.local_roi_size) > 0:
       self.local_features = LocalFeatures(int(m.actor_feature_dim))
-    if int(m.get("motion_roi_size", 0)) > 0:
+    if int(m.motion_roi_size) > 0:
       self.motion_features = MotionFeatures(int(m.actor_feature_dim))
     self.prior_net = Prior(m)
     self.encoder = Encoder(m)
@@ -115,7 +115,7 @@ class ILVM(nn.Module):
     lidar = jnp.asarray(lidar, jnp.float32)
     bev, det_bev = self.backbone(lidar, jnp.asarray(map, jnp.float32))
     det = self.det_head(det_bev)
-    if int(self.model_config.get("motion_roi_size", 0)) > 0:
+    if int(self.model_config.motion_roi_size) > 0:
       return {"bev": bev, "lidar": lidar}, det
     return bev, det
 
@@ -154,7 +154,7 @@ class ILVM(nn.Module):
                             size=int(m.roi_size))
     x = self.actor_cnn(roi)
     v = None
-    if int(m.get("local_roi_size", 0)) > 0:
+    if int(m.local_roi_size) > 0:
       feats_local = scale_gradient(feats, float(m.local_grad_scale))
       local = rotated_roi_align(feats_local, grid, xy_m, yaw_rad, valid=valid,
                                 behind_m=float(m.local_roi_behind_m),
@@ -254,8 +254,8 @@ class ILVM(nn.Module):
     actors untouched.
     """
     m = self.model_config
-    s_xy = float(m.get("pose_noise_xy_m", 0.0))
-    s_yaw = math.radians(float(m.get("pose_noise_yaw_deg", 0.0)))
+    s_xy = float(m.pose_noise_xy_m)
+    s_yaw = math.radians(float(m.pose_noise_yaw_deg))
     p_flip = float(m.get("pose_flip_prob", 0.0))
     if s_xy <= 0 and s_yaw <= 0 and p_flip <= 0:
       return xy, yaw
@@ -316,8 +316,8 @@ class ILVM(nn.Module):
     Returns: (xy, yaw, graph_valid, loss_valid), all (B, N[, 2]).
     """
     m = self.model_config
-    p_drop = float(m.get("graph_drop_prob", 0.0))
-    p_add = float(m.get("graph_distractor_prob", 0.0))
+    p_drop = float(m.graph_drop_prob)
+    p_add = float(m.graph_distractor_prob)
     if p_drop <= 0 and p_add <= 0:
       return xy, yaw, valid, valid
     k = jax.random.split(self.make_rng("latent"), 7)
