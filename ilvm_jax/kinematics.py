@@ -5,20 +5,22 @@ from __future__ import annotations
 import numpy as np
 
 
-def last_step_velocity(past_xy_m, past_valid, past_dt_s: float):
+def last_step_velocity(past_xy_m, past_valid, past_dt_s: float, xp=np):
   """Velocity from the last two past positions.
 
   Args:
-    past_xy_m: (N, P, 2) positions, oldest first, `past_dt_s` apart. past_valid: (N, P).
+    past_xy_m: (..., P, 2) positions, oldest first, `past_dt_s` apart. past_valid: (..., P).
+    xp: the array module: numpy (float64, evaluation and planning) or jax.numpy (traced,
+      `model.ilvm.past_velocity`).
   Returns:
-    velocity_mps (N, 2) (0 where not ok), ok (N,) bool: both last positions labelled.
+    velocity_mps (..., 2) (0 where not ok), ok (...) bool: both last positions labelled.
   """
-  past = np.asarray(past_xy_m, np.float64)
-  pv = np.asarray(past_valid, bool)
-  if past.shape[1] < 2:
-    return np.zeros(past.shape[:1] + (2,)), np.zeros(past.shape[:1], bool)
-  ok = pv[:, -1] & pv[:, -2]
-  vel = np.where(ok[:, None], (past[:, -1] - past[:, -2]) / past_dt_s, 0.0)
+  past = xp.asarray(past_xy_m, np.float64 if xp is np else None)
+  pv = xp.asarray(past_valid, bool)
+  if past.shape[-2] < 2:
+    return xp.zeros(past.shape[:-2] + (2,)), xp.zeros(past.shape[:-2], bool)
+  ok = pv[..., -1] & pv[..., -2]
+  vel = xp.where(ok[..., None], (past[..., -1, :] - past[..., -2, :]) / past_dt_s, 0.0)
   return vel, ok
 
 

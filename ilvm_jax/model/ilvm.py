@@ -375,10 +375,10 @@ def past_velocity(actors, past_dt_s: float, yaw_rad=None):
   Returns:
     (velocity (B, N, 2) m/s, 0 where invalid; valid (B, N): both samples labelled).
   """
+  from ilvm_jax import kinematics
   pv = jnp.asarray(actors.past_valid, bool)
-  ok = pv[..., -1] & pv[..., -2]
   p = jnp.where(pv[..., None], jnp.asarray(actors.past_xy_m, jnp.float32), 0.0)
-  v_ego = jnp.where(ok[..., None], (p[..., -1, :] - p[..., -2, :]) / past_dt_s, 0.0)
+  v_ego, ok = kinematics.last_step_velocity(p, pv, past_dt_s, xp=jnp)
   yaw = jnp.asarray(actors.yaw_rad if yaw_rad is None else yaw_rad, jnp.float32)
   yaw = jnp.where(ok, yaw, 0.0)
   c, s = jnp.cos(yaw), jnp.sin(yaw)
