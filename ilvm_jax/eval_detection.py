@@ -77,9 +77,7 @@ def detection_metrics(records, gt_num_points) -> tuple[dict, dict]:
   ({'iou05', 'iou07'} -> detection_ap dict, 'bands' -> `band_aps` at IoU 0.5) for figures."""
   ap05, ap07 = detection_ap(records, 0.5), detection_ap(records, 0.7)
   bands = band_aps(records, gt_num_points)
-  out = dict(num_gt=int(ap05["num_gt"]), det_ap_iou05=float(ap05["ap"]),
-             det_ap_iou07=float(ap07["ap"]),
-             det_max_recall_iou05=float(ap05["recall"][-1]) if ap05["recall"].size else 0.0,
+  out = dict(num_gt=int(ap05["num_gt"]), **_summary(ap05, ap07),
              det_num_ignored_iou05=int(ap05["num_ignored"]),
              det_num_ignored_iou07=int(ap07["num_ignored"]))
   for kind, by_iou in bands.items():
@@ -90,15 +88,14 @@ def detection_metrics(records, gt_num_points) -> tuple[dict, dict]:
   return out, curves
 
 
+def _summary(ap05, ap07) -> dict:
+  return dict(det_ap_iou05=float(ap05["ap"]), det_ap_iou07=float(ap07["ap"]),
+              det_max_recall_iou05=float(ap05["recall"][-1]) if ap05["recall"].size else 0.0)
+
+
 def detection_summary(records) -> dict:
   """AP at IoU 0.5 / 0.7 and the highest recall reached (IoU 0.5) of detection records."""
-  out = {}
-  for iou in (0.5, 0.7):
-    res = detection_ap(records, iou)
-    out[f"det_ap_iou{10 * iou:02.0f}"] = float(res["ap"])
-    if iou == 0.5:
-      out["det_max_recall_iou05"] = float(res["recall"][-1]) if res["recall"].size else 0.0
-  return out
+  return _summary(detection_ap(records, 0.5), detection_ap(records, 0.7))
 
 
 def calibrate_threshold(model, params, config, progress: bool = True) -> dict:
