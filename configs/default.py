@@ -141,6 +141,8 @@ def get_config() -> ml_collections.ConfigDict:
   t.alpha = 1.0                # box regression weight (paper: 0.1 with its loss sums)
   t.det_cls_loss = "focal"     # bce (hard negative mining, the paper) | focal (heat map)
   t.det_reg_min_heat = 0.5     # focal: boxes regressed where heat >= this (0: all box cells)
+  t.det_heat_size_fraction = 0.0  # heat-map std along / across an actor: max(0.83 cells, this
+                               # x its length / width); 0: 0.83 cells (model/detection.py)
   t.det_iou_weight = 1.0       # + this x (1 - rotated IoU) of the regressed boxes (0: off)
   t.lam = 0.5                  # forecasting weight
   t.velocity_weight = 1.0      # auxiliary velocity of the local actor features (roi.LocalFeatures)

@@ -143,7 +143,9 @@ def compute_loss(params, batch, key, *, model, config, beta):
   from ilvm_jax.model.detection import detection_targets
   outputs = model.apply({"params": params}, batch, rngs={"latent": key})
   grid = detection_grid(config)
-  cls_t, box_t, pos, ignore = detection_targets(batch.actors, grid, int(config.data.min_points))
+  cls_t, box_t, pos, ignore = detection_targets(
+      batch.actors, grid, int(config.data.min_points),
+      float(config.train.det_heat_size_fraction))
   return losses.ilvm_loss_from_config(outputs, cls_t, box_t, pos, ignore, beta=beta,
                                       train_config=config.train, det_cell_m=grid.cell_m)
 
@@ -183,7 +185,7 @@ STEP_TRAIN_KEYS = ("alpha", "lam", "beta", "beta_cycle_steps", "beta_warmup_step
                    "beta_ramp_fraction", "huber_delta", "hard_negative_ratio",
                    "min_hard_negatives", "grad_clip_norm", "learning_rate",
                    "lr_warmup_steps", "lr_final_fraction", "velocity_weight", "det_cls_loss",
-                   "det_reg_min_heat", "det_iou_weight")
+                   "det_reg_min_heat", "det_iou_weight", "det_heat_size_fraction")
 
 
 def step_config(config) -> ml_collections.FrozenConfigDict:

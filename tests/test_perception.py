@@ -302,6 +302,35 @@ def test_detection_targets_ignore_invisible_actors():
                                 np.asarray(pos_all))
 
 
+def test_detection_targets_heat_grows_with_actor_size():
+  """heat_size_fraction f: the Gaussian's std along / across the actor is max(sigma, f x
+  length / width): a long bus keeps heat along its axis, a small car is unchanged, and f = 0
+  is the isotropic map."""
+  grid = bb.feature_grid(_grid())
+  centre = grid.cell_centres()[grid.shape[0] // 2, grid.shape[1] // 2]
+  xy = [[[float(centre[0]), float(centre[1])], [float(centre[0]), float(centre[1]) + 12.0]]]
+  yaw, length, width = [[np.pi / 2, 0.0]], [[12.0, 1.2]], [[2.5, 1.0]]
+  actors = _actors(xy, yaw, length, width, np.array([[True, True]]), points=[[50, 50]])
+  iso = np.asarray(det.detection_targets(actors, grid, 1)[0])[0]
+  np.testing.assert_array_equal(
+      iso, np.asarray(det.detection_targets(actors, grid, 1, 0.0)[0])[0])
+  big = np.asarray(det.detection_targets(actors, grid, 1, 1.0 / 6.0)[0])[0]
+  i, j = grid.shape[0] // 2, grid.shape[1] // 2
+  cell = grid.cell_m
+  along = int(round(2.0 / cell))              # 2 m along the bus (its yaw is +y)
+  sigma = det.HEATMAP_SIGMA_CELLS * cell
+  np.testing.assert_allclose(big[i, j + along], np.exp(-0.5 * (along * cell / 2.0) ** 2),
+                             rtol=1e-5)
+  np.testing.assert_allclose(iso[i, j + along], np.exp(-0.5 * (along * cell / sigma) ** 2),
+                             rtol=1e-4, atol=1e-12)
+  # Across the bus (2.5 m wide, 2.5 / 6 < sigma) and around the small car: unchanged.
+  np.testing.assert_allclose(big[i + 1, j], iso[i + 1, j], rtol=1e-5)
+  jc = j + int(round(12.0 / cell))
+  np.testing.assert_allclose(big[i - 1: i + 2, jc - 1: jc + 2], iso[i - 1: i + 2, jc - 1: jc + 2],
+                             rtol=1e-5)
+  assert big[i, j] == 1.0 and big[i, jc] == 1.0
+
+
 def test_detection_targets_positive_cells_inside_boxes():
   grid = bb.feature_grid(_grid())   # 4 m cells in the test config
   xy = [[[0.3, 0.7], [20.0, -10.0], [-40.0, 15.0], [np.nan, np.nan]],

@@ -117,7 +117,8 @@ def pack_boxes(xy_m, yaw_rad, length_m, width_m):
 # ---------------------------------------------------------------------------------- targets
 
 
-def detection_targets(actors, feature_grid: BevGrid, min_points: int = 1):
+def detection_targets(actors, feature_grid: BevGrid, min_points: int = 1,
+                      heat_size_fraction: float = 0.0):
   """Classification and box targets on the feature grid (jittable).
 
   Only visible actors (`Actors.visible(min_points)`, config key `data.min_points`) are
@@ -133,13 +134,19 @@ def detection_targets(actors, feature_grid: BevGrid, min_points: int = 1):
   paper uses PIXOR's inside-box labels): 1 at the cell holding a visible actor's centre, a
   Gaussian of the distance to the nearest visible centre elsewhere (std `HEATMAP_SIGMA_CELLS`
   cells, CenterPoint's minimum radius of 2 cells); `losses.detection_loss` reads either it
-  (focal loss) or `positive` (BCE with hard negative mining).
+  (focal loss) or `positive` (BCE with hard negative mining). With `heat_size_fraction` f > 0
+  the Gaussian is aligned with the actor and stretched with its size: std max(sigma, f x
+  length) along it and max(sigma, f x width) across it, so a 12 m bus gets a peak (and
+  regressed cells) as long as the bus, not as a car's (CenterPoint also grows its radius with
+  the box).
 
   Args:
     actors: `ilvm_jax.types.Actors` with leading batch shape (B,), N padded actors
       (uses xy_m, yaw_rad, length_m, width_m, valid, num_points_last).
     feature_grid: the detection grid (fx, fy).
     min_points: the visibility rule (static).
+    heat_size_fraction: f above (static; config key train.det_heat_size_fraction; 0: the
+      fixed isotropic Gaussian).
   Returns:
     heat (B, fx, fy) f32 in [0, 1] (exactly 1 at visible actors' centre cells),
     box_target (B, fx, fy, 6) f32 (zeros at negatives), positive (B, fx, fy) bool (cells
@@ -172,7 +179,12 @@ def detection_targets(actors, feature_grid: BevGrid, min_points: int = 1):
   positive = jnp.any(claim, axis=-1)
   ignore = jnp.any(covers & (valid & ~visible)[:, None, :], axis=-1) & ~positive
   sigma_m = HEATMAP_SIGMA_CELLS * feature_grid.cell_m
-  gauss = jnp.exp(-jnp.sum(d * d, -1) / (2.0 * sigma_m * sigma_m))             # (B, F, N)
+  if heat_size_fraction > 0:
+    sig_l = jnp.maximum(sigma_m, heat_size_fraction * length)[:, None]        # (B, 1, N)
+    sig_w = jnp.maximum(sigma_m, heat_size_fraction * width)[:, None]
+    gauss = jnp.exp(-0.5 * ((lx / sig_l) ** 2 + (ly / sig_w) ** 2))           # (B, F, N)
+  else:
+    gauss = jnp.exp(-jnp.sum(d * d, -1) / (2.0 * sigma_m * sigma_m))           # (B, F, N)
   gauss = jnp.where(is_centre, 1.0, gauss)
   heat = jnp.max(jnp.where(visible[:, None, :], gauss, 0.0), axis=-1)         # (B, F)
   take = lambda a: jnp.take_along_axis(a, best, axis=1)                        # (B, N) -> (B, F)
