@@ -97,12 +97,9 @@ def get_config() -> ml_collections.ConfigDict:
   m.motion_roi_behind_m = 16.0
   m.motion_roi_ahead_m = 8.0
   m.motion_roi_side_m = 3.0
-  m.pose_noise_xy_m = 0.3      # training-time noise on the forecasting poses (ILVM._perturb_poses)
+  m.pose_noise_xy_m = 0.3      # training-time noise on the forecasting poses (augment.perturb_poses)
   m.pose_noise_yaw_deg = 5.0
-  m.pose_flip_prob = 0.0
-  m.motion_aug_drop = 0.0      # training-time motion RoI augmentation (ILVM._augment_motion_roi)
-  m.motion_aug_mirror = 0.0
-  m.graph_drop_prob = 0.2      # training-time actor-set noise (ILVM._perturb_actor_set)
+  m.graph_drop_prob = 0.2      # training-time actor-set noise (augment.perturb_actor_set)
   m.graph_distractor_prob = 1.0
   m.graph_distractor_offset_m = 3.0
   m.actor_cnn_filters = (32, 64, 64, 128)

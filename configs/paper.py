@@ -30,8 +30,6 @@ def get_config() -> ml_collections.ConfigDict:
   m.roi_size = 40
   m.local_roi_size = 0         # 0: off (the paper's actor features)
   m.motion_roi_size = 0        # 0: off (the paper's actor features)
-  m.motion_aug_drop = 0.0      # no motion stream in the paper's model
-  m.motion_aug_mirror = 0.0
   m.pose_noise_xy_m = 0.0      # the paper trains forecasting on clean ground-truth boxes
   m.pose_noise_yaw_deg = 0.0
   m.graph_drop_prob = 0.0

@@ -37,10 +37,8 @@ def get_config() -> ml_collections.ConfigDict:
   m.local_roi_ahead_m = 8.0
   m.local_roi_side_m = 4.0
   m.motion_roi_size = 6
-  # Training-time perturbations off, so tests see the plain forward pass (tests/test_ilvm.py
+  # Training-time perturbations off, so tests see the plain forward pass (tests/test_augment.py
   # turns each on where it tests it).
-  m.motion_aug_drop = 0.0
-  m.motion_aug_mirror = 0.0
   m.pose_noise_xy_m = 0.0
   m.pose_noise_yaw_deg = 0.0
   m.graph_drop_prob = 0.0

@@ -56,8 +56,7 @@ def perceive(model: ILVM, params, lidar, map, score_threshold=0.0):  # noqa: A00
     det: dict of xy_m (B, D, 2), yaw_rad (B, D), length_m, width_m, score (B, D), valid
       (B, D) bool, D = model.max_detections, sorted by decreasing score (NMS at
       model.nms_iou);
-    feats: what `pool_actor_features` reads: (B, fx, fy, F) backbone features, or
-      {'bev': those, 'lidar': the input} with the motion stream (`ILVM.perceive`).
+    feats: what `pool_actor_features` reads (`model.ilvm.PerceptionFeatures`).
   """
   m = model.model_config
   feats, logits, box = model.apply(params, lidar, map, method=_backbone_and_head)
@@ -72,7 +71,7 @@ def pool_actor_features(model: ILVM, params, feats, xy_m, yaw_rad, valid):
   """Rotated RoI Align + actor CNN at given boxes: (B, N, actor_feature_dim), 0 if invalid.
 
   Args:
-    feats: (B, fx, fy, F) from `perceive`. xy_m (B, N, 2), yaw_rad (B, N): boxes (ego
+    feats: PerceptionFeatures from `perceive`. xy_m (B, N, 2), yaw_rad (B, N): boxes (ego
       frame), e.g. detections; valid (B, N) bool.
   """
   valid = jnp.asarray(valid, bool)

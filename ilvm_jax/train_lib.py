@@ -66,8 +66,8 @@ import optax
 from flax import struct
 from jax.sharding import Mesh
 
-from ilvm_jax import (checkpoints, distributed, losses, metric_writer, schedules, validation,
-                      workdir_lock)
+from ilvm_jax import (augment, checkpoints, distributed, losses, metric_writer, schedules,
+                      validation, workdir_lock)
 from ilvm_jax.geometry import BevGrid
 
 class NonFiniteError(FloatingPointError):
@@ -138,10 +138,17 @@ def detection_grid(config) -> BevGrid:
                                  config.model.det_stride)
 
 
-def compute_loss(params, batch, key, *, model, config, beta):
-  """(loss, terms) of the model on a batch, latents sampled with `key`."""
+def compute_loss(params, batch, key, *, model, config, beta, noise: bool = True):
+  """(loss, terms) of the model on a batch, latents sampled with `key`.
+
+  noise: perturb the forecasting graph (`augment.training_graph` with `augment.noise_key`);
+  False for validation, which scores the clean labelled graph.
+  """
   from ilvm_jax.model.detection import detection_targets
-  outputs = model.apply({"params": params}, batch, rngs={"latent": key})
+  graph = augment.labelled_graph(batch.actors, int(config.data.min_points))
+  if noise and augment.is_noisy(config.model):
+    graph = augment.training_graph(augment.noise_key(key), graph, config.model, config.data)
+  outputs = model.apply({"params": params}, batch, graph, rngs={"latent": key})
   grid = detection_grid(config)
   cls_t, box_t, pos, ignore = detection_targets(
       batch.actors, grid, int(config.data.min_points),
@@ -197,7 +204,8 @@ def step_config(config) -> ml_collections.FrozenConfigDict:
   d = config.data
   return ml_collections.FrozenConfigDict({
       "data": {k: d[k] for k in ("length_m", "width_m", "cell_m", "min_points")},
-      "model": {"det_stride": config.model.det_stride},
+      "model": dict({k: config.model[k] for k in augment.KEYS},
+                    det_stride=config.model.det_stride),
       "train": dict({k: config.train[k] for k in STEP_TRAIN_KEYS if k in config.train},
                     lr_decay_steps=schedules.lr_decay_steps(config.train))})
 
@@ -209,7 +217,8 @@ def _jit_train_step(state, batch, model, config):
 
 @functools.partial(jax.jit, static_argnames=("model", "config"))
 def _jit_eval_step(params, batch, key, beta, model, config):
-  return compute_loss(params, batch, key, model=model, config=config, beta=beta)[1]
+  return compute_loss(params, batch, key, model=model, config=config, beta=beta,
+                      noise=False)[1]
 
 
 @functools.partial(jax.jit, static_argnames=("model",))
@@ -357,23 +366,8 @@ def validate_train_config(config) -> None:
   schedules.make_lr_schedule(t)    # raises naming the train.lr_* key
   schedules.make_beta_schedule(t)  # raises naming the train.beta_* key
   distributed.validate_config(t)   # raises naming the train.distributed / process keys
-  validate_model_noise_config(config.model)
-
-
-def validate_model_noise_config(m) -> None:
-  """The motion stream and training-time perturbation keys of `config.model`
-  (ILVM._perturb_poses / _perturb_actor_set / _augment_motion_roi, model/motion.py); raises
-  naming the key."""
-  from ilvm_jax.model.ilvm import NOISE_PROBABILITY_KEYS, NOISE_SCALE_KEYS
-  for key in NOISE_PROBABILITY_KEYS:
-    v = m.get(key, 0.0)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
-      raise ValueError(f"config key 'model.{key}' must be a probability in [0, 1], got {v!r}")
-  for key in NOISE_SCALE_KEYS + ("graph_distractor_offset_m",):
-    v = m.get(key, 0.0)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0.0:
-      raise ValueError(f"config key 'model.{key}' must be a number >= 0, got {v!r}")
-  v = m.get("motion_roi_size", 0)
+  augment.validate_config(config.model)
+  v = config.model.motion_roi_size
   if isinstance(v, bool) or not isinstance(v, int) or v < 0:
     raise ValueError(f"config key 'model.motion_roi_size' must be an int >= 0 (0: off), got {v!r}")
 
@@ -402,15 +396,14 @@ def _scalars(metrics: dict) -> dict:
 
 def evaluate_split(model, config, params, data_dir: str, split: str, mesh: Mesh,
                    beta: float) -> dict:
-  """Mean loss terms over the batches of a split (posterior latents, fixed key), with the
-  training-time pose / actor-set noise of the model off (`ilvm.without_training_noise`).
+  """Mean loss terms over the batches of a split (posterior latents, fixed key) on the clean
+  labelled graph (no training-time noise).
 
   ceil(#scenes / train.batch_size) batches of equal weight (the last one is completed with
   scenes from the start of the split, so every scene is seen), at most train.val_batches
   (-1: all). Returns {} when the split has no scene.
   """
   from ilvm_jax.data import loader
-  from ilvm_jax.model import ilvm as ilvm_lib
   from ilvm_jax.types import ValidationError
   try:
     paths = loader.scenes_for_split(data_dir, split, config.data)
@@ -424,8 +417,6 @@ def evaluate_split(model, config, params, data_dir: str, split: str, mesh: Mesh,
   limit = int(config.train.get("val_batches", -1))
   if limit >= 0:
     n = min(n, limit)
-  if isinstance(model, ilvm_lib.ILVM):   # validation on the clean scene (no training noise)
-    model = ilvm_lib.without_training_noise(model)
   eval_step = make_eval_step(model, config)
   key = jax.random.PRNGKey(int(config.seed) + 1)
   sums: dict[str, float] = {}

@@ -173,3 +173,21 @@ class Scene:
            f"grid {self.map.shape[-3:-1]} differs from lidar grid {self.lidar.shape[-3:-1]}", source)
     self.actors.validate(source)
     return self
+
+
+@struct.dataclass
+class ForecastGraph:
+  """The boxes the forecasting path pools at and the actors it forecasts (the SIM's nodes).
+
+  In training the labelled visible actors, perturbed like detections (`ilvm_jax.augment`);
+  at inference the detections.
+
+  Attributes:
+    xy_m: (..., N, 2) box centres; yaw_rad: (..., N) headings (the actor frames).
+    valid: (..., N) bool, a node of the graph (pooled, sends and receives messages).
+    loss_valid: (..., N) bool, a labelled actor in the losses (a subset of `valid`).
+  """
+  xy_m: np.ndarray
+  yaw_rad: np.ndarray
+  valid: np.ndarray
+  loss_valid: np.ndarray

@@ -14,7 +14,6 @@ from configs import test as test_config
 from ilvm_jax.data import hdmap
 from ilvm_jax.data import lidar as lidar_lib
 from ilvm_jax.model import ilvm, latent, sampling
-from ilvm_jax.model.roi import rotated_roi_align
 from ilvm_jax.types import Actors, Ego, Scene
 
 B, N = 2, 5
@@ -299,67 +298,6 @@ def test_paper_config_has_no_local_features():
   assert c.model.local_roi_size == 0
 
 
-def _with_model(**overrides):
-  c = _config()
-  for k, v in overrides.items():
-    c.model[k] = v
-  return ilvm.build_model(c)
-
-
-def test_pose_flip_negates_targets_and_velocities():
-  """pose_flip_prob = 1 turns every training frame by pi: the targets and the velocity
-  targets in the actor frame change sign, padded actors are untouched."""
-  rng = {"latent": jax.random.PRNGKey(3)}
-  base = MODEL.apply(VARS, SCENE, rngs=rng)
-  flipped = _with_model(pose_flip_prob=1.0).apply(VARS, SCENE, rngs=rng)
-  tv = np.asarray(base["target_valid"])
-  np.testing.assert_allclose(np.asarray(flipped["target"])[tv], -np.asarray(base["target"])[tv],
-                             atol=1e-4)
-  vv = np.asarray(base["velocity_valid"])
-  assert vv.any()
-  np.testing.assert_allclose(np.asarray(flipped["velocity_target_mps"])[vv],
-                             -np.asarray(base["velocity_target_mps"])[vv], atol=1e-3)
-  np.testing.assert_array_equal(np.asarray(flipped["target"])[~VALID], 0.0)
-
-
-def test_pose_noise_targets_are_the_same_future_in_the_noisy_frame():
-  """With centre and heading noise the target is the unchanged ground-truth future expressed
-  in the perturbed frame: it differs from the clean target, distances along it do not."""
-  model = _with_model(pose_noise_xy_m=0.5, pose_noise_yaw_deg=10.0)
-  out = model.apply(VARS, SCENE, rngs={"latent": jax.random.PRNGKey(4)})
-  base = MODEL.apply(VARS, SCENE, rngs={"latent": jax.random.PRNGKey(4)})
-  tv = np.asarray(out["target_valid"])
-  assert not np.allclose(np.asarray(out["target"])[tv], np.asarray(base["target"])[tv], atol=1e-2)
-  # Distances between waypoints of one actor are frame-invariant.
-  d = lambda t: np.linalg.norm(np.diff(np.asarray(t), axis=-2), axis=-1)
-  both = tv[..., 1:] & tv[..., :-1]
-  np.testing.assert_allclose(d(out["target"])[both], d(base["target"])[both], atol=1e-3)
-
-
-def test_actor_set_noise_adds_distractors_outside_every_loss():
-  """graph_distractor_prob / graph_drop_prob: distractors fill padded slots of the graph but
-  carry no target, KL or velocity mask; dropped actors leave the losses; labelled actors
-  that stay keep exactly their targets (the poses are not perturbed here)."""
-  model = _with_model(graph_distractor_prob=1.0, graph_drop_prob=0.3)
-  base = MODEL.apply(VARS, SCENE, rngs={"latent": jax.random.PRNGKey(5)})
-  seen_distractor = seen_drop = False
-  for seed in range(6):
-    out = model.apply(VARS, SCENE, rngs={"latent": jax.random.PRNGKey(seed)})
-    av = np.asarray(out["actor_valid"])
-    assert not (av & ~VALID).any()                       # losses only on labelled actors
-    assert not np.asarray(out["target_valid"])[~av].any()
-    assert not np.asarray(out["velocity_valid"])[~av].any()
-    seen_drop |= bool((VALID & ~av).any())
-    # Distractors are pooled: a padded slot with non-zero prior statistics is in the graph.
-    mu = np.asarray(out["prior_mu"])
-    seen_distractor |= bool(np.abs(mu[~VALID]).sum() > 0)
-    tv = np.asarray(out["target_valid"])
-    np.testing.assert_allclose(np.asarray(out["target"])[tv], np.asarray(base["target"])[tv],
-                               atol=1e-5)
-  assert seen_distractor and seen_drop
-  np.testing.assert_array_equal(np.asarray(base["prior_mu"])[~VALID], 0.0)
-
-
 def test_motion_stream_reads_the_raw_lidar_at_the_box():
   """With model.motion_roi_size > 0 `perceive` hands the input LiDAR to `pool`: changing
   LiDAR cells inside an actor's motion RoI changes its features and velocity, changing cells
@@ -367,7 +305,7 @@ def test_motion_stream_reads_the_raw_lidar_at_the_box():
   assert CFG.model.motion_roi_size > 0
   lidar, map_ = jnp.asarray(SCENE.lidar), jnp.asarray(SCENE.map)
   feats, _ = MODEL.apply(VARS, lidar, map_, method=ilvm.ILVM.perceive)
-  assert set(feats) == {"bev", "lidar"}
+  assert feats.lidar is not None
   xy = np.zeros((B, 1, 2), np.float32)
   yaw = np.zeros((B, 1), np.float32)
   valid = np.ones((B, 1), bool)
@@ -379,69 +317,12 @@ def test_motion_stream_reads_the_raw_lidar_at_the_box():
   near = np.asarray(lidar).copy()
   i, j = grid.shape[0] // 2, grid.shape[1] // 2
   near[:, i - 3:i + 3, j - 1:j + 1] = 1.0 - near[:, i - 3:i + 3, j - 1:j + 1]
-  x1, v1 = pool({"bev": feats["bev"], "lidar": jnp.asarray(far)})
-  x2, v2 = pool({"bev": feats["bev"], "lidar": jnp.asarray(near)})
+  x1, v1 = pool(feats.replace(lidar=jnp.asarray(far)))
+  x2, v2 = pool(feats.replace(lidar=jnp.asarray(near)))
   np.testing.assert_array_equal(np.asarray(x1), np.asarray(x0))
   np.testing.assert_array_equal(np.asarray(v1), np.asarray(v0))
   assert not np.allclose(np.asarray(x2), np.asarray(x0))
   assert not np.allclose(np.asarray(v2), np.asarray(v0))
-
-
-def _motion_roi(model, lidar, xy, yaw, valid):
-  m = model.model_config
-  return rotated_roi_align(jnp.asarray(lidar), ilvm.bev_grid(CFG.data), xy, yaw, valid=valid,
-                           behind_m=m.motion_roi_behind_m, ahead_m=m.motion_roi_ahead_m,
-                           side_m=m.motion_roi_side_m, size=m.motion_roi_size)
-
-
-def test_motion_roi_augmentation():
-  """motion_aug_mirror = 1 mirrors every RoI across the heading axis, motion_aug_drop = 1
-  zeroes every cell, both 0 leave the RoI as it is; padded actors stay 0."""
-  raw = _motion_roi(MODEL, SCENE.lidar, SCENE.actors.xy_m, SCENE.actors.yaw_rad, VALID)
-  rng = {"latent": jax.random.PRNGKey(5)}
-  aug = lambda model: model.apply(VARS, raw, method=ilvm.ILVM._augment_motion_roi, rngs=rng)
-  same, none = aug(_with_model(motion_aug_drop=0.0, motion_aug_mirror=0.0))
-  assert none is None
-  np.testing.assert_array_equal(np.asarray(same), np.asarray(raw))
-  flipped, mirror = aug(_with_model(motion_aug_drop=0.0, motion_aug_mirror=1.0))
-  assert bool(jnp.all(mirror))
-  np.testing.assert_array_equal(np.asarray(flipped), np.asarray(raw)[..., ::-1, :])
-  assert float(jnp.abs(flipped[~VALID]).sum()) == 0.0
-  dropped, _ = aug(_with_model(motion_aug_drop=1.0, motion_aug_mirror=0.0))
-  assert float(jnp.abs(dropped).sum()) == 0.0
-  half, _ = aug(_with_model(motion_aug_drop=0.5, motion_aug_mirror=0.0))
-  cells = np.asarray(jnp.any(raw != 0, -1))
-  kept = np.asarray(jnp.any(half != 0, -1))[cells]
-  assert 0.3 < kept.mean() < 0.7
-
-
-def test_mirrored_motion_roi_velocity_is_mirrored_back():
-  """Training with motion_aug_mirror = 1: the supervised velocity is the stream's velocity
-  on the mirrored RoI with its lateral component negated (the mirrored world's velocity in
-  the actor's frame)."""
-  model = _with_model(motion_aug_drop=0.0, motion_aug_mirror=1.0)
-  xy, yaw = jnp.asarray(SCENE.actors.xy_m), jnp.asarray(SCENE.actors.yaw_rad)
-  valid = jnp.asarray(VALID)
-  lidar, map_ = jnp.asarray(SCENE.lidar), jnp.asarray(SCENE.map)
-  feats, _ = model.apply(VARS, lidar, map_, method=ilvm.ILVM.perceive)
-  rng = {"latent": jax.random.PRNGKey(2)}
-  _, v = model.apply(VARS, feats, xy, yaw, valid, True, True, method=ilvm.ILVM.pool, rngs=rng)
-  raw = _motion_roi(model, lidar, xy, yaw, valid)
-  _, v_flip = model.apply(VARS, raw[..., ::-1, :], method=lambda m, r: m.motion_features(r))
-  want = np.where(VALID[..., None], np.asarray(v_flip) * np.array([1.0, -1.0]), 0.0)
-  np.testing.assert_allclose(np.asarray(v), want, rtol=1e-5, atol=1e-5)
-
-
-def test_without_training_noise_is_the_clean_forward_pass():
-  noisy = _with_model(pose_noise_xy_m=0.5, pose_noise_yaw_deg=10.0, graph_drop_prob=0.5,
-                      graph_distractor_prob=1.0, motion_aug_drop=0.3, motion_aug_mirror=0.5)
-  rng = {"latent": jax.random.PRNGKey(7)}
-  clean = ilvm.without_training_noise(noisy).apply(VARS, SCENE, rngs=rng)
-  base = MODEL.apply(VARS, SCENE, rngs=rng)
-  a = noisy.apply(VARS, SCENE, rngs=rng)          # the original is left noisy
-  assert noisy.model_config.graph_drop_prob == 0.5
-  np.testing.assert_allclose(np.asarray(clean["traj"]), np.asarray(base["traj"]), atol=1e-6)
-  assert not np.allclose(np.asarray(a["target"]), np.asarray(base["target"]), atol=1e-3)
 
 
 def test_invisible_actors_are_not_forecasting_nodes():
@@ -460,16 +341,3 @@ def test_invisible_actors_are_not_forecasting_nodes():
   m = want[..., None, None]
   np.testing.assert_allclose(np.where(m, out["traj"], 0), np.where(m, ref["traj"], 0),
                              atol=1e-5)
-
-
-@pytest.mark.parametrize("key,value", [("graph_drop_prob", 1.5), ("motion_aug_mirror", True),
-                                       ("pose_noise_xy_m", -1.0),
-                                       ("graph_distractor_offset_m", -2.0),
-                                       ("motion_roi_size", 2.5)])
-def test_bad_training_noise_config_names_the_key(key, value):
-  from ilvm_jax import train_lib
-  m = CFG.model.to_dict()  # a plain dict: a ConfigDict would refuse another type itself
-  train_lib.validate_model_noise_config(m)
-  m[key] = value
-  with pytest.raises(ValueError, match=f"config key 'model.{key}'"):
-    train_lib.validate_model_noise_config(m)

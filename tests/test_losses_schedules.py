@@ -312,11 +312,12 @@ def test_velocity_loss_hand_computed_and_masked():
   assert float(losses.velocity_loss(v, t, jnp.zeros_like(valid))) == 0.0
 
 
-@pytest.mark.parametrize("key, value", [("pose_flip_prob", 1.5), ("graph_drop_prob", -0.1),
+@pytest.mark.parametrize("key, value", [("graph_distractor_offset_m", -1.5),
+                                        ("graph_drop_prob", -0.1),
                                         ("graph_distractor_prob", 2.0),
                                         ("pose_noise_xy_m", -1.0), ("pose_noise_yaw_deg", -2.0),
-                                        ("motion_roi_size", -3), ("motion_aug_drop", 1.5),
-                                        ("motion_aug_mirror", -0.5)])
+                                        ("motion_roi_size", -3), ("graph_drop_prob", 1.01),
+                                        ("pose_noise_yaw_deg", float("nan"))])
 def test_model_noise_keys_are_validated(key, value):
   from ilvm_jax import train_lib
   c = default_config.get_config()

@@ -5,9 +5,10 @@
     x, boxes --Prior--> p(Z|X);  x, Y_gt, boxes --Encoder--> q(Z|X,Y)   (training only)
     x, Z, boxes --Decoder (deterministic)--> Y (B, N, T, 2) waypoints in each actor's frame
 
-Training (`ILVM.__call__`) pools actor features at the GROUND-TRUTH boxes (optionally
-perturbed like detections: `_perturb_poses`, `_perturb_actor_set`) and decodes one
-posterior latent per scene drawn with the 'latent' rng stream; inference pools them at
+Training (`ILVM.__call__`) pools actor features at the boxes of a `ForecastGraph`: the
+GROUND-TRUTH boxes, which the train step may perturb like detections (`ilvm_jax.augment`),
+and decodes one posterior latent per scene drawn with the 'latent' rng stream; inference
+pools them at
 detected boxes (`ILVM.actor_features` with detection poses) and draws S scene samples from
 the prior with `ilvm_jax.model.sampling.sample_scenes`, which starts from the actor
 features, so perception runs once however large S is (Alg. 2).
@@ -18,20 +19,35 @@ static jit argument across re-creations).
 """
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
+from flax import struct
 
+from ilvm_jax import augment, kinematics
 from ilvm_jax.geometry import BevGrid
 from ilvm_jax.model import backbone as backbone_lib
 from ilvm_jax.model.detection import DetectionHead
 from ilvm_jax.model.latent import Decoder, Encoder, Prior, ego_to_actor, sample_diag_gaussian
 from ilvm_jax.model.motion import MotionFeatures
 from ilvm_jax.model.roi import ActorCNN, LocalFeatures, rotated_roi_align
+from ilvm_jax.types import ForecastGraph
+
+
+@struct.dataclass
+class PerceptionFeatures:
+  """What `ILVM.perceive` hands to `ILVM.pool`.
+
+  Attributes:
+    bev: (B, fx, fy, F) backbone features on `ILVM.feature_grid()`.
+    lidar: (B, nx, ny, C_lidar) the input LiDAR, read by the motion stream
+      (model.motion_roi_size > 0); None without it.
+  """
+  bev: jax.Array
+  lidar: jax.Array | None = None
 
 
 def bev_grid(data_config) -> BevGrid:
@@ -96,31 +112,24 @@ class ILVM(nn.Module):
     x, _, det = self.actor_features_and_velocity(lidar, map, xy_m, yaw_rad, valid)
     return x, det
 
-  def actor_features_and_velocity(self, lidar, map, xy_m, yaw_rad, valid,  # noqa: A002
-                                  augment: bool = False):
+  def actor_features_and_velocity(self, lidar, map, xy_m, yaw_rad, valid):  # noqa: A002
     """`actor_features` plus the velocity estimate of `pool` (motion stream, else local
-    features): (x, velocity_mps (B, N, 2) in each actor's frame or None without either, det).
-    augment: the training-time motion RoI augmentation of `pool`."""
+    features): (x, velocity_mps (B, N, 2) in each actor's frame or None without either, det)."""
     feats, det = self.perceive(lidar, map)
-    x, v = self.pool(feats, xy_m, yaw_rad, valid, return_velocity=True, augment=augment)
+    x, v = self.pool(feats, xy_m, yaw_rad, valid, return_velocity=True)
     return x, v, det
 
   def perceive(self, lidar, map):  # noqa: A002
-    """Backbone and detection head: (feats, (det_logits, det_box_params) on
-    `detection_grid()`).
-
-    feats is what `pool` reads: the backbone features (B, fx, fy, F), or with the motion
-    stream (model.motion_roi_size > 0) the dict {'bev': those, 'lidar': the input LiDAR}.
-    """
+    """Backbone and detection head: (PerceptionFeatures, (det_logits, det_box_params) on
+    `detection_grid()`)."""
     lidar = jnp.asarray(lidar, jnp.float32)
     bev, det_bev = self.backbone(lidar, jnp.asarray(map, jnp.float32))
     det = self.det_head(det_bev)
-    if int(self.model_config.motion_roi_size) > 0:
-      return {"bev": bev, "lidar": lidar}, det
-    return bev, det
+    motion = int(self.model_config.motion_roi_size) > 0
+    return PerceptionFeatures(bev=bev, lidar=lidar if motion else None), det
 
-  def pool(self, feats, xy_m, yaw_rad, valid, return_velocity: bool = False,
-           augment: bool = False):
+  def pool(self, feats: PerceptionFeatures, xy_m, yaw_rad, valid,
+           return_velocity: bool = False):
     """Actor features from backbone features at given boxes.
 
     x_n = ActorCNN(RRoI(feats, box_n))            (paper: 80 x 80 m context region; the
@@ -132,12 +141,9 @@ class ILVM(nn.Module):
     The velocity estimate is the motion stream's when it is on, else the local features'.
 
     Args:
-      feats: (B, fx, fy, F) on `feature_grid()` (or `perceive`'s dict with the input
-        LiDAR for the motion stream). xy_m (B, N, 2), yaw_rad (B, N): boxes
+      feats: `perceive`'s PerceptionFeatures. xy_m (B, N, 2), yaw_rad (B, N): boxes
         (ego frame); valid (B, N) bool.
       return_velocity: also return the velocity estimate (motion stream, else local features).
-      augment: training only (`__call__`): the motion RoI augmentation of
-        `_augment_motion_roi` (needs the 'latent' rng stream).
     Returns:
       (B, N, actor_feature_dim), 0 for padded actors; with return_velocity a pair
       (x, velocity_mps (B, N, 2) in each actor's frame, or None without local or motion
@@ -145,9 +151,7 @@ class ILVM(nn.Module):
     """
     m = self.model_config
     grid = self.feature_grid()
-    lidar = None
-    if isinstance(feats, dict):
-      feats, lidar = feats["bev"], feats["lidar"]
+    feats, lidar = feats.bev, feats.lidar
     roi = rotated_roi_align(scale_gradient(feats, float(m.roi_grad_scale)), grid, xy_m,
                             yaw_rad, valid=valid, behind_m=float(m.roi_behind_m),
                             ahead_m=float(m.roi_ahead_m), side_m=float(m.roi_side_m),
@@ -167,12 +171,7 @@ class ILVM(nn.Module):
                               yaw_rad, valid=valid, behind_m=float(m.motion_roi_behind_m),
                               ahead_m=float(m.motion_roi_ahead_m),
                               side_m=float(m.motion_roi_side_m), size=int(m.motion_roi_size))
-      mirror = None
-      if augment:
-        raw, mirror = self._augment_motion_roi(raw)
       x_motion, v = self.motion_features(raw)   # the supervised velocity is the motion one
-      if mirror is not None:   # a mirrored RoI's velocity, mirrored back to the actor's frame
-        v = jnp.where(mirror[..., None], v * jnp.asarray([1.0, -1.0], v.dtype), v)
       x = x + x_motion
     if v is not None:
       v = jnp.where(valid[..., None], v, 0.0)
@@ -198,32 +197,32 @@ class ILVM(nn.Module):
     mu, _ = self.prior(x, xy_m, yaw_rad, valid)
     return self.decode(x, mu, xy_m, yaw_rad, valid)
 
-  def __call__(self, scene):
+  def __call__(self, scene, graph: ForecastGraph | None = None):
     """Training forward pass on a batched, padded `ilvm_jax.types.Scene`.
 
+    Args:
+      scene: the batch. graph: the boxes to pool at and the actors to forecast; default the
+        clean labelled graph of the visible actors (`augment.labelled_graph`), which is what
+        inference, able to detect only what the sensor saw, forecasts. The train step passes
+        a perturbed one (`augment.training_graph`).
     Needs the 'latent' rng stream (`rngs={'latent': key}`) for the posterior sample.
 
     Returns:
       dict with det_logits (B, fx, fy), det_box_params (B, fx, fy, 6),
       traj (B, N, T, 2) decoded from a posterior sample, actor frame, metres;
       target (B, N, T, 2) ground-truth future in the actor frame (0 where invalid);
-      target_valid (B, N, T) bool (future_valid and actor valid);
+      target_valid (B, N, T) bool (future_valid and graph.loss_valid);
       prior_mu, prior_sigma, post_mu, post_sigma (B, N, latent_dim);
-      actor_valid (B, N) bool; with local features (model.local_roi_size > 0) also
-      velocity_mps, velocity_target_mps (B, N, 2) in each actor's frame, and
-      velocity_valid (B, N) bool (`past_velocity`).
+      actor_valid (B, N) bool (graph.loss_valid); with local features
+      (model.local_roi_size > 0) also velocity_mps, velocity_target_mps (B, N, 2) in each
+      actor's frame, and velocity_valid (B, N) bool (`past_velocity`).
     """
     a = scene.actors
-    # The forecasting graph holds the visible actors only, as inference (which can only
-    # detect what the sensor saw) does.
-    valid = jnp.asarray(a.visible(int(self.data_config.min_points)), bool)
-    # Padding may hold anything: sanitise poses before any arithmetic.
-    xy = jnp.where(valid[..., None], jnp.asarray(a.xy_m, jnp.float32), 0.0)
-    yaw = jnp.where(valid, jnp.asarray(a.yaw_rad, jnp.float32), 0.0)
-    xy, yaw = self._perturb_poses(xy, yaw, valid)
-    xy, yaw, graph_valid, valid = self._perturb_actor_set(xy, yaw, valid)
+    if graph is None:
+      graph = augment.labelled_graph(a, int(self.data_config.min_points))
+    xy, yaw, graph_valid, valid = graph.xy_m, graph.yaw_rad, graph.valid, graph.loss_valid
     x, vel, (logits, box) = self.actor_features_and_velocity(scene.lidar, scene.map, xy, yaw,
-                                                             graph_valid, augment=True)
+                                                             graph_valid)
     target_valid = jnp.asarray(a.future_valid, bool) & valid[..., None]
     fut = jnp.where(target_valid[..., None], jnp.asarray(a.future_xy_m, jnp.float32), 0.0)
     target = jnp.where(target_valid[..., None], ego_to_actor(fut, xy, yaw), 0.0)
@@ -240,110 +239,6 @@ class ILVM(nn.Module):
                  velocity_valid=v_valid & valid)
     return out
 
-  def _perturb_poses(self, xy, yaw, valid):
-    """Training-time pose noise: the boxes the forecasting path pools at (and whose frame
-    the targets are expressed in) are the ground-truth boxes perturbed like detections.
-
-    The paper trains forecasting on ground-truth boxes and evaluates on detections; a CPU-sized
-    detector's boxes are off by a fraction of a metre and a few degrees, and sometimes point
-    backwards (a parked car's heading is ambiguous in LiDAR). Without noise the decoder only
-    ever sees perfectly centred, forward-facing frames. Config (model.*; 0 turns each off):
-    pose_noise_xy_m (std of a Gaussian centre offset, metres), pose_noise_yaw_deg (std of a
-    heading offset, degrees), pose_flip_prob (probability of a 180 degree heading flip).
-    Uses the 'latent' rng stream. xy (B, N, 2), yaw (B, N) -> perturbed (xy, yaw), padded
-    actors untouched.
-    """
-    m = self.model_config
-    s_xy = float(m.pose_noise_xy_m)
-    s_yaw = math.radians(float(m.pose_noise_yaw_deg))
-    p_flip = float(m.get("pose_flip_prob", 0.0))
-    if s_xy <= 0 and s_yaw <= 0 and p_flip <= 0:
-      return xy, yaw
-    k_xy, k_yaw, k_flip = jax.random.split(self.make_rng("latent"), 3)
-    d_xy = s_xy * jax.random.normal(k_xy, xy.shape, xy.dtype)
-    d_yaw = s_yaw * jax.random.normal(k_yaw, yaw.shape, yaw.dtype)
-    d_yaw = d_yaw + jnp.where(jax.random.bernoulli(k_flip, p_flip, yaw.shape), jnp.pi, 0.0)
-    new_yaw = jnp.arctan2(jnp.sin(yaw + d_yaw), jnp.cos(yaw + d_yaw))
-    return (jnp.where(valid[..., None], xy + d_xy, xy), jnp.where(valid, new_yaw, yaw))
-
-  def _augment_motion_roi(self, raw):
-    """Training-time augmentation of the motion stream's raw-LiDAR RoI (ours), against the
-    stream memorising the training actors (scenes cut every second from one simulation
-    repeat them). Config (model.*; 0 turns each off, the default: neither helped the full
-    model, docs/results.md "Motion RoI augmentation"):
-    * motion_aug_drop: each RoI cell (all its channels) is zeroed with this probability
-      (LiDAR sparsity; the velocity target is unchanged).
-    * motion_aug_mirror: each actor's RoI is mirrored across its heading axis with this
-      probability; the stream's velocity is mirrored back (v_y negated), so the supervised
-      velocity is the mirrored world's. Its feature output is left as computed.
-    Uses the 'latent' rng stream. raw (B, N, R_along, R_across, C) ->
-    (augmented raw, mirrored (B, N) bool or None).
-    """
-    m = self.model_config
-    p_drop = float(m.get("motion_aug_drop", 0.0))
-    p_mirror = float(m.get("motion_aug_mirror", 0.0))
-    mirror = None
-    if p_drop <= 0 and p_mirror <= 0:
-      return raw, mirror
-    k_drop, k_mirror = jax.random.split(self.make_rng("latent"))
-    if p_mirror > 0:
-      mirror = jax.random.bernoulli(k_mirror, p_mirror, raw.shape[:2])
-      raw = jnp.where(mirror[..., None, None, None], jnp.flip(raw, axis=-2), raw)
-    if p_drop > 0:
-      keep = jax.random.bernoulli(k_drop, 1.0 - p_drop, raw.shape[:-1] + (1,))
-      raw = jnp.where(keep, raw, 0.0)
-    return raw, mirror
-
-  def _perturb_actor_set(self, xy, yaw, valid):
-    """Training-time actor-set noise: the graph the forecasting path runs on drops some
-    labelled actors (missed detections) and adds distractor boxes (false positives).
-
-    Measured on the default model without it (docs/results.md): an actor's forecast moved by
-    metres when far-away actors were removed from or added to the scene graph, and a weak
-    detector at the 90%-recall threshold fills the graph with false positives. Trained on
-    clean label sets only, the SIM never sees either. Config (model.*; 0 turns each off):
-    * graph_drop_prob: each labelled actor leaves the graph (and the losses) with this
-      probability.
-    * graph_distractor_prob: the maximum probability that a free (padded) slot holds a
-      distractor; per scene the probability is drawn uniformly in [0, max], so training sees
-      clean and crowded graphs. Half the distractors are labelled boxes moved by a Gaussian
-      offset (std graph_distractor_offset_m) with a random heading (duplicates and offset
-      detections), half are uniform over the BEV region with a random heading.
-    Distractors get features pooled at their boxes, send and receive messages, and are never
-    in a loss (no target, no KL, no velocity). Uses the 'latent' rng stream.
-
-    Args: xy (B, N, 2), yaw (B, N), valid (B, N) bool (labelled actors).
-    Returns: (xy, yaw, graph_valid, loss_valid), all (B, N[, 2]).
-    """
-    m = self.model_config
-    p_drop = float(m.graph_drop_prob)
-    p_add = float(m.graph_distractor_prob)
-    if p_drop <= 0 and p_add <= 0:
-      return xy, yaw, valid, valid
-    k = jax.random.split(self.make_rng("latent"), 7)
-    loss_valid = valid & ~jax.random.bernoulli(k[0], p_drop, valid.shape)
-    if p_add <= 0:
-      return xy, yaw, loss_valid, loss_valid
-    b, n = valid.shape
-    rate = p_add * jax.random.uniform(k[1], (b, 1))
-    add = ~valid & jax.random.bernoulli(k[2], jnp.broadcast_to(rate, (b, n)))
-    d = self.data_config
-    half = jnp.asarray([float(d.length_m) / 2, float(d.width_m) / 2], xy.dtype)
-    uniform_xy = jax.random.uniform(k[3], xy.shape, xy.dtype, -1.0, 1.0) * half
-    # Near-duplicates: offset copies of a random labelled actor of the same scene.
-    logits = jnp.where(valid, 0.0, -jnp.inf)
-    src = jax.random.categorical(k[4], logits[:, None, :], axis=-1, shape=(b, n))   # (B, N)
-    src_xy = jnp.take_along_axis(xy, src[..., None], axis=1)
-    near_xy = src_xy + float(m.get("graph_distractor_offset_m", 3.0)) * jax.random.normal(
-        k[5], xy.shape, xy.dtype)
-    has_any = jnp.any(valid, axis=-1, keepdims=True)
-    use_near = has_any & (jnp.arange(n) % 2 == 0)[None]
-    new_xy = jnp.clip(jnp.where(use_near[..., None], near_xy, uniform_xy), -half, half)
-    new_yaw = jax.random.uniform(k[6], yaw.shape, yaw.dtype, -jnp.pi, jnp.pi)
-    xy = jnp.where(add[..., None], new_xy, xy)
-    yaw = jnp.where(add, new_yaw, yaw)
-    return xy, yaw, loss_valid | add, loss_valid
-
 
 def scale_gradient(x, scale: float):
   """x in the forward pass; its gradient multiplied by `scale` (static) in the backward pass.
@@ -359,9 +254,8 @@ def scale_gradient(x, scale: float):
 
 
 def _past_dt_s(data_config) -> float:
-  """Spacing of the labelled past samples: data.sim.step_s (0.1 s when absent)."""
-  sim = data_config.get("sim", None)
-  return float(sim.get("step_s", 0.1)) if sim is not None else 0.1
+  """Spacing of the labelled past samples: data.sim.step_s."""
+  return float(data_config.sim.step_s)
 
 
 def past_velocity(actors, past_dt_s: float, yaw_rad=None):
@@ -371,11 +265,10 @@ def past_velocity(actors, past_dt_s: float, yaw_rad=None):
     actors: batched `Actors` (past_xy_m (B, N, P, 2) in the ego frame, past_valid, yaw_rad).
     past_dt_s: spacing of the past samples (data.sim.step_s, 0.1 s).
     yaw_rad: (B, N) headings of the frames to express it in (default actors.yaw_rad; the
-      perturbed training poses, see `ILVM._perturb_poses`).
+      perturbed training poses, `ilvm_jax.augment`).
   Returns:
     (velocity (B, N, 2) m/s, 0 where invalid; valid (B, N): both samples labelled).
   """
-  from ilvm_jax import kinematics
   pv = jnp.asarray(actors.past_valid, bool)
   p = jnp.where(pv[..., None], jnp.asarray(actors.past_xy_m, jnp.float32), 0.0)
   v_ego, ok = kinematics.last_step_velocity(p, pv, past_dt_s, xp=jnp)
@@ -384,24 +277,6 @@ def past_velocity(actors, past_dt_s: float, yaw_rad=None):
   c, s = jnp.cos(yaw), jnp.sin(yaw)
   v = jnp.stack([c * v_ego[..., 0] + s * v_ego[..., 1], -s * v_ego[..., 0] + c * v_ego[..., 1]], -1)
   return v, ok
-
-
-# The training-time noise keys of config.model: probabilities, and scales (>= 0).
-NOISE_PROBABILITY_KEYS = ("pose_flip_prob", "graph_drop_prob", "graph_distractor_prob",
-                          "motion_aug_drop", "motion_aug_mirror")
-NOISE_SCALE_KEYS = ("pose_noise_xy_m", "pose_noise_yaw_deg")
-# What `without_training_noise` zeroes (the distractor offset is moot once its probability is 0).
-TRAINING_NOISE_KEYS = NOISE_SCALE_KEYS + NOISE_PROBABILITY_KEYS
-
-
-def without_training_noise(model: ILVM) -> ILVM:
-  """The same model (same parameters) with the training-time pose and actor-set noise off:
-  validation losses are measured on the clean labelled scene (`train_lib.evaluate_split`)."""
-  m = ml_collections.ConfigDict(model.model_config.to_dict())  # a copy: never edit in place
-  for key in TRAINING_NOISE_KEYS:
-    if key in m:
-      m[key] = 0.0
-  return ILVM(m, model.data_config)
 
 
 def build_model(config) -> ILVM:
