@@ -516,7 +516,7 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
   result["figures"] = viz.write_figures(out_dir, fig_scenes, curves["iou05"], curves["iou07"],
                                         result, config, band_curves=curves["bands"])
   with open(os.path.join(out_dir, "metrics.json"), "w") as f:
-    json.dump(result, f, indent=1, default=_json_default)
+    json.dump(result, f, indent=1, default=json_default)
   print(format_table(result), flush=True)
   return result
 
@@ -536,7 +536,7 @@ def _evaluate_detection(model, variables, config, ds, step, data_dir, num_scenes
   out_dir = os.path.join(workdir, "eval")
   os.makedirs(out_dir, exist_ok=True)
   with open(os.path.join(out_dir, "metrics.json"), "w") as f:
-    json.dump(result, f, indent=1, default=_json_default)
+    json.dump(result, f, indent=1, default=json_default)
   print(f"{e.split}: {num_scenes} scenes, {result['num_gt']} visible vehicles, "
         f"AP@0.5 {result['det_ap_iou05']:.4f}, AP@0.7 {result['det_ap_iou07']:.4f}, "
         f"highest recall {result['det_max_recall_iou05']:.4f}; at the {e.recall_point} "
@@ -545,7 +545,9 @@ def _evaluate_detection(model, variables, config, ds, step, data_dir, num_scenes
   return result
 
 
-def _json_default(o):
+def json_default(o):
+  """The `default` of json.dump for the project's results: numpy scalars and arrays as
+  python values."""
   if isinstance(o, np.generic):
     return o.item()
   if isinstance(o, np.ndarray):

@@ -11,6 +11,8 @@
   plus one IoU 0.5 curve per distance band (left panel) and per return-count band (right).
 * `hit_rate.png`: cumulative hit rate over eps 0-5 m at 1 s, 3 s and 5 s for every row.
 * `along_cross.png`: mean absolute along-track / cross-track error per horizon.
+* `planning_figure` (the experiments' planning_RUN.png): the planned ego trajectory among
+  the forecast samples, one panel per perception mode.
 
 Axes: ego x (forward) to the right, ego y (left) up, metres; rasters (nx, ny) are shown
 transposed with origin 'lower' (see `ilvm_jax.geometry`).
@@ -27,6 +29,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 from ilvm_jax import geometry  # noqa: E402
+from ilvm_jax.data.hdmap import CH  # noqa: E402
 
 ROW_STYLES = {"ilvm": ("tab:blue", "-"), "ground_truth": ("k", ":"),
               "constant_velocity": ("tab:red", "--")}
@@ -37,8 +40,9 @@ def _extent(data_config):
   return (-hl, hl, -hw, hw)
 
 
-def _background(ax, scene: dict, data_config):
-  from ilvm_jax.data.hdmap import CH
+def draw_background(ax, scene: dict, data_config):
+  """The map's drivable area (grey) and the latest LiDAR sweep (dots) of scene['map'] /
+  scene['lidar'] on ego-frame axes, metres."""
   ext = _extent(data_config)
   m = scene["map"]
   drivable = m[..., CH["drivable"]] if m.shape[-1] > CH["drivable"] else m.max(-1)
@@ -59,8 +63,9 @@ def _background(ax, scene: dict, data_config):
   ax.set_ylabel("ego y (m)")
 
 
-def _boxes(ax, boxes, valid, colour, lw=1.0, fill=False, colours=None):
-  """boxes (N, 5) [x, y, yaw, length, width]."""
+def draw_boxes(ax, boxes, valid, colour, lw=1.0, fill=False, colours=None):
+  """Outlines (or filled boxes) of boxes (N, 5) [x, y, yaw, length, width] where `valid`;
+  one `colour`, or `colours` (N,) per box."""
   for n in np.nonzero(valid)[0]:
     b = boxes[n]
     c = geometry.box_corners(b[:2], b[2], b[3], b[4])
@@ -70,7 +75,7 @@ def _boxes(ax, boxes, valid, colour, lw=1.0, fill=False, colours=None):
 
 
 def _gt(ax, scene):
-  _boxes(ax, scene["gt_boxes"], scene["gt_valid"], "k", lw=0.6)
+  draw_boxes(ax, scene["gt_boxes"], scene["gt_valid"], "k", lw=0.6)
   for n in np.nonzero(scene["gt_valid"])[0]:
     fv = scene["gt_future_valid"][n]
     if fv.any():
@@ -85,9 +90,9 @@ def scene_samples_figure(path: str, scene: dict, data_config) -> str:
   if "ignored" in scene:
     colours = np.where(scene["ignored"], "tab:gray", colours)
   for ax, s in zip(axes, scene["pair"]):
-    _background(ax, scene, data_config)
+    draw_background(ax, scene, data_config)
     _gt(ax, scene)
-    _boxes(ax, scene["boxes"], scene["valid"], None, lw=1.0, colours=colours)
+    draw_boxes(ax, scene["boxes"], scene["valid"], None, lw=1.0, colours=colours)
     traj = scene["fan"][s]
     for n in np.nonzero(scene["valid"])[0]:
       t = np.concatenate([scene["boxes"][n, None, :2], traj[n]], 0)
@@ -104,7 +109,7 @@ def scene_samples_figure(path: str, scene: dict, data_config) -> str:
 def fan_figure(path: str, scene: dict, data_config) -> str:
   """All fan samples, waypoints coloured by time (red 0 s -> pink 5 s)."""
   fig, ax = plt.subplots(figsize=(7.5, 4.5))
-  _background(ax, scene, data_config)
+  draw_background(ax, scene, data_config)
   _gt(ax, scene)
   fan = scene["fan"][:, scene["valid"]]              # (S, n, T, 2)
   num_t = fan.shape[2]
@@ -113,12 +118,66 @@ def fan_figure(path: str, scene: dict, data_config) -> str:
                           fan.shape[:3])
   sc = ax.scatter(fan[..., 0].ravel(), fan[..., 1].ravel(), c=times.ravel(), s=2,
                   cmap="gist_rainbow", vmin=0.0, vmax=horizon, alpha=0.35, linewidths=0)
-  _boxes(ax, scene["boxes"], scene["valid"], "tab:blue", lw=1.0)
+  draw_boxes(ax, scene["boxes"], scene["valid"], "tab:blue", lw=1.0)
   fig.colorbar(sc, ax=ax, label="time (s)", fraction=0.03)
   ax.set_title(f"{fan.shape[0]} samples per actor: {os.path.basename(scene['path'])}",
                fontsize=9)
   fig.tight_layout()
   fig.savefig(path, dpi=110)
+  plt.close(fig)
+  return path
+
+
+def planning_figure(path: str, scene, title: str, panels: list[dict], data_config) -> str:
+  """One panel per perception mode: the map, the other actors' boxes at t, their S forecast
+  samples (waypoints coloured by time, red 0 s -> pink 5 s, as paper Fig. 4), the planned
+  ego trajectory (fine steps, same colours, black edge), the ego box at t and at 5 s, and
+  the logged ego future (black dashed). Zoomed to the plan's neighbourhood.
+
+  scene: a `types.Scene` (map, lidar, ego). panels: dicts title, samples (S, N, T, 2),
+  valid (N,), boxes (N, 5) metric order, colours (N,) of the boxes, plan_xy (Tf, 2),
+  plan_yaw (Tf,), dt_s (fine step).
+  """
+  horizon_s = int(data_config.num_future) * float(data_config.future_dt_s)
+  ego_future = np.asarray(scene.ego.future_xy_m)[np.asarray(scene.ego.future_valid, bool)]
+  pts = np.concatenate([np.zeros((1, 2))] + [p["plan_xy"] for p in panels] + [ego_future], 0)
+  x0, x1 = min(-15.0, pts[:, 0].min() - 15.0), max(45.0, pts[:, 0].max() + 15.0)
+  y0, y1 = min(-18.0, pts[:, 1].min() - 12.0), max(18.0, pts[:, 1].max() + 12.0)
+  background = dict(map=np.asarray(scene.map), lidar=np.asarray(scene.lidar))
+  ego_len, ego_wid = float(scene.ego.length_m), float(scene.ego.width_m)
+  fig, axes = plt.subplots(1, len(panels), figsize=(7.2 * len(panels), 5.0), squeeze=False)
+  sc = None
+  for ax, p in zip(axes[0], panels):
+    draw_background(ax, background, data_config)
+    valid = np.asarray(p["valid"], bool)
+    fan = np.asarray(p["samples"])[:, valid]  # (S, n, T, 2)
+    num_t = fan.shape[2]
+    times = np.broadcast_to(float(data_config.future_dt_s) * np.arange(1, num_t + 1),
+                            fan.shape[:3])
+    sc = ax.scatter(fan[..., 0].ravel(), fan[..., 1].ravel(), c=times.ravel(), s=3,
+                    cmap="gist_rainbow", vmin=0.0, vmax=horizon_s, alpha=0.3, linewidths=0)
+    draw_boxes(ax, p["boxes"], valid, None, lw=1.0, colours=p["colours"])
+    draw_boxes(ax, np.asarray([[0.0, 0.0, 0.0, ego_len, ego_wid]]), [True], "tab:blue",
+               lw=1.5, fill=True)
+    xy, yaw = np.asarray(p["plan_xy"]), np.asarray(p["plan_yaw"])
+    draw_boxes(ax, np.asarray([[xy[-1, 0], xy[-1, 1], yaw[-1], ego_len, ego_wid]]), [True],
+               "tab:blue", lw=1.5)
+    if ego_future.size:
+      f = np.concatenate([np.zeros((1, 2)), ego_future], 0)
+      ax.plot(f[:, 0], f[:, 1], "k--", lw=1.2, label="logged ego (human)")
+    t_plan = float(p["dt_s"]) * np.arange(1, xy.shape[0] + 1)
+    ax.plot(np.r_[0.0, xy[:, 0]], np.r_[0.0, xy[:, 1]], "-", color="tab:blue", lw=1.0,
+            label="planned ego")
+    ax.scatter(xy[:, 0], xy[:, 1], c=t_plan, cmap="gist_rainbow", vmin=0.0, vmax=horizon_s,
+               s=16, edgecolors="k", linewidths=0.4, zorder=5)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_title(p["title"], fontsize=9)
+    ax.legend(loc="lower left", fontsize=7)
+  fig.colorbar(sc, ax=list(axes[0]), label="time (s)", fraction=0.02, pad=0.01)
+  fig.suptitle(title, fontsize=10)
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  fig.savefig(path, dpi=120, bbox_inches="tight")
   plt.close(fig)
   return path
 

@@ -111,21 +111,47 @@ def test_cache_matches_frozen_model(run_all):
   from ilvm_jax.model.ilvm import ILVM
   config, workdir, _ = run_all
   cache = ex.load_cache(workdir, "test")
-  model, variables, _ = ex._e2e_model_and_params(config, workdir)
-  path = str(cache["paths"][0])
+  a = cache.actors
+  model, variables, _ = ex.e2e_model_and_params(config, workdir)
+  path = str(cache.paths[0])
   scene = loader.SceneDataset([path], config.data, 1, 0, shuffle=False).scene(0)
-  x, _ = model.apply(variables, scene.lidar[None], scene.map[None], cache["xy"][:1],
-                     cache["yaw"][:1], cache["valid"][:1], method=ILVM.actor_features)
-  np.testing.assert_allclose(np.asarray(x)[0], cache["x"][0], rtol=1e-4, atol=1e-4)
+  x, _ = model.apply(variables, scene.lidar[None], scene.map[None], a.xy_m[:1],
+                     a.yaw_rad[:1], a.valid[:1], method=ILVM.actor_features)
+  np.testing.assert_allclose(np.asarray(x)[0], a.features[0], rtol=1e-4, atol=1e-4)
   # Actor-frame targets map back to the ego-frame futures.
   from ilvm_jax.model.latent import actor_to_ego
-  back = np.asarray(actor_to_ego(cache["target"], cache["xy"], cache["yaw"]))
-  m = cache["target_valid"]
-  np.testing.assert_allclose(back[m], cache["future_xy"][m], atol=1e-3)
+  m = cache.motion
+  back = np.asarray(actor_to_ego(m.target_xy_m, a.xy_m, a.yaw_rad))
+  tv = m.target_valid
+  np.testing.assert_allclose(back[tv], m.future_xy_m[tv], atol=1e-3)
   # Detections: true positives are valid detections matched to valid ground truth.
-  tp, matched = cache["det_tp"], cache["det_matched"]
-  assert np.all(cache["det_valid"][tp]) and np.all(matched[tp] >= 0)
+  tp, matched = cache.matches.tp, cache.matches.matched
+  assert np.all(cache.detections.valid[tp]) and np.all(matched[tp] >= 0)
   assert np.all(matched[~tp] == -1)
+
+
+def test_cache_file_roundtrip_and_trim(run_all, tmp_path):
+  """W/cache/test.npz keeps its flat keys; save / load is exact, and trimming drops only
+  slots that are padding in every scene."""
+  _, workdir, _ = run_all
+  full = ex.load_cache(workdir, "test", trim=False)
+  with np.load(os.path.join(workdir, "cache", "test.npz")) as f:
+    keys = set(f.files)
+  assert keys == set(full.to_arrays())
+  assert {"x", "xy", "yaw", "valid", "target", "det_x", "det_tp", "det_num_fn",
+          "paths"} <= keys
+  path = str(tmp_path / "cache" / "test.npz")
+  full.save(path)
+  again = ex.ActorFeatureCache.load(path, trim=False)
+  for k, v in full.to_arrays().items():
+    np.testing.assert_array_equal(again.to_arrays()[k], v, err_msg=k)
+  small = full.trimmed()
+  n = small.actors.valid.shape[1]
+  assert small.motion.future_xy_m.shape[1] == n and not full.actors.valid[:, n:].any()
+  d = small.detections.valid.shape[1]
+  assert small.matches.tp.shape[1] == d and not full.detections.valid[:, d:].any()
+  np.testing.assert_array_equal(small.matches.num_fp, full.matches.num_fp)
+  np.testing.assert_array_equal(small.actors.features, full.actors.features[:, :n])
 
 
 def test_head_checkpoint_roundtrip(run_all):

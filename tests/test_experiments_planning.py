@@ -45,7 +45,7 @@ def test_planning_table_rows_and_metrics(run_planning):
     assert md.count(f"| {label} |") == 1, label
   tables = summary["planning"]
   assert set(tables) == set(ex.MODES)
-  m_scenes = ex.load_cache(workdir, "test")["valid"].shape[0]
+  m_scenes = ex.load_cache(workdir, "test").num_scenes
   for mode, rows in tables.items():
     want = set(model_labels(config)) | (set(REFERENCE_LABELS) if mode == "gt_boxes" else set())
     assert set(rows) == want, mode
@@ -84,7 +84,7 @@ def test_planning_figure_is_the_plan(run_planning):
   f = dict(np.load(ex.planning_path(workdir, f"{ex.E2E_RUN}_figure", "npz")))
   i = int(f["index"])
   assert f["gt_boxes"].shape[0] == config.planning.num_samples
-  scene = ex.planning_scene(config, str(cache["paths"][i]))
+  scene = ex.planning_scene(config, str(cache.paths[i]))
   p = open_loop.plan_scene(scene, ex.mode_forecast(cache, "gt_boxes", i, f["gt_boxes"]), None,
                            config)
   row = json.load(open(ex.planning_path(workdir, ex.E2E_RUN)))["gt_boxes"]["per_scene"][i]
