@@ -1,4 +1,4 @@
-"""Trains ILVM: flags -> `ilvm_jax.train_lib.train_and_evaluate`.
+"""Trains ILVM: flags -> `ilvm_jax.train_loop.train_and_evaluate`.
 
     python train.py                                  # configs/default.py into runs/default
     python train.py --config configs/test.py --workdir /tmp/ilvm_test
@@ -27,8 +27,8 @@ def main(argv):
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   if not FLAGS["verbosity"].present:  # orbax logs every checkpoint at INFO: default WARNING
     logging.set_verbosity(logging.WARNING)
-  from ilvm_jax import train_lib
-  train_lib.train_and_evaluate(FLAGS.config, FLAGS.workdir)
+  from ilvm_jax import train_loop
+  train_loop.train_and_evaluate(FLAGS.config, FLAGS.workdir)
 
 
 if __name__ == "__main__":

@@ -102,6 +102,12 @@ def manager(workdir: str, train_config):
                                  options=options)
 
 
+def save_args(state):
+  """The orbax save arguments of a TrainState (`mngr.save(step, args=save_args(state))`)."""
+  import orbax.checkpoint as ocp
+  return ocp.args.StandardSave(state)
+
+
 def step_path(mngr, step: int) -> str:
   return os.path.join(os.fspath(mngr.directory), str(step))
 

@@ -53,7 +53,7 @@ def records_from_checkpoints(config, workdir: str, max_scenes: int) -> list[dict
   eval_lib.restore_params(model, config, workdir, eval_lib._batch1(first))  # shape check
   out = []
   for step in steps:
-    params = jax.tree.map(jnp.asarray, train_lib.load_params(workdir, config, step))
+    params = jax.tree.map(jnp.asarray, checkpoints.load_params(workdir, config.train, step))
     out.append({"step": int(step), **validation.validation_summary(
         model, params, config, config.data.data_dir, max_scenes)})
   return out

@@ -69,16 +69,16 @@ def _int_key(t, key: str, minimum: int) -> int:
 
 def validate_config(t) -> None:
   """The distributed keys of `config.train`; raises naming the key (no jax call)."""
-  distributed = t.get("distributed", False)
+  distributed = t.distributed
   if not isinstance(distributed, bool):
     raise ValueError(f"config key 'train.distributed' must be True or False, got {distributed!r}")
   n = _int_key(t, "num_processes", 0)
   pid = _int_key(t, "process_id", -1)
-  address = t.get("coordinator_address", "")
+  address = t.coordinator_address
   if not isinstance(address, str) or (address and not _ADDRESS.match(address)):
     raise ValueError(f"config key 'train.coordinator_address' must be HOST:PORT (or \"\"), "
                      f"got {address!r}")
-  heartbeat = t.get("heartbeat_timeout_s", 100)
+  heartbeat = t.heartbeat_timeout_s
   if isinstance(heartbeat, bool) or not isinstance(heartbeat, int) or heartbeat < 1:
     raise ValueError(f"config key 'train.heartbeat_timeout_s' must be an int >= 1, got "
                      f"{heartbeat!r}")
@@ -157,7 +157,7 @@ def initialize(t) -> Settings | None:
   """`jax.distributed.initialize` from `config.train` when `train.distributed` (once per
   process: a second call, e.g. a second run in one process, keeps the first group).
   Returns the settings used (None when not distributed)."""
-  if not t.get("distributed", False):
+  if not t.distributed:
     return None
   settings = resolve(t)
   if is_initialized():
@@ -166,7 +166,7 @@ def initialize(t) -> Settings | None:
     jax.distributed.initialize(
         coordinator_address=settings.coordinator_address,
         num_processes=settings.num_processes, process_id=settings.process_id,
-        heartbeat_timeout_seconds=int(t.get("heartbeat_timeout_s", 100)))
+        heartbeat_timeout_seconds=int(t.heartbeat_timeout_s))
   except ValueError as err:  # jax's detection found no value: name the key to set
     key = next((k for k, v in (("coordinator_address", settings.coordinator_address),
                                ("num_processes", settings.num_processes),

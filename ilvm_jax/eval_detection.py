@@ -107,7 +107,7 @@ def calibrate_threshold(model, params, config, progress: bool = True) -> dict:
     detections kept at the threshold), calibration_scenes, calibration_split).
   """
   e = config.eval
-  split = e.get("calibration_split", "val")
+  split = e.calibration_split
   try:
     records = detection_records(model, params, config, config.data.data_dir, split,
                                 progress=progress)

@@ -69,7 +69,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ilvm_jax import inference, kinematics, metrics
+from ilvm_jax import checkpoints, inference, kinematics, metrics
 from ilvm_jax.eval_detection import (MATCH_IOU, calibrate_threshold, dataset_records,
                                      det_boxes, detection_metrics, gt_record,
                                      threshold_at_recall, unbatch)
@@ -129,17 +129,16 @@ def restore_params(model, config, workdir: str, example_batch):
   Returns:
     (params pytree of jax arrays, step).
   """
-  from ilvm_jax import train_lib
   ckpt = checkpoint_dir(workdir)
   if not os.path.isdir(ckpt):
     raise FileNotFoundError(f"no checkpoint under {ckpt} (train first: python train.py "
                             f"--workdir {workdir})")
-  mngr = train_lib.checkpoint_manager(workdir, config.train)
+  mngr = checkpoints.manager(workdir, config.train)
   step = mngr.latest_step()
   mngr.close()
   if step is None:
     raise FileNotFoundError(f"no checkpoint under {ckpt} (the directory holds no step)")
-  params = train_lib.load_params(workdir, config, step)
+  params = checkpoints.load_params(workdir, config.train, step)
   key = jax.random.PRNGKey(0)
   abstract = jax.eval_shape(lambda b: model.init({"params": key, "latent": key}, b),
                             example_batch)["params"]

@@ -59,7 +59,7 @@ def make_beta_schedule(train_config) -> Callable:
   beta_max = float(train_config.beta)
   cycle = int(train_config.beta_cycle_steps)
   warmup = int(train_config.beta_warmup_steps)
-  ramp = float(train_config.get("beta_ramp_fraction", 0.5))
+  ramp = float(train_config.beta_ramp_fraction)
 
   def schedule(step):
     return cyclic_beta(step, beta_max=beta_max, cycle_steps=cycle, warmup_steps=warmup,
@@ -118,7 +118,7 @@ def make_lr_schedule(train_config) -> Callable:
   peak = float(train_config.learning_rate)
   warmup = int(train_config.lr_warmup_steps)
   decay = lr_decay_steps(train_config)
-  final = float(train_config.get("lr_final_fraction", 0.05))
+  final = float(train_config.lr_final_fraction)
   if warmup < 0:
     raise ValueError(f"config key 'train.lr_warmup_steps' must be >= 0, got {warmup}")
   if decay < 0 or (decay and decay <= warmup):

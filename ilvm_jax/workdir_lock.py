@@ -147,7 +147,7 @@ def owner_if_live(path: str) -> int | None:
 
 def _distributed(config) -> bool:
   try:
-    return bool(config.train.get("distributed", False))
+    return bool(config.train.distributed)
   except AttributeError:
     return False
 

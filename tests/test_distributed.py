@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from configs import test as test_config
-from ilvm_jax import distributed, train_lib
+from ilvm_jax import checkpoints, distributed, train_lib, train_loop
 from ilvm_jax.data import loader
 from tests.test_train import (REPO, _env, _flat, cache_dir, make_config,  # noqa: F401
                               synth_dir, write_config_file)
@@ -156,7 +156,7 @@ def test_two_processes_match_one_and_resume_after_sigkill(synth_dir, cache_dir, 
   # keys differ, so process 1 compiles its programs in every run).
   config = make_config(synth_dir, cache_dir, **TRAIN)
   pool = concurrent.futures.ThreadPoolExecutor(1)
-  reference = pool.submit(train_lib.train_and_evaluate, config, str(tmp_path / "one"))
+  reference = pool.submit(train_loop.train_and_evaluate, config, str(tmp_path / "one"))
   deadline = time.time() + 420   # a generous bound: a loaded 2-core host compiles slowly
   while 4 not in _steps(work / "checkpoints") and all(p.poll() is None for p in procs) and (
       time.time() < deadline):
@@ -193,8 +193,8 @@ def test_two_processes_match_one_and_resume_after_sigkill(synth_dir, cache_dir, 
   for step in one:  # the same loss curve, to float tolerance
     np.testing.assert_allclose(two[step]["loss"], one[step]["loss"], rtol=1e-5)
     np.testing.assert_allclose(two[step]["grad_norm"], one[step]["grad_norm"], rtol=1e-4)
-  a = _flat(train_lib.load_params(str(tmp_path / "one"), config, STEPS))
-  b = _flat(train_lib.load_params(str(work), config, STEPS))
+  a = _flat(checkpoints.load_params(str(tmp_path / "one"), config.train, STEPS))
+  b = _flat(checkpoints.load_params(str(work), config.train, STEPS))
   assert a.keys() == b.keys() and ref["step"] == STEPS
   diff = np.sqrt(sum(np.sum((a[k] - b[k]) ** 2) for k in a))
   norm = np.sqrt(sum(np.sum(a[k] ** 2) for k in a))

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ilvm_jax import eval_lib, inference, kinematics, train_lib, validation
+from ilvm_jax import checkpoints, eval_lib, inference, kinematics, train_lib, validation
 from ilvm_jax.data import loader
 from ilvm_jax.metrics import collision
 from ilvm_jax.model.ilvm import ILVM, build_model
@@ -51,8 +51,8 @@ def setup(tiny_dataset, tiny_config, tmp_path_factory):
   ds = loader.SceneDataset(paths, config.data, 1, 0, shuffle=False)
   model = build_model(config)
   state = train_lib.init_state(model, config, ds.batch(0))
-  mngr = train_lib.checkpoint_manager(workdir, config.train)
-  mngr.save(0, args=train_lib._save_args(state))
+  mngr = checkpoints.manager(workdir, config.train)
+  mngr.save(0, args=checkpoints.save_args(state))
   mngr.wait_until_finished()
   mngr.close()
   test_paths = loader.scenes_for_split(tiny_dataset, "test", config.data)

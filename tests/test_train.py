@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from configs import test as test_config
-from ilvm_jax import metric_writer, train_lib
+from ilvm_jax import checkpoints, distributed, metric_writer, train_lib, train_loop
+from ilvm_jax.model import ilvm
 from ilvm_jax.data import loader, store, synthetic
 from tests.helpers import JAX_CACHE
 
@@ -102,9 +103,9 @@ def test_train_step_lowers_loss_on_fixed_batch(synth_dir, cache_dir):
   train_lib.setup_compilation_cache(cache_dir)
   mesh = train_lib.make_mesh()
   host_batch = _batch(config)
-  batch = train_lib.shard_batch(host_batch, mesh)
-  model = train_lib.build_model(config)
-  state = train_lib.replicate(train_lib.init_state(model, config, host_batch), mesh)
+  batch = distributed.shard_batch(host_batch, mesh)
+  model = ilvm.build_model(config)
+  state = distributed.replicate(train_lib.init_state(model, config, host_batch), mesh)
   # The objective at a fixed latent key and beta, before and after training on the batch.
   evaluate = train_lib.make_eval_step(model, config)
   key, beta = jax.random.PRNGKey(7), jnp.float32(config.train.beta)
@@ -145,7 +146,7 @@ def test_batch_size_must_divide_devices():
 
 def test_loop_writes_metrics_checkpoints_and_validation(synth_dir, cache_dir, tmp_path):
   config = make_config(synth_dir, cache_dir, num_steps=4, log_every=2, checkpoint_every=2)
-  out = train_lib.train_and_evaluate(config, str(tmp_path))
+  out = train_loop.train_and_evaluate(config, str(tmp_path))
   with open(tmp_path / "metrics.jsonl") as f:
     records = [json.loads(line) for line in f]
   val_records = [r for r in records if any(k.startswith("val_") for k in r)]
@@ -163,7 +164,7 @@ def test_loop_writes_metrics_checkpoints_and_validation(synth_dir, cache_dir, tm
   assert out["step"] == 4 and out["train"]["loss"] == pytest.approx(records[-1]["loss"])
   assert out["val"] and np.isfinite(out["val"]["loss"])
   # Running again resumes at the end: nothing new is trained or logged.
-  again = train_lib.train_and_evaluate(config, str(tmp_path))
+  again = train_loop.train_and_evaluate(config, str(tmp_path))
   assert again["step"] == 4
   with open(tmp_path / "metrics.jsonl") as f:
     assert len(f.readlines()) == 4
@@ -175,14 +176,14 @@ def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(synth_dir, cache_di
   config = make_config(synth_dir, cache_dir, num_steps=6, checkpoint_every=1,
                        learning_rate=1e30)
   with pytest.raises(train_lib.NonFiniteError, match=r"non-finite value at step (\d+): ") as err:
-    train_lib.train_and_evaluate(config, str(tmp_path))
+    train_loop.train_and_evaluate(config, str(tmp_path))
   bad_step = int(str(err.value).split("step ")[1].split(":")[0])
   named = str(err.value).split(": ")[1].split(" (")[0].split(", ")
   assert set(named) <= {"loss", "det", "det_cls", "det_reg", "forecast", "huber", "kl",
                         "velocity", "grad_norm", "update_norm", "param_norm"} and named
   saved = sorted(int(s) for s in os.listdir(tmp_path / "checkpoints") if s.isdigit())
   assert saved and max(saved) == bad_step - 1
-  params = train_lib.load_params(str(tmp_path), config)
+  params = checkpoints.load_params(str(tmp_path), config.train)
   assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(params))
 
 
@@ -210,11 +211,11 @@ def test_resume_after_sigkill_is_bitwise_identical(synth_dir, cache_dir, tmp_pat
   # Restart in the killed workdir (resumes from its latest checkpoint) and an uninterrupted
   # run for reference.
   config = make_config(synth_dir, cache_dir, **train)
-  resumed = train_lib.train_and_evaluate(config, str(kill_dir))
-  ref = train_lib.train_and_evaluate(config, str(ref_dir))
+  resumed = train_loop.train_and_evaluate(config, str(kill_dir))
+  ref = train_loop.train_and_evaluate(config, str(ref_dir))
   assert resumed["step"] == ref["step"] == steps
-  a = _flat(train_lib.load_params(str(ref_dir), config, steps))
-  b = _flat(train_lib.load_params(str(kill_dir), config, steps))
+  a = _flat(checkpoints.load_params(str(ref_dir), config.train, steps))
+  b = _flat(checkpoints.load_params(str(kill_dir), config.train, steps))
   assert a.keys() == b.keys()
   for k in a:
     np.testing.assert_array_equal(a[k], b[k], err_msg=k)
@@ -241,9 +242,9 @@ def two_step_losses(config):
   mesh = train_lib.make_mesh()
   train_lib.check_batch_size(config.train.batch_size, mesh.size)
   host_batch = _batch(config)
-  batch = train_lib.shard_batch(host_batch, mesh)
-  model = train_lib.build_model(config)
-  state = train_lib.replicate(train_lib.init_state(model, config, host_batch), mesh)
+  batch = distributed.shard_batch(host_batch, mesh)
+  model = ilvm.build_model(config)
+  state = distributed.replicate(train_lib.init_state(model, config, host_batch), mesh)
   step = train_lib.make_train_step(model, config)
   out = []
   for _ in range(2):
@@ -284,9 +285,9 @@ def test_train_py_refuses_bad_config(flag, key, tmp_path):
 def test_projection_line_projects_the_remaining_steps(monkeypatch):
   """20 timed steps in 10 s (0.5 s/step): the 2000 steps left take ~17 min."""
   now = 1000.0
-  monkeypatch.setattr(train_lib.time, "perf_counter", lambda: now)
-  first, last = train_lib.PROJECT_AFTER_STEPS
-  line = train_lib.projection_line(now - 0.5 * (last - first), 0, last, last + 2000)
+  monkeypatch.setattr(train_loop.time, "perf_counter", lambda: now)
+  first, last = train_loop.PROJECT_AFTER_STEPS
+  line = train_loop.projection_line(now - 0.5 * (last - first), 0, last, last + 2000)
   assert "0.50 s/step" in line and "2000 steps take ~17 min" in line
   assert "--config.train.num_steps" in line
 

@@ -87,10 +87,11 @@ def main(argv=None) -> None:
   p.add_argument("--top", type=int, default=12)
   args = p.parse_args(argv)
   from ilvm_jax import train_lib
+  from ilvm_jax.model import ilvm
   from ilvm_jax.bench.train_step import synthetic_batch, time_steps
   config = importlib.import_module(f"configs.{args.config}").get_config()
   batch = jax.tree.map(jnp.asarray, synthetic_batch(config))
-  model = train_lib.build_model(config)
+  model = ilvm.build_model(config)
   state = train_lib.init_state(model, config, batch)
   step = train_lib.make_train_step(model, config)
   fn = step.func if hasattr(step, "func") else step

@@ -79,10 +79,11 @@ def compile_seconds(step, state, batch) -> tuple[float, float, object]:
 def prepare(name: str):
   """Builds one config's model, state, batch and step; compiles and warms it up."""
   from ilvm_jax import train_lib
+  from ilvm_jax.model import ilvm
   config = cli.load_config(name)
   train_lib.setup_prng(config.train)
   batch = jax.tree.map(jax.numpy.asarray, synthetic_batch(config))
-  model = train_lib.build_model(config)
+  model = ilvm.build_model(config)
   state = train_lib.init_state(model, config, batch)
   step = train_lib.make_train_step(model, config)
   cold, warm, compiled = compile_seconds(step, state, batch)

@@ -5,7 +5,7 @@
 
 A training run reads its val split only after the last step, and a training file only when
 the batch order reaches it, so a bad file used to stop a run late. `SceneDataset` calls
-`check_files` on its files when it is built and `train_lib.train_and_evaluate` calls
+`check_files` on its files when it is built and `train_loop.train_and_evaluate` calls
 `check_split` on the val split, both before step 1. Per file (the zip directory, the `meta`
 member, the 12-byte `lidar_shape` and the `.npy` header of every other member, none of the
 compressed arrays: 2.2 s for the 599 files of the default dataset, 3.7 ms a file, measured

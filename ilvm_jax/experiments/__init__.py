@@ -9,7 +9,7 @@ features"); one module per stage, resumable (`runner`):
 
 1. data (`e2e`):  `generate.ensure_dataset(config.data)` (SUMO scenes, generated once; splits
    by network) and its sizes.
-2. e2e (`e2e`):   ILVM trained END TO END (`train_lib.train_and_evaluate`) into W/ilvm_e2e
+2. e2e (`e2e`):   ILVM trained END TO END (`train_loop.train_and_evaluate`) into W/ilvm_e2e
    and evaluated with `eval_lib.evaluate`.
 3. cache (`cache`): its parameters frozen, actor features pooled once per scene into
    W/cache/{split}.npz (`ActorFeatureCache`): at the ground-truth boxes for train / val /

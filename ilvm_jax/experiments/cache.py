@@ -256,7 +256,7 @@ def stage_cache(config, workdir: str) -> dict:
   `eval.recall_point` (`eval_detection.calibrate_threshold`)."""
   model, variables, step = e2e_model_and_params(config, workdir)
   c = e2e_config(config)
-  if float(c.eval.get("score_threshold", -1.0)) >= 0:
+  if float(c.eval.score_threshold) >= 0:
     calib = dict(score_threshold=float(c.eval.score_threshold), recall_point_achieved=None)
   else:
     calib = eval_detection.calibrate_threshold(model, variables, c, progress=False)

@@ -9,7 +9,7 @@ from typing import Callable
 import jax
 import numpy as np
 
-from ilvm_jax import eval_lib, inference, train_lib
+from ilvm_jax import eval_lib, inference, train_loop
 from ilvm_jax.data import generate, loader, stats, store
 from ilvm_jax.experiments.suites import E2E_RUN
 from ilvm_jax.model.ilvm import build_model
@@ -52,7 +52,7 @@ def stage_e2e(config, workdir: str) -> dict:
   run_dir = os.path.join(workdir, E2E_RUN)
   c = e2e_config(config)
   t0 = time.perf_counter()
-  train = train_lib.train_and_evaluate(c, run_dir)
+  train = train_loop.train_and_evaluate(c, run_dir)
   t_train = time.perf_counter() - t0
   res = eval_lib.evaluate(c, run_dir, progress=False)
   return dict(train_step=train["step"], train_last=train["train"], val=train["val"],

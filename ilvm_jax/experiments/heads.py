@@ -104,7 +104,7 @@ def head_beta_schedule(config, beta: float) -> Callable:
   return lambda step: schedules.cyclic_beta(
       step, beta_max=float(beta), cycle_steps=int(e.head_beta_cycle_steps),
       warmup_steps=int(e.head_beta_warmup_steps),
-      ramp_fraction=float(config.train.get("beta_ramp_fraction", 0.5)))
+      ramp_fraction=float(config.train.beta_ramp_fraction))
 
 
 def train_head(config, head, cache: ActorFeatureCache, beta: float,

@@ -39,7 +39,7 @@ def run_experiments(config, workdir: str, suite: str = "all") -> dict:
   runs = suite_runs(config, suite)
   if suite in ("planning", "all"):
     validate_planning_config(config)
-  train_lib.setup_compilation_cache(config.train.get("compilation_cache_dir", ""))
+  train_lib.setup_compilation_cache(config.train.compilation_cache_dir)
   train_lib.setup_prng(config.train)
   os.makedirs(workdir, exist_ok=True)
   timings: dict[str, Any] = {}

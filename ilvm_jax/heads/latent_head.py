@@ -151,7 +151,7 @@ class LatentHead(HeadBase):
 
   def sample_chunk(self, num_samples: int, batch_shape) -> int:
     """Samples decoded at once: `model.sample_chunk`, 0 = `ilvm.auto_chunk` (cache-sized)."""
-    chunk = int(self.model_config.get("sample_chunk", 0))
+    chunk = int(self.model_config.sample_chunk)
     if chunk < 0:
       raise ValueError(f"config key 'model.sample_chunk': {chunk}, want >= 0 (0: auto)")
     if not chunk:

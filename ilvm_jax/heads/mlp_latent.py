@@ -54,6 +54,6 @@ class MlpEncoder(nn.Module):
     del xy_m, yaw_rad
     c = self.config
     fv = future_valid.astype(bool) & valid.astype(bool)[..., None]
-    y = FutureEmbed(c.future_embed, c.get("future_embed_dim", 64), name="future")(future_m, fv)
+    y = FutureEmbed(c.future_embed, c.future_embed_dim, name="future")(future_m, fv)
     h0 = Mlp((c.sim_hidden, c.sim_hidden), name="h0")(masked(x, valid), y)
     return _GaussianMlps(c.sim_hidden, c.latent_dim, name="latent")(h0, valid)

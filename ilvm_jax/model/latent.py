@@ -178,7 +178,7 @@ class Encoder(nn.Module):
     c = self.config
     fv = future_valid.astype(bool) & valid.astype(bool)[..., None]
     x = _zero_padded(x, valid)
-    y = FutureEmbed(c.future_embed, c.get("future_embed_dim", 64), name="future")(future_m, fv)
+    y = FutureEmbed(c.future_embed, c.future_embed_dim, name="future")(future_m, fv)
     h0 = _Mlp2(c.sim_hidden, c.sim_hidden, name="h0")(x, y)
     return _GaussianSims(c.sim_hidden, c.latent_dim, tuple(sorted(sim_graph(c).items())),
                          name="latent")(h0, xy_m, yaw_rad, valid)
