@@ -185,7 +185,6 @@ def get_config() -> ml_collections.ConfigDict:
   e.num_figures = 3            # scenes drawn (two most distinct samples, fan)
   e.fan_samples = 50           # samples in the fan figure (paper: 50)
   e.scr_chunk = 100            # scene samples per SCR chunk (memory bound for S = 1000)
-  e.collision_exact = "numpy"  # exact IoU stage of SCR: numpy (fast) | shapely (reference)
 
   # ---------------------------------------------------------------- experiments
   # python -m ilvm_jax.experiments --suite table1|ablations|beta|all --workdir W

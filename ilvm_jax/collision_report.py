@@ -37,8 +37,7 @@ def _scr(traj, xy, yaw, length, width, valid, rule):
   else:
     heading = np.broadcast_to(yaw[None, :, None], traj.shape[:3])
   box_valid = np.broadcast_to(valid[None, :, None], traj.shape[:3])
-  first = collision.first_collision_step(traj, heading, length, width, box_valid, 1e-3,
-                                         exact="numpy")
+  first = collision.first_collision_step(traj, heading, length, width, box_valid, 1e-3)
   return int(np.sum((first < traj.shape[2]) & valid[None])), int(traj.shape[0] * valid.sum())
 
 
@@ -52,10 +51,8 @@ def _pairs(traj, xy, yaw, length, width, valid, standing):
   for a in range(len(idx)):
     for b in range(a + 1, len(idx)):
       p, q = idx[a], idx[b]
-      box = lambda i: np.concatenate([traj[i], heading[i][:, None],
-                                      np.full((traj.shape[1], 1), length[i]),
-                                      np.full((traj.shape[1], 1), width[i])], -1)
-      hit = np.where(collision.box_iou(box(p), box(q)) > 1e-3)[0]
+      box = lambda i: geometry.pack_boxes(traj[i], heading[i], length[i], width[i])
+      hit = np.where(geometry.box_iou(box(p), box(q)) > 1e-3)[0]
       if hit.size:
         dyaw = abs(float(geometry.wrap_angle(yaw[p] - yaw[q])))
         out.append(dict(step=int(hit[0]), standing=int(standing[p]) + int(standing[q]),

@@ -13,14 +13,15 @@ import numpy as np
 
 from ilvm_jax import inference, metrics
 from ilvm_jax.metrics import detection
-from ilvm_jax.types import ValidationError
+from ilvm_jax.types import Boxes, ValidationError
 
 # A detection matches a ground-truth box at IoU > 0.5 (the paper's forecasting protocol).
 MATCH_IOU = 0.5
 
 
 def gt_boxes(actors) -> np.ndarray:
-  return inference.metric_boxes(actors.xy_m, actors.yaw_rad, actors.length_m, actors.width_m)
+  """(N, 5) float64 packed (`geometry.BOX_COLUMNS`) boxes at t of `types.Actors`."""
+  return np.asarray(actors.boxes().packed(), np.float64)
 
 
 def gt_record(actors, min_points: int):
@@ -31,7 +32,9 @@ def gt_record(actors, min_points: int):
 
 
 def det_boxes(det: dict) -> np.ndarray:
-  return inference.metric_boxes(det["xy_m"], det["yaw_rad"], det["length_m"], det["width_m"])
+  """(D, 5) float64 packed (`geometry.BOX_COLUMNS`) boxes of an `inference.perceive` dict."""
+  return np.asarray(Boxes(det["xy_m"], det["yaw_rad"], det["length_m"], det["width_m"],
+                          det["valid"]).packed(), np.float64)
 
 
 def unbatch(det: dict) -> dict:

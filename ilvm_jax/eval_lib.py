@@ -47,9 +47,9 @@ Choices where the paper is silent
   (past_xy_m[-1] - past_xy_m[-2]) / data.sim.step_s extrapolated; 0 velocity when either past
   step is missing; headings by finite differences, detected sizes). It uses the ground-truth
   past, which the model never sees: it is a kinematic reference, not a competitor.
-* SCR for large S: the exact IoU of the last stage is the vectorised numpy closed form
-  (`eval.collision_exact`, "numpy" by default; "shapely" for the polygon reference) and
-  samples are processed in chunks of `eval.scr_chunk`, so S = 1000 x N = 64 stays in memory.
+* SCR for large S: the IoU of the last stage is the vectorised float64 closed form
+  (`geometry.box_iou`) and samples are processed in chunks of `eval.scr_chunk`, so
+  S = 1000 x N = 64 stays in memory.
   Nothing is subsampled.
 * Without any true-positive actor (e.g. an undertrained detector) the forecasting metrics are
   undefined and written as null (the table prints n/a); the hit rate is then all misses.
@@ -192,7 +192,7 @@ def _forecast_scene_metrics(pred, gt, mask, gt_heading, num_fp, num_fn, threshol
 
 
 def first_collisions(traj, xy0, yaw0, length, width, actor_valid, iou_eps: float,
-                     chunk: int = 100, exact: str = "numpy"):
+                     chunk: int = 100):
   """First colliding waypoint of each actor sample, processed in chunks of samples.
 
   Args:
@@ -209,7 +209,7 @@ def first_collisions(traj, xy0, yaw0, length, width, actor_valid, iou_eps: float
     yaw = collision.future_headings(t, np.asarray(xy0, np.float64),
                                     np.asarray(yaw0, np.float64))
     bv = np.broadcast_to(np.asarray(actor_valid, bool)[None, :, None], t.shape[:3])
-    out.append(collision.first_collision_step(t, yaw, length, width, bv, iou_eps, exact))
+    out.append(collision.first_collision_step(t, yaw, length, width, bv, iou_eps))
   return np.concatenate(out, 0)
 
 
@@ -250,7 +250,6 @@ def scene_rows(pred, boxes, tp, matched, actors, config, num_fp: int, num_fn: in
   xy0, yaw0, length, width = boxes[:, :2], boxes[:, 2], boxes[:, 3], boxes[:, 4]
   iou_eps = float(e.collision_iou)
   chunk = int(e.get("scr_chunk", 100))
-  exact = str(e.get("collision_exact", "numpy"))
 
   vel, _ = kinematics.last_step_velocity(np.asarray(actors.past_xy_m)[idx],
                                          np.asarray(actors.past_valid)[idx] & tp[:, None],
@@ -269,7 +268,7 @@ def scene_rows(pred, boxes, tp, matched, actors, config, num_fp: int, num_fn: in
       gw = np.asarray(actors.width_m)[idx]
       coll = _gt_collision_counts(gt, gt_yaw, gl, gw, fut_valid, iou_eps)
     else:
-      first = first_collisions(p, xy0, yaw0, length, width, tp, iou_eps, chunk, exact)
+      first = first_collisions(p, xy0, yaw0, length, width, tp, iou_eps, chunk)
       coll = collision_counts(first, tp, num_t)
     rows[name] = (out, np.asarray(hits), np.asarray(total), coll)
   return rows

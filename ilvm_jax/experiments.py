@@ -606,16 +606,17 @@ def _actors_view(cache: dict, i: int):
 
 
 def mode_inputs(cache: dict, mode: str, i: int) -> dict:
-  """boxes (D, 5) metric order, tp, matched, num_fp, num_fn of scene i in `mode`."""
-  from ilvm_jax import inference
+  """boxes (D, 5) float64 packed (`geometry.BOX_COLUMNS`), tp, matched, num_fp, num_fn of
+  scene i in `mode`."""
+  from ilvm_jax.geometry import pack_boxes
+  boxes_of = lambda *a: np.asarray(pack_boxes(*(np.asarray(x, np.float64) for x in a)))
   if mode == "detections":
-    boxes = inference.metric_boxes(cache["det_xy"][i], cache["det_yaw"][i],
-                                   cache["det_length"][i], cache["det_width"][i])
+    boxes = boxes_of(cache["det_xy"][i], cache["det_yaw"][i], cache["det_length"][i],
+                     cache["det_width"][i])
     return dict(boxes=boxes, tp=cache["det_tp"][i], matched=cache["det_matched"][i],
                 num_fp=int(cache["det_num_fp"][i]), num_fn=int(cache["det_num_fn"][i]))
   v = cache["valid"][i]
-  boxes = inference.metric_boxes(cache["xy"][i], cache["yaw"][i], cache["length"][i],
-                                 cache["width"][i])
+  boxes = boxes_of(cache["xy"][i], cache["yaw"][i], cache["length"][i], cache["width"][i])
   return dict(boxes=boxes, tp=v.copy(), matched=np.where(v, np.arange(v.size), -1),
               num_fp=0, num_fn=0)
 

@@ -127,13 +127,3 @@ def apply_score_threshold(det: dict, threshold: float) -> dict:
   out = {k: np.asarray(v) for k, v in det.items()}
   out["valid"] = out["valid"] & (out["score"] >= threshold)
   return out
-
-
-def metric_boxes(xy_m, yaw_rad, length_m, width_m):
-  """(..., 2), (...) x 3 -> (..., 5) numpy boxes in the METRICS column order
-  [x_m, y_m, yaw_rad, length_m, width_m] (`ilvm_jax.metrics.collision`), which differs from
-  the detector's `pack_boxes` order (x, y, length, width, yaw)."""
-  xy = np.asarray(xy_m, np.float64)
-  return np.concatenate([xy, np.asarray(yaw_rad, np.float64)[..., None],
-                         np.asarray(length_m, np.float64)[..., None],
-                         np.asarray(width_m, np.float64)[..., None]], -1)

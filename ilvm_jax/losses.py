@@ -31,6 +31,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ilvm_jax.geometry import box_iou
+
 
 def smooth_l1(x, delta: float = 1.0):
   """Huber / smooth-L1, elementwise: 0.5 x^2 for |x| <= delta, delta (|x| - delta / 2) beyond.
@@ -87,15 +89,15 @@ def focal_heatmap_loss(logits, heat, ignore=None, *, gamma: float = 2.0, beta: f
 
 
 def _cell_boxes(params, cell_m: float):
-  """(..., 6) box parameters (`model.detection.encode_boxes`) -> (..., 5) boxes
-  [x, y, length, width, yaw] relative to their cell centre, metres. A (cos, sin) of (0, 0)
+  """(..., 6) box parameters (`model.detection.encode_boxes`) -> (..., 5) packed boxes
+  (`geometry.BOX_COLUMNS`) relative to their cell centre, metres. A (cos, sin) of (0, 0)
   reads as heading 0 with no gradient (arctan2's is 0 / 0 there)."""
   from ilvm_jax.model.detection import LOG_SIZE_CLIP
   c, s = params[..., 4], params[..., 5]
   ok = c * c + s * s > 1e-12
   size = jnp.exp(jnp.clip(params[..., 2:4], -LOG_SIZE_CLIP, LOG_SIZE_CLIP))
   yaw = jnp.arctan2(jnp.where(ok, s, 0.0), jnp.where(ok, c, 1.0))
-  return jnp.concatenate([params[..., 0:2] * cell_m, size, yaw[..., None]], -1)
+  return jnp.concatenate([params[..., 0:2] * cell_m, yaw[..., None], size], -1)
 
 
 def box_iou_loss(pred, target, mask, cell_m: float, max_cells: int = 0):
@@ -111,7 +113,6 @@ def box_iou_loss(pred, target, mask, cell_m: float, max_cells: int = 0):
     scalar; 0 with no masked cell. Masked-out cells are replaced by the unit box first, so
     whatever they hold cannot reach the loss or its gradient.
   """
-  from ilvm_jax.model.detection import rotated_iou_aligned
   if 0 < max_cells < mask.size:
     idx = jnp.nonzero(mask.reshape(-1), size=max_cells, fill_value=0)[0]
     taken = jnp.arange(max_cells) < jnp.sum(mask)
@@ -121,7 +122,7 @@ def box_iou_loss(pred, target, mask, cell_m: float, max_cells: int = 0):
   unit = jnp.asarray([0.0, 0.0, 0.0, 0.0, 1.0, 0.0], pred.dtype)
   pred = jnp.where(mask[..., None], pred, unit)
   target = jnp.where(mask[..., None], target, unit)
-  iou = rotated_iou_aligned(_cell_boxes(target, cell_m), _cell_boxes(pred, cell_m))
+  iou = box_iou(_cell_boxes(target, cell_m), _cell_boxes(pred, cell_m))
   return jnp.sum(jnp.where(mask, 1.0 - iou, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
 
 

@@ -18,6 +18,8 @@ from __future__ import annotations
 import numpy as np
 from flax import struct
 
+from ilvm_jax.geometry.boxes import pack_boxes, unpack_boxes
+
 # Vehicle classes of the simulated fleet (see ilvm_jax.data.sumo.traffic).
 CLASS_NAMES = ("car", "van", "truck", "bus")
 
@@ -30,6 +32,48 @@ def _check(cond, field, msg, source=None):
   if not cond:
     where = f"{source}: " if source else ""
     raise ValidationError(f"{where}field '{field}': {msg}")
+
+
+@struct.dataclass
+class Boxes:
+  """Rotated boxes (ego frame), padded along the last axis; `ilvm_jax.geometry.boxes`
+  computes on their packed form.
+
+  Attributes:
+    xy_m: (..., N, 2) box centres.
+    yaw_rad: (..., N) headings, counter-clockwise from ego +x.
+    length_m (along the heading), width_m: (..., N) box sizes.
+    valid: (..., N) bool, a real box (False for padding).
+  """
+  xy_m: np.ndarray
+  yaw_rad: np.ndarray
+  length_m: np.ndarray
+  width_m: np.ndarray
+  valid: np.ndarray
+
+  @classmethod
+  def from_packed(cls, boxes, valid) -> "Boxes":
+    """(..., N, 5) boxes in `geometry.BOX_COLUMNS` order and their (..., N) mask."""
+    return cls(*unpack_boxes(boxes), valid)
+
+  def packed(self):
+    """(..., N, 5) array in `geometry.BOX_COLUMNS` order (numpy or jax, like the fields)."""
+    return pack_boxes(self.xy_m, self.yaw_rad, self.length_m, self.width_m)
+
+  def validate(self, source: str | None = None) -> "Boxes":
+    """Checks shapes, dtypes, finiteness and sizes of valid boxes; raises ValidationError."""
+    v = np.asarray(self.valid)
+    _check(v.dtype == np.bool_, "boxes.valid", f"dtype {v.dtype}, want bool", source)
+    for name in ("xy_m", "yaw_rad", "length_m", "width_m"):
+      a = np.asarray(getattr(self, name))
+      want = v.shape + (2,) if name == "xy_m" else v.shape
+      _check(a.shape == want, f"boxes.{name}", f"shape {a.shape}, want {want}", source)
+      bad = ~np.isfinite(a) & (v[..., None] if name == "xy_m" else v)
+      _check(not bad.any(), f"boxes.{name}", "non-finite (NaN/inf) value for a valid box", source)
+    for name in ("length_m", "width_m"):
+      _check(not (np.asarray(getattr(self, name))[v] <= 0).any(), f"boxes.{name}",
+             "non-positive size", source)
+    return self
 
 
 @struct.dataclass
@@ -84,6 +128,10 @@ class Actors:
     """
     return (self.valid if min_points <= 0 else
             self.valid & (self.num_points_last >= min_points))
+
+  def boxes(self) -> Boxes:
+    """The actors' boxes at t, masked by `valid`."""
+    return Boxes(self.xy_m, self.yaw_rad, self.length_m, self.width_m, self.valid)
 
   def validate(self, source: str | None = None) -> "Actors":
     """Checks shapes, dtypes and finiteness; raises ValidationError naming the field."""

@@ -138,8 +138,7 @@ def test_chunked_collisions_equal_scene_collision_rate():
   valid = np.array([True, True, True, True, False, True])
   first = eval_lib.first_collisions(traj, xy0, yaw0, length, width, valid, 1e-3, chunk=3)
   np.testing.assert_array_equal(
-      first, eval_lib.first_collisions(traj, xy0, yaw0, length, width, valid, 1e-3,
-                                       chunk=100, exact="shapely"))
+      first, eval_lib.first_collisions(traj, xy0, yaw0, length, width, valid, 1e-3, chunk=100))
   counts = eval_lib.collision_counts(first, valid, t)
   ref = collision.scene_collision_rate(traj, xy0, yaw0, length, width, valid, 1e-3)
   assert counts["colliding"][-1] == ref["num_colliding"] > 0

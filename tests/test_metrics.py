@@ -1,15 +1,16 @@
-"""Tests of ilvm_jax.metrics: hand-computed cases, invariances, masks and shapely agreement."""
+"""Tests of ilvm_jax.metrics: hand-computed cases, invariances, masks and shapely agreement
+(the box IoU itself: test_geometry)."""
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import shapely
 from hypothesis import given, settings, strategies as st
 
 from ilvm_jax import metrics
 from ilvm_jax.metrics import collision, detection, displacement, hit_rate, track_errors
+from tests.helpers import shapely_iou
 
 SETTINGS = settings(max_examples=15, deadline=None)
 
@@ -134,53 +135,6 @@ def test_displacement_jit_matches_eager():
     assert _f(jitted[k]) == pytest.approx(_f(eager[k]), abs=1e-6)
 
 
-# --------------------------------------------------------------------------- IoU
-
-
-def _random_boxes(rng, n, spread=3.0):
-  return np.concatenate([rng.uniform(-spread, spread, (n, 2)), rng.uniform(-4, 4, (n, 1)),
-                         rng.uniform(0.3, 6, (n, 2))], -1)
-
-
-def test_box_iou_matches_shapely_on_random_boxes():
-  rng = np.random.default_rng(1)
-  a, b = _random_boxes(rng, 3000), _random_boxes(rng, 3000)
-  b[:50] = a[:50]  # coincident
-  b[50:100] = a[50:100]
-  b[50:100, 2] += math.pi  # same box, flipped heading
-  b[100:150] = a[100:150]
-  b[100:150, 0] += a[100:150, 3]  # touching ends (x-aligned only when yaw = 0: just shifted)
-  ref = collision.box_iou_shapely(a, b)
-  assert 0.2 < np.mean(ref > 0) < 0.95  # a mix of overlapping and disjoint pairs
-  np.testing.assert_allclose(collision.box_iou(a, b), ref, atol=1e-5)
-  np.testing.assert_allclose(ref[:100], 1.0, atol=1e-9)
-  # The separating-axis prefilter agrees with shapely.intersects (up to touching pairs).
-  inter = shapely.intersects(collision.box_polygons(a), collision.box_polygons(b))
-  ov = collision.boxes_overlap(a, b)
-  assert np.all(ov[inter])
-  assert np.all(ref[ov & ~inter] == 0)
-  # float32 jax under jit: ~1e-4.
-  j = jax.jit(collision.box_iou)(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32))
-  np.testing.assert_allclose(np.asarray(j), ref, atol=2e-4)
-
-
-def test_box_iou_hand_values_and_broadcast():
-  a = np.array([0.0, 0.0, 0.0, 4.0, 2.0])
-  shifted = np.array([2.0, 0.0, 0.0, 4.0, 2.0])  # half overlap: 4 / (8 + 8 - 4) = 1/3
-  square = np.array([0.0, 0.0, 0.0, 2.0, 2.0])
-  square_rot = np.array([0.0, 0.0, math.pi / 4, 2.0, 2.0])  # octagon 8(sqrt2 - 1)
-  far = np.array([10.0, 0.0, 0.3, 4.0, 2.0])
-  oct_area = 8 * (math.sqrt(2) - 1)
-  cases = [(a, a, 1.0), (a, shifted, 1 / 3), (square, square_rot, oct_area / (8 - oct_area)),
-           (a, far, 0.0), (a, np.array([0.0, 0.0, math.pi / 2, 4.0, 2.0]), 4 / 12)]
-  for x, y, want in cases:
-    assert float(collision.box_iou_shapely(x, y)) == pytest.approx(want, abs=1e-9)
-    assert float(collision.box_iou(x, y)) == pytest.approx(want, abs=1e-9)
-  m = collision.box_iou_shapely(np.stack([a, far])[:, None], np.stack([a, shifted, far])[None])
-  assert m.shape == (2, 3)
-  np.testing.assert_allclose(m, [[1, 1 / 3, 0], [0, 0, 1]], atol=1e-9)
-
-
 # --------------------------------------------------------------------------- headings, SCR
 
 
@@ -278,13 +232,12 @@ def test_scr_matches_brute_force_all_pairs():
     boxes = np.concatenate([traj, yaw[..., None],
                             np.broadcast_to(length[None, :, None, None], yaw.shape + (1,)),
                             np.broadcast_to(width[None, :, None, None], yaw.shape + (1,))], -1)
-    iou = collision.box_iou_shapely(boxes[:, :, None], boxes[:, None, :])  # (S, N, N, T)
+    iou = shapely_iou(boxes[:, :, None], boxes[:, None, :])  # (S, N, N, T), the oracle
     pair = np.any(iou > 1e-3, -1) & valid[None, :, None] & valid[None, None, :]
     pair &= ~np.eye(8, dtype=bool)[None]
     want = np.sum(np.any(pair, -1)) / (4 * 7)
-    for exact in ("shapely", "numpy"):
-      r = collision.scene_collision_rate(traj, xy0, yaw0, length, width, valid, exact=exact)
-      assert r["scr"] == pytest.approx(want), (seed, exact)
+    r = collision.scene_collision_rate(traj, xy0, yaw0, length, width, valid)
+    assert r["scr"] == pytest.approx(want), seed
     assert 0 < want < 1  # the case is not trivial
 
 

@@ -1,16 +1,16 @@
-"""Tests of the perception half: backbone, detection (coding, targets, IoU, NMS), RoI Align."""
+"""Tests of the perception half: backbone, detection (coding, targets, NMS, voting), RoI Align.
+The rotated IoU itself is tested in test_geometry."""
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import shapely.geometry
 from hypothesis import given, settings, strategies as st
 
 from configs import paper as paper_config
 from configs import test as test_config
-from ilvm_jax.geometry import BevGrid, box_corners
+from ilvm_jax.geometry import BevGrid
 from ilvm_jax.model import backbone as bb
 from ilvm_jax.model import detection as det
 from ilvm_jax.model import roi
@@ -167,75 +167,14 @@ def test_decode_inverts_encode(x, y, yaw, length, width):
   np.testing.assert_allclose(err, 0.0, atol=1e-5)
 
 
-# ------------------------------------------------------------------------------ rotated IoU
-
-
-def _shapely_iou(a, b):
-  pa = shapely.geometry.Polygon(np.asarray(box_corners(a[:2], a[4], a[2], a[3]), np.float64))
-  pb = shapely.geometry.Polygon(np.asarray(box_corners(b[:2], b[4], b[2], b[3]), np.float64))
-  inter = pa.intersection(pb).area
-  return inter / (pa.area + pb.area - inter)
-
-
-def _random_boxes(rng, n, spread):
-  return np.stack([rng.uniform(-spread, spread, n), rng.uniform(-spread, spread, n),
-                   rng.uniform(0.5, 8.0, n), rng.uniform(0.5, 4.0, n),
-                   rng.uniform(-np.pi, np.pi, n)], -1)
-
-
-_iou = jax.jit(det.rotated_iou)
-
-
-def test_rotated_iou_matches_shapely_on_random_boxes():
-  rng = np.random.default_rng(0)
-  a = _random_boxes(rng, 40, 4.0)
-  b = _random_boxes(rng, 30, 4.0)
-  b[:5] = a[:5] + np.array([0.3, -0.2, 0.0, 0.0, 0.4])  # plenty of heavy overlaps
-  b[5:8] = a[5:8] * np.array([1, 1, 1, 1, 0]) + np.array([0, 0, 0, 0, math.pi / 2])
-  got = np.asarray(_iou(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)))
-  want = np.array([[_shapely_iou(p, q) for q in b] for p in a])
-  assert (want > 0.05).sum() > 30  # the test exercises real overlaps
-  np.testing.assert_allclose(got, want, atol=1e-5)
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.lists(st.floats(0, 1), min_size=10, max_size=10))
-def test_rotated_iou_matches_shapely_hypothesis(u):
-  a = np.array([u[0] * 60 - 30, u[1] * 60 - 30, 0.5 + 6 * u[2], 0.5 + 3 * u[3],
-                (u[4] - 0.5) * 2 * np.pi])
-  b = np.array([a[0] + (u[5] - 0.5) * 6, a[1] + (u[6] - 0.5) * 6, 0.5 + 6 * u[7],
-                0.5 + 3 * u[8], (u[9] - 0.5) * 2 * np.pi])
-  got = float(_iou(jnp.asarray(a[None], jnp.float32), jnp.asarray(b[None], jnp.float32))[0, 0])
-  assert abs(got - _shapely_iou(a, b)) < 1e-5
-
-
-def test_rotated_iou_symmetric_identity_and_far():
-  rng = np.random.default_rng(1)
-  a = jnp.asarray(_random_boxes(rng, 25, 3.0), jnp.float32)
-  m = np.asarray(_iou(a, a))
-  np.testing.assert_allclose(m, m.T, atol=1e-6)
-  np.testing.assert_allclose(np.diag(m), 1.0, atol=1e-5)
-  far = a.at[:, 0].add(100.0)
-  np.testing.assert_array_equal(np.asarray(_iou(a, far)), 0.0)
-  # Axis-aligned boxes with a known overlap: two 4x2 boxes shifted by 2 m along x -> 1/3.
-  p = jnp.array([[0.0, 0.0, 4.0, 2.0, 0.0]])
-  q = jnp.array([[2.0, 0.0, 4.0, 2.0, 0.0]])
-  np.testing.assert_allclose(np.asarray(_iou(p, q)), [[1 / 3]], atol=1e-6)
-  # Far from the origin (float32 accuracy), identical and edge-touching boxes.
-  bus = jnp.array([[60.0, -35.0, 12.0, 2.5, 0.7]])
-  np.testing.assert_allclose(np.asarray(_iou(bus, bus)), [[1.0]], atol=1e-5)
-  touch = jnp.array([[4.0, 0.0, 4.0, 2.0, 0.0]])
-  np.testing.assert_allclose(np.asarray(_iou(p, touch)), [[0.0]], atol=1e-6)
-
-
 # ---------------------------------------------------------------------------------- NMS
 
 
 def test_nms_keeps_higher_of_overlapping_and_both_distant():
-  boxes = jnp.array([[0.0, 0.0, 4.5, 2.0, 0.0],      # overlaps box 1, lower score
-                     [0.3, 0.1, 4.5, 2.0, 0.1],
-                     [30.0, 10.0, 4.5, 2.0, 1.0],    # far away
-                     [-30.0, 0.0, 4.5, 2.0, 0.0]])   # far, but invalid
+  boxes = jnp.array([[0.0, 0.0, 0.0, 4.5, 2.0],      # overlaps box 1, lower score
+                     [0.3, 0.1, 0.1, 4.5, 2.0],
+                     [30.0, 10.0, 1.0, 4.5, 2.0],    # far away
+                     [-30.0, 0.0, 0.0, 4.5, 2.0]])   # far, but invalid
   scores = jnp.array([0.6, 0.9, 0.5, 0.99])
   valid = jnp.array([True, True, True, False])
   idx, ok = jax.jit(lambda b, s, v: det.nms(b, s, 0.1, 3, valid=v, top_k=4))(boxes, scores, valid)
@@ -248,8 +187,8 @@ def test_nms_keeps_higher_of_overlapping_and_both_distant():
 
 
 def test_nms_top_k_preselection():
-  boxes = jnp.stack([jnp.arange(10.0) * 10, jnp.zeros(10), jnp.full(10, 4.0), jnp.full(10, 2.0),
-                     jnp.zeros(10)], -1)
+  boxes = jnp.stack([jnp.arange(10.0) * 10, jnp.zeros(10), jnp.zeros(10), jnp.full(10, 4.0),
+                     jnp.full(10, 2.0)], -1)
   scores = jnp.arange(10.0)
   idx, ok = jax.jit(lambda b, s: det.nms(b, s, 0.1, 5, top_k=3))(boxes, scores)
   assert list(np.asarray(idx)[np.asarray(ok)]) == [9, 8, 7]
@@ -418,17 +357,17 @@ def test_detect_recovers_encoded_boxes():
 
 
 def test_vote_boxes_weighted_mean_of_overlapping_candidates():
-  kept = jnp.asarray([[0.0, 0.0, 4.0, 2.0, 0.1], [30.0, 0.0, 4.0, 2.0, 0.0]])
-  cand = jnp.asarray([[0.0, 0.0, 4.0, 2.0, 0.1],
-                      [0.4, 0.2, 5.0, 2.0, 0.1 + np.pi],     # reversed heading, overlapping
-                      [0.0, 3.0, 4.0, 2.0, 0.1],             # beside it: IoU 0
-                      [30.0, 0.0, 4.0, 2.0, 0.0]])
+  kept = jnp.asarray([[0.0, 0.0, 0.1, 4.0, 2.0], [30.0, 0.0, 0.0, 4.0, 2.0]])
+  cand = jnp.asarray([[0.0, 0.0, 0.1, 4.0, 2.0],
+                      [0.4, 0.2, 0.1 + np.pi, 5.0, 2.0],     # reversed heading, overlapping
+                      [0.0, 3.0, 0.1, 4.0, 2.0],             # beside it: IoU 0
+                      [30.0, 0.0, 0.0, 4.0, 2.0]])
   w = jnp.asarray([3.0, 1.0, 5.0, 0.0])
   out = np.asarray(jax.jit(det.vote_boxes, static_argnums=3)(kept, cand, w, 0.5))
   np.testing.assert_allclose(out[0, :2], [0.1, 0.05], atol=1e-5)
-  np.testing.assert_allclose(out[0, 2], np.exp(0.75 * np.log(4.0) + 0.25 * np.log(5.0)),
+  np.testing.assert_allclose(out[0, 3], np.exp(0.75 * np.log(4.0) + 0.25 * np.log(5.0)),
                              rtol=1e-5)
-  np.testing.assert_allclose(out[0, 3:], [2.0, 0.1], atol=1e-5)   # the flip did not cancel
+  np.testing.assert_allclose(out[0, [2, 4]], [0.1, 2.0], atol=1e-5)  # the flip did not cancel
   np.testing.assert_allclose(out[1], kept[1], atol=1e-6)           # only zero weights: as is
 
 

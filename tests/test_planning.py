@@ -6,10 +6,8 @@ import pytest
 
 from configs import test as test_config
 from ilvm_jax.geometry import BevGrid
-from ilvm_jax.metrics.collision import boxes_overlap
 from ilvm_jax.planning import candidates as cand_lib
 from ilvm_jax.planning import open_loop
-from ilvm_jax.planning.costs import boxes_overlap_jnp
 from ilvm_jax.planning.planner import Forecast
 from ilvm_jax.types import Actors, Ego, Scene, ValidationError
 
@@ -61,18 +59,6 @@ def row(cand, path_id, accel):
 
 
 # --------------------------------------------------------------------------- geometry
-
-
-def test_boxes_overlap_jnp_matches_numpy_sat():
-  rng = np.random.default_rng(0)
-  a = np.concatenate([rng.uniform(-4, 4, (2000, 2)), rng.uniform(-3, 3, (2000, 1)),
-                      rng.uniform(1, 5, (2000, 2))], -1)
-  b = np.concatenate([rng.uniform(-4, 4, (2000, 2)), rng.uniform(-3, 3, (2000, 1)),
-                      rng.uniform(1, 5, (2000, 2))], -1)
-  want = boxes_overlap(a, b)
-  got = np.asarray(boxes_overlap_jnp(a.astype(np.float32), b.astype(np.float32)))
-  assert 0.2 < want.mean() < 0.8  # both outcomes are exercised
-  assert (got == want).mean() > 0.998  # float32 vs float64 only differs at touching pairs
 
 
 def test_lane_following_tracks_a_curved_centerline():

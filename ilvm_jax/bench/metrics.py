@@ -2,8 +2,8 @@
 
 One plausible scene (40 actors: queues on four lanes, each lane flowing at 5-14 m/s, plus
 stopped cars on side streets) and S = 50 noisy scene samples of T = 10 waypoints; times
-`ilvm_jax.metrics.collision.scene_collision_rate` per scene (median of `repeats`) with the
-numpy exact IoU path and the shapely one, and `scene_displacement_errors` for contrast.
+`ilvm_jax.metrics.collision.scene_collision_rate` per scene (median of `repeats`), and
+`scene_displacement_errors` for contrast.
 The last line printed is one JSON object.
 """
 from __future__ import annotations
@@ -61,20 +61,18 @@ def main(argv=None) -> None:
   traj, xy0, yaw0, length, width, valid, gt = plausible_scene(args.samples, args.actors)
   res = {"bench": "metrics", "num_samples": args.samples, "num_actors": args.actors,
          "num_steps": traj.shape[2]}
-  for exact in ("numpy", "shapely"):
-    out = {}
+  out = {}
 
-    def run():
-      out.update(collision.scene_collision_rate(traj, xy0, yaw0, length, width, valid,
-                                                exact=exact))
-    res[f"scr_{exact}_ms"] = round(1e3 * _median_time(run, args.repeats), 2)
-    res[f"scr_{exact}"] = float(out["scr"])
+  def run():
+    out.update(collision.scene_collision_rate(traj, xy0, yaw0, length, width, valid))
+  res["scr_numpy_ms"] = round(1e3 * _median_time(run, args.repeats), 2)
+  res["scr_numpy"] = float(out["scr"])
   res["displacement_ms"] = round(1e3 * _median_time(
       lambda: displacement.scene_displacement_errors(traj, gt, valid), args.repeats), 2)
   res["scr_eval_ms_per_scene"] = res["scr_numpy_ms"]
   print(f"SCR per scene (S={args.samples}, N={args.actors}, T={traj.shape[2]}): "
-        f"numpy exact {res['scr_numpy_ms']} ms, shapely exact {res['scr_shapely_ms']} ms "
-        f"(SCR {res['scr_numpy']:.3f}); displacement errors {res['displacement_ms']} ms")
+        f"{res['scr_numpy_ms']} ms (SCR {res['scr_numpy']:.3f}); displacement errors "
+        f"{res['displacement_ms']} ms")
   print(json.dumps(res))
 
 

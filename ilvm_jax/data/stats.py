@@ -18,11 +18,10 @@ import json
 import sys
 
 import numpy as np
-import shapely
 
 from ilvm_jax import cli
 from ilvm_jax.data import loader, store
-from ilvm_jax.geometry import box_corners
+from ilvm_jax.geometry import box_iou, pack_boxes
 from ilvm_jax.metrics.detection import DISTANCE_BANDS_M, RETURN_COUNT_BANDS, in_band
 from ilvm_jax.types import CLASS_NAMES
 
@@ -60,8 +59,8 @@ def future_overlap_counts(future_xy_m, future_yaw_rad, length_m, width_m, future
   """Counts ground-truth future waypoints whose box overlaps another actor's box.
 
   A valid waypoint (actor a, step t) overlaps when some other actor valid at t has a
-  rotated-box IoU with it above `iou_threshold` (shapely polygons of
-  `geometry.box_corners`; pairs farther apart than the sum of half-diagonals are skipped).
+  rotated-box IoU (`geometry.box_iou`, float64) with it above `iou_threshold` (pairs
+  farther apart than the sum of half-diagonals are skipped).
 
   Args:
     future_xy_m: (N, T, 2). future_yaw_rad: (N, T). length_m, width_m: (N,).
@@ -77,7 +76,7 @@ def future_overlap_counts(future_xy_m, future_yaw_rad, length_m, width_m, future
     return 0, num_valid
   length = np.broadcast_to(np.asarray(length_m, np.float64)[:, None], (n, t))
   width = np.broadcast_to(np.asarray(width_m, np.float64)[:, None], (n, t))
-  corners = box_corners(xy, np.asarray(future_yaw_rad, np.float64), length, width)  # (N,T,4,2)
+  boxes = pack_boxes(xy, np.asarray(future_yaw_rad, np.float64), length, width)  # (N, T, 5)
   radius = 0.5 * np.hypot(length[:, 0], width[:, 0])  # (N,)
   ii, jj = np.triu_indices(n, 1)
   dist = np.linalg.norm(xy[ii] - xy[jj], axis=-1)  # (pairs, T)
@@ -86,11 +85,7 @@ def future_overlap_counts(future_xy_m, future_yaw_rad, length_m, width_m, future
   overlap = np.zeros((n, t), bool)
   if p_idx.size:
     a, b = ii[p_idx], jj[p_idx]
-    poly_a = shapely.polygons(corners[a, t_idx])
-    poly_b = shapely.polygons(corners[b, t_idx])
-    inter = shapely.area(shapely.intersection(poly_a, poly_b))
-    union = shapely.area(poly_a) + shapely.area(poly_b) - inter
-    hit = inter / np.maximum(union, 1e-12) > iou_threshold
+    hit = box_iou(boxes[a, t_idx], boxes[b, t_idx]) > iou_threshold
     overlap[a[hit], t_idx[hit]] = True
     overlap[b[hit], t_idx[hit]] = True
   return int((overlap & valid).sum()), num_valid

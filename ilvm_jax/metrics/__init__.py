@@ -1,7 +1,6 @@
 """Evaluation metrics (paper "Scene Level Motion Forecasting Metrics" and supplementary):
 pure, masked functions per scene plus dataset reductions."""
-from ilvm_jax.metrics.collision import (box_iou, box_iou_shapely, box_polygons,
-                                        collision_rate_by_horizon, first_collision_step,
+from ilvm_jax.metrics.collision import (collision_rate_by_horizon, first_collision_step,
                                         future_headings, ground_truth_overlap_rate,
                                         scene_collision_rate)
 from ilvm_jax.metrics.detection import (average_precision, detection_ap, match_detections,

@@ -1,14 +1,4 @@
-"""Rotated-box IoU and the scene collision rate (SCR_T, paper "Scene Level Motion Forecasting
-Metrics").
-
-Boxes are arrays `(..., 5)` = [x_m, y_m, yaw_rad, length_m, width_m] in a common frame (the ego
-frame), length along the heading. Two IoUs are provided:
-
-- :func:`box_iou_shapely`: exact, through shapely 2 polygons (float64). The reference.
-- :func:`box_iou`: a vectorised numpy / jax.numpy closed form (intersection polygon = the
-  convex hull of the corners of each box inside the other plus the edge crossings, ordered by
-  angle, shoelace area). Agrees with shapely to 1e-5 in float64 (tested); jittable, so that
-  other code (e.g. NMS) can use it on device.
+"""The scene collision rate (SCR_T, paper "Scene Level Motion Forecasting Metrics").
 
 SCR_T (paper): the fraction of actor trajectory samples whose future box overlaps (IoU >
 eps_IOU) the box of another actor of the *same* scene sample at any of the first T waypoints.
@@ -16,143 +6,14 @@ The paper's formula sums over j > i only, which would count a colliding pair for
 index only; the text ("percentage of trajectory samples that collide with any other
 trajectory") counts both actors of the pair, and so do we (symmetric, j != i).
 Box sizes are those of the detections (constant over the future); future headings follow the
-waypoints within a car's turning radius (:func:`future_headings`).
+waypoints within a car's turning radius (:func:`future_headings`). Box geometry (the
+separating-axis test, the rotated IoU, float64 on the host) is `ilvm_jax.geometry.boxes`.
 """
 from __future__ import annotations
 
 import numpy as np
-import shapely
 
 from ilvm_jax import geometry
-
-# --------------------------------------------------------------------------- IoU
-
-
-def box_polygons(boxes):
-  """(..., 5) boxes -> (...) object array of shapely Polygons (float64 corners)."""
-  boxes = np.asarray(boxes, np.float64)
-  corners = geometry.box_corners(boxes[..., :2], boxes[..., 2], boxes[..., 3], boxes[..., 4])
-  return shapely.polygons(corners)
-
-
-def _iou_from_polygons(pa, pb):
-  inter = shapely.area(shapely.intersection(pa, pb))
-  union = shapely.area(pa) + shapely.area(pb) - inter
-  return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
-
-
-def box_iou_shapely(boxes_a, boxes_b):
-  """Exact rotated-box IoU via shapely polygons.
-
-  Args:
-    boxes_a, boxes_b: (..., 5) [x_m, y_m, yaw_rad, length_m, width_m], broadcast together
-      (e.g. `a[:, None]` against `b[None]` for a pairwise matrix).
-  Returns:
-    (...) float64 IoU in [0, 1]; 0 where the union has zero area (degenerate boxes).
-  """
-  return _iou_from_polygons(box_polygons(boxes_a), box_polygons(boxes_b))
-
-
-def box_iou(boxes_a, boxes_b, eps: float | None = None):
-  """Vectorised rotated-box IoU (numpy or jax.numpy, jittable, fixed shapes).
-
-  The intersection of two rectangles is convex; its vertices are among the 4 + 4 corners of
-  each box lying inside the other and the 16 edge-edge crossings. These 24 candidates are
-  masked, sorted by angle around their mean and summed with the shoelace formula (masked
-  candidates are replaced by the first valid vertex, adding zero area).
-
-  Args:
-    boxes_a, boxes_b: (..., 5) [x_m, y_m, yaw_rad, length_m, width_m], broadcast together.
-    eps: tolerance (metres) of the inside / on-segment tests; default 1e-9 for float64 and
-      1e-4 otherwise (float32 rounding of corners is ~1e-6 m at 100 m from the origin).
-  Returns:
-    (...) IoU in [0, 1] in the input dtype (use float64 inputs for 1e-5 agreement with
-    :func:`box_iou_shapely`; float32 agrees to ~1e-4).
-  """
-  xp = geometry._xp(boxes_a)
-  if xp is np:
-    xp = geometry._xp(boxes_b)
-  boxes_a = xp.asarray(boxes_a)
-  boxes_b = xp.asarray(boxes_b)
-  shape = np.broadcast_shapes(boxes_a.shape, boxes_b.shape)
-  f64 = boxes_a.dtype == np.float64 or boxes_b.dtype == np.float64
-  if eps is None:
-    eps = 1e-9 if f64 else 1e-4
-  par_tol = 1e-12 if f64 else 1e-6
-  boxes_a = xp.broadcast_to(boxes_a, shape)
-  boxes_b = xp.broadcast_to(boxes_b, shape)
-  ca = geometry.box_corners(boxes_a[..., :2], boxes_a[..., 2], boxes_a[..., 3], boxes_a[..., 4])
-  cb = geometry.box_corners(boxes_b[..., :2], boxes_b[..., 2], boxes_b[..., 3], boxes_b[..., 4])
-
-  def inside(pts, box):
-    # pts (..., K, 2) in box's frame: |x| <= l/2, |y| <= w/2.
-    local = geometry.to_frame(pts, box[..., None, :2], box[..., None, 2])
-    return ((xp.abs(local[..., 0]) <= box[..., None, 3] / 2 + eps)
-            & (xp.abs(local[..., 1]) <= box[..., None, 4] / 2 + eps))
-
-  a_in_b = inside(ca, boxes_b)  # (..., 4)
-  b_in_a = inside(cb, boxes_a)
-
-  # Edge crossings: edge i of a (p -> p + r) against edge j of b (q -> q + s).
-  p = ca[..., :, None, :]
-  r = (xp.roll(ca, -1, axis=-2) - ca)[..., :, None, :]
-  q = cb[..., None, :, :]
-  s = (xp.roll(cb, -1, axis=-2) - cb)[..., None, :, :]
-
-  def cross(u, v):
-    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-
-  denom = cross(r, s)  # (..., 4, 4)
-  parallel = xp.abs(denom) < par_tol * xp.sqrt(xp.sum(r * r, -1) * xp.sum(s * s, -1))
-  safe = xp.where(parallel, 1.0, denom)
-  qp = q - p
-  t = cross(qp, s) / safe
-  u = cross(qp, r) / safe
-  tol_t = eps / xp.maximum(xp.sqrt(xp.sum(r * r, -1)), 1e-12)
-  tol_u = eps / xp.maximum(xp.sqrt(xp.sum(s * s, -1)), 1e-12)
-  hit = ((~parallel) & (t >= -tol_t) & (t <= 1 + tol_t) & (u >= -tol_u) & (u <= 1 + tol_u))
-  crossings = p + t[..., None] * r  # (..., 4, 4, 2)
-
-  pts = xp.concatenate([ca, cb, crossings.reshape(crossings.shape[:-3] + (16, 2))], -2)
-  mask = xp.concatenate([a_in_b, b_in_a, hit.reshape(hit.shape[:-2] + (16,))], -1)
-  count = xp.sum(mask, -1)
-  w = mask.astype(pts.dtype)
-  centre = xp.sum(pts * w[..., None], -2) / xp.maximum(count, 1)[..., None].astype(pts.dtype)
-  d = pts - centre[..., None, :]
-  ang = xp.arctan2(d[..., 1], d[..., 0])
-  ang = xp.where(mask, ang, 10.0)  # invalid last
-  order = xp.argsort(ang, axis=-1)
-  pts_sorted = xp.take_along_axis(pts, order[..., None], axis=-2)
-  mask_sorted = xp.take_along_axis(mask, order, axis=-1)
-  first = pts_sorted[..., :1, :]
-  pts_sorted = xp.where(mask_sorted[..., None], pts_sorted, first)
-  nxt = xp.roll(pts_sorted, -1, axis=-2)
-  inter = 0.5 * xp.abs(xp.sum(cross(pts_sorted, nxt), -1))
-  inter = xp.where(count >= 3, inter, 0.0)
-  area_a = boxes_a[..., 3] * boxes_a[..., 4]
-  area_b = boxes_b[..., 3] * boxes_b[..., 4]
-  union = area_a + area_b - inter
-  ok = union > 0
-  return xp.clip(xp.where(ok, inter / xp.where(ok, union, 1.0), 0.0), 0.0, 1.0)
-
-
-def boxes_overlap(boxes_a, boxes_b, eps: float = 1e-9):
-  """Separating-axis test: (..., 5) boxes broadcast together -> (...) bool, True where the
-  two rotated rectangles intersect (touching within `eps` metres counts). numpy only."""
-  a = np.asarray(boxes_a, np.float64)
-  b = np.asarray(boxes_b, np.float64)
-  d = b[..., :2] - a[..., :2]
-  ca, sa = np.cos(a[..., 2]), np.sin(a[..., 2])
-  cb, sb = np.cos(b[..., 2]), np.sin(b[..., 2])
-  cos_d = np.abs(ca * cb + sa * sb)
-  sin_d = np.abs(sa * cb - ca * sb)
-  hla, hwa, hlb, hwb = a[..., 3] / 2, a[..., 4] / 2, b[..., 3] / 2, b[..., 4] / 2
-  sep = np.abs(d[..., 0] * ca + d[..., 1] * sa) > hla + hlb * cos_d + hwb * sin_d + eps
-  sep |= np.abs(-d[..., 0] * sa + d[..., 1] * ca) > hwa + hlb * sin_d + hwb * cos_d + eps
-  sep |= np.abs(d[..., 0] * cb + d[..., 1] * sb) > hlb + hla * cos_d + hwa * sin_d + eps
-  sep |= np.abs(-d[..., 0] * sb + d[..., 1] * cb) > hwb + hla * sin_d + hwa * cos_d + eps
-  return ~sep
-
 
 # --------------------------------------------------------------------------- headings
 
@@ -181,7 +42,7 @@ def future_headings(traj, xy0, yaw0, min_turn_radius_m: float = MIN_TURN_RADIUS_
   Returns:
     (..., N, T) headings, rad (numpy or jax.numpy like `traj`).
   """
-  xp = geometry._xp(traj)
+  xp = geometry.array_module(traj)
   traj = xp.asarray(traj)
   prev = xp.broadcast_to(xp.asarray(xy0, traj.dtype), traj[..., 0, :].shape)
   h = xp.broadcast_to(xp.asarray(yaw0, traj.dtype), traj.shape[:-2])
@@ -203,21 +64,19 @@ def future_headings(traj, xy0, yaw0, min_turn_radius_m: float = MIN_TURN_RADIUS_
 # --------------------------------------------------------------------------- collisions
 
 
-def first_collision_step(xy, yaw, length, width, box_valid, iou_eps: float = 1e-3,
-                         exact: str = "shapely"):
+def first_collision_step(xy, yaw, length, width, box_valid, iou_eps: float = 1e-3):
   """Earliest waypoint at which each actor sample overlaps another actor of its sample.
 
   Pairs are pruned in three stages so that dense scenes stay cheap: centre distance below
   the sum of the half diagonals (numpy broadcasting), then the separating-axis test
-  (:func:`boxes_overlap`, numpy), then the exact IoU only on the overlapping pairs.
+  (`geometry.boxes_overlap`), then the rotated IoU (`geometry.box_iou`, float64) only on the
+  overlapping pairs.
 
   Args:
     xy: (S, N, T, 2) box centres, metres. yaw: (S, N, T) rad.
     length, width: (N,) box size, metres (the detection's size, constant in time).
     box_valid: (S, N, T) bool; invalid boxes collide with nothing.
     iou_eps: a pair collides at t when IoU > iou_eps.
-    exact: "shapely" (exact polygons, default) or "numpy" (:func:`box_iou`, same to 1e-5)
-      for the last stage.
   Returns:
     (S, N) int: first colliding step in [0, T), or T where the sample never collides.
   """
@@ -243,20 +102,14 @@ def first_collision_step(xy, yaw, length, width, box_valid, iou_eps: float = 1e-
   s_idx, t_idx, i_idx, j_idx = np.nonzero(near)
   if s_idx.size == 0:
     return first
-  ba = np.concatenate([xy[s_idx, i_idx, t_idx], yaw[s_idx, i_idx, t_idx, None],
-                       length[i_idx, None], width[i_idx, None]], -1)
-  bb = np.concatenate([xy[s_idx, j_idx, t_idx], yaw[s_idx, j_idx, t_idx, None],
-                       length[j_idx, None], width[j_idx, None]], -1)
-  overlap = boxes_overlap(ba, bb)
+  ba = geometry.pack_boxes(xy[s_idx, i_idx, t_idx], yaw[s_idx, i_idx, t_idx], length[i_idx],
+                           width[i_idx])
+  bb = geometry.pack_boxes(xy[s_idx, j_idx, t_idx], yaw[s_idx, j_idx, t_idx], length[j_idx],
+                           width[j_idx])
+  overlap = geometry.boxes_overlap(ba, bb)
   iou = np.zeros(s_idx.shape, np.float64)
   if np.any(overlap):
-    if exact == "shapely":
-      iou[overlap] = box_iou_shapely(ba[overlap], bb[overlap])
-    elif exact == "numpy":
-      iou[overlap] = box_iou(ba[overlap], bb[overlap])
-    else:
-      raise ValueError(f"collision.first_collision_step: exact must be 'shapely' or "
-                       f"'numpy', got {exact!r}")
+    iou[overlap] = geometry.box_iou(ba[overlap], bb[overlap])
   hit = iou > iou_eps
   s_h, t_h, i_h, j_h = s_idx[hit], t_idx[hit], i_idx[hit], j_idx[hit]
   np.minimum.at(first, (s_h, i_h), t_h)
@@ -286,8 +139,7 @@ def _rate(first, step_valid, num_s, horizon_steps):
 
 def scene_collision_rate(traj, xy0, yaw0, length, width, valid, iou_eps: float = 1e-3,
                          horizon_steps: int | None = None,
-                         min_turn_radius_m: float = MIN_TURN_RADIUS_M,
-                         exact: str = "shapely"):
+                         min_turn_radius_m: float = MIN_TURN_RADIUS_M):
   """SCR_T of one scene's forecast samples.
 
   Args:
@@ -300,7 +152,6 @@ def scene_collision_rate(traj, xy0, yaw0, length, width, valid, iou_eps: float =
     horizon_steps: T of SCR_T: only the first `horizon_steps` waypoints; None = all
       (SCR_5s with 10 waypoints at 0.5 s).
     min_turn_radius_m: see :func:`future_headings`.
-    exact: last-stage IoU, see :func:`first_collision_step`.
   Returns:
     dict(scr: fraction of valid actor samples that collide, num_colliding,
          num_actor_samples: S x number of actors valid within the horizon). A scene without
@@ -315,8 +166,7 @@ def scene_collision_rate(traj, xy0, yaw0, length, width, valid, iou_eps: float =
   yaw = future_headings(traj, np.asarray(xy0, np.float64), np.asarray(yaw0, np.float64),
                         min_turn_radius_m)
   first = first_collision_step(traj, yaw, length, width,
-                               np.broadcast_to(step_valid, (num_s, num_n, num_t)), iou_eps,
-                               exact)
+                               np.broadcast_to(step_valid, (num_s, num_n, num_t)), iou_eps)
   return _rate(first, step_valid, num_s, horizon_steps)
 
 

@@ -5,7 +5,8 @@ IoU 0.5 and 0.7; forecasting metrics on true positives at 90% recall).
 Choices where the paper is silent:
 - Matching: detections in decreasing score order; each takes the unmatched ground-truth box
   of highest rotated IoU, provided IoU > `iou_threshold` (strict, as the paper's hit-rate
-  "IoU > 0.5"); otherwise it is a false positive. Exact IoU via shapely.
+  "IoU > 0.5"); otherwise it is a false positive. Rotated IoU in float64
+  (`geometry.box_iou`, equal to exact polygon clipping to ~1e-15).
 - Ignored ground truth (`gt_ignore`: real actors that are not visible, `Actors.visible`):
   they take part in the matching like the others, but a detection that takes one is
   *ignored*, neither TP nor FP, and they do not count in num_gt. A detection of an invisible
@@ -31,7 +32,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ilvm_jax.metrics.collision import box_iou_shapely
+from ilvm_jax.geometry import box_iou_matrix
 
 # Half-open [lo, hi) bands; the data statistics (`ilvm_jax.data.stats`) use the same ones.
 DISTANCE_BANDS_M = {"0-30m": (0.0, 30.0), "30-50m": (30.0, 50.0), ">50m": (50.0, math.inf)}
@@ -72,7 +73,7 @@ def match_detections(det_boxes, det_scores, det_valid, gt_boxes, gt_valid,
   matched = np.full(num_d, -1, np.int64)
   if num_d == 0 or num_g == 0:
     return is_tp, matched, is_ignored
-  iou = box_iou_shapely(det_boxes[:, None], gt_boxes[None])  # (D, G)
+  iou = box_iou_matrix(det_boxes, gt_boxes)  # (D, G) float64
   iou = np.where(gt_valid[None], iou, -1.0)
   taken = np.zeros(num_g, bool)
   for d in np.argsort(-det_scores, kind="stable"):

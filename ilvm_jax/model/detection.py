@@ -1,4 +1,4 @@
-"""Detection head, box coding, targets, rotated IoU, rotated NMS, recall threshold.
+"""Detection head, box coding, targets, rotated NMS, box voting, recall threshold.
 
 Paper ("Object Detection", supplementary): two conv layers output a confidence score and a
 box per location of the 4x down-sampled feature map, with PIXOR's parameterisation; NMS at
@@ -17,8 +17,8 @@ so the head must tell front from back. Decoding clips the log sizes to [-6, 6] (
 403 m) so that an untrained head cannot overflow `exp`; encode/decode invert each other
 for every size inside that range.
 
-Boxes for IoU / NMS are packed as (..., 5) arrays: columns
-`BOX_COLUMNS = (x_m, y_m, length_m, width_m, yaw_rad)`, see `pack_boxes`.
+NMS and voting work on packed (..., 5) boxes in `geometry.BOX_COLUMNS` order
+[x_m, y_m, yaw_rad, length_m, width_m], their IoU is `geometry.box_iou_matrix`.
 """
 from __future__ import annotations
 
@@ -27,10 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ilvm_jax.geometry import BevGrid, box_corners
+from ilvm_jax.geometry import BevGrid, box_iou_matrix, pack_boxes, unpack_boxes
 from ilvm_jax.model.backbone import conv, num_groups
 
-BOX_COLUMNS = ("x_m", "y_m", "length_m", "width_m", "yaw_rad")
 LOG_SIZE_CLIP = 6.0
 # Prior probability of the initial classification bias (RetinaNet-style; the paper is silent):
 # the head starts predicting ~1% positives, which keeps the early BCE loss from exploding.
@@ -107,11 +106,6 @@ def decode_boxes(box_params, feature_grid: BevGrid):
   width = jnp.exp(jnp.clip(box_params[..., 3], -LOG_SIZE_CLIP, LOG_SIZE_CLIP))
   yaw = jnp.arctan2(box_params[..., 5], box_params[..., 4])
   return xy, yaw, length, width
-
-
-def pack_boxes(xy_m, yaw_rad, length_m, width_m):
-  """(..., 2), (...), (...), (...) -> (..., 5) boxes in BOX_COLUMNS order."""
-  return jnp.concatenate([xy_m, length_m[..., None], width_m[..., None], yaw_rad[..., None]], -1)
 
 
 # ---------------------------------------------------------------------------------- targets
@@ -197,90 +191,6 @@ def detection_targets(actors, feature_grid: BevGrid, min_points: int = 1,
           ignore.reshape(b, fx, fy))
 
 
-# ------------------------------------------------------------------------------ rotated IoU
-
-
-def _cross(a, b):
-  return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
-def _pair_intersection(ca, cb, eps):
-  """Intersection area of convex CCW quads ca, cb (..., 4, 2), coordinates near the origin.
-
-  The intersection polygon's vertices are the corners of each box inside the other plus the
-  edge-edge crossings (at most 4 + 4 + 16 candidates, masked); they are sorted by angle around
-  their mean and summed with the shoelace formula (masked points repeat the first vertex,
-  contributing zero area).
-  """
-  def inside(p, quad):  # p (..., K, 2) inside quad (..., 4, 2) (CCW), with tolerance
-    e = jnp.roll(quad, -1, axis=-2) - quad                                    # (..., 4, 2)
-    rel = p[..., :, None, :] - quad[..., None, :, :]                          # (..., K, 4, 2)
-    cr = _cross(e[..., None, :, :], rel)
-    scale = jnp.sqrt(jnp.sum(e * e, -1))[..., None, :]
-    return jnp.all(cr >= -eps * scale, axis=-1)
-
-  a_in_b = inside(ca, cb)
-  b_in_a = inside(cb, ca)
-  # Edge crossings: edge i of a (p + t r), edge j of b (q + u s).
-  p = ca[..., :, None, :]
-  r = (jnp.roll(ca, -1, axis=-2) - ca)[..., :, None, :]
-  q = cb[..., None, :, :]
-  s = (jnp.roll(cb, -1, axis=-2) - cb)[..., None, :, :]
-  den = _cross(r, s)                                                          # (..., 4, 4)
-  ok_den = jnp.abs(den) > 1e-12
-  safe = jnp.where(ok_den, den, 1.0)
-  qp = q - p
-  t = _cross(qp, s) / safe
-  u = _cross(qp, r) / safe
-  hit = ok_den & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
-  xpt = p + t[..., None] * r                                                  # (..., 4, 4, 2)
-  lead = xpt.shape[:-3]
-  pts = jnp.concatenate([ca, cb, xpt.reshape(lead + (16, 2))], axis=-2)       # (..., 24, 2)
-  mask = jnp.concatenate([a_in_b, b_in_a, hit.reshape(lead + (16,))], axis=-1)
-  m = mask.astype(pts.dtype)
-  count = jnp.sum(m, -1)
-  centre = jnp.sum(pts * m[..., None], -2) / jnp.maximum(count, 1.0)[..., None]
-  rel = pts - centre[..., None, :]
-  ang = jnp.where(mask, jnp.arctan2(rel[..., 1], rel[..., 0]), 10.0)          # masked last
-  order = jnp.argsort(ang, axis=-1)
-  rel = jnp.take_along_axis(rel, order[..., None], axis=-2)
-  msort = jnp.take_along_axis(mask, order, axis=-1)
-  rel = jnp.where(msort[..., None], rel, rel[..., :1, :])
-  area = 0.5 * jnp.sum(_cross(rel, jnp.roll(rel, -1, axis=-2)), -1)
-  return jnp.where(count >= 3, jnp.maximum(area, 0.0), 0.0)
-
-
-def rotated_iou_aligned(boxes_a, boxes_b, eps: float = 1e-5):
-  """IoU of corresponding rotated boxes, (..., 5) x (..., 5) -> (...) (BOX_COLUMNS order).
-
-  `eps` (m) is the tolerance of the point-in-box tests (float32 rounding on shared corners);
-  coordinates are taken relative to box a's centre so that far-away boxes keep their
-  float32 accuracy.
-  """
-  boxes_a, boxes_b = jnp.broadcast_arrays(jnp.asarray(boxes_a, jnp.float32),
-                                          jnp.asarray(boxes_b, jnp.float32))
-  origin = boxes_a[..., :2]  # work near the origin for float32 accuracy
-  ca = box_corners(boxes_a[..., :2] - origin, boxes_a[..., 4], boxes_a[..., 2], boxes_a[..., 3])
-  cb = box_corners(boxes_b[..., :2] - origin, boxes_b[..., 4], boxes_b[..., 2], boxes_b[..., 3])
-  inter = _pair_intersection(ca, cb, eps)
-  area_a = boxes_a[..., 2] * boxes_a[..., 3]
-  area_b = boxes_b[..., 2] * boxes_b[..., 3]
-  union = area_a + area_b - inter
-  return jnp.where(union > 0, inter / jnp.maximum(union, 1e-12), 0.0)
-
-
-def rotated_iou(boxes_a, boxes_b):
-  """Pairwise IoU of rotated boxes (jittable, exact for convex quads).
-
-  Args:
-    boxes_a: (N, 5), boxes_b: (M, 5) in BOX_COLUMNS order (x_m, y_m, length_m, width_m,
-      yaw_rad).
-  Returns:
-    (N, M) float32 IoU in [0, 1].
-  """
-  return rotated_iou_aligned(boxes_a[:, None, :], boxes_b[None, :, :])
-
-
 # ---------------------------------------------------------------------------------- NMS
 
 
@@ -291,7 +201,8 @@ def nms(boxes, scores, iou_threshold: float, max_out: int, *, valid=None, top_k:
   higher score overlaps it with IoU > `iou_threshold`.
 
   Args:
-    boxes: (K, 5) BOX_COLUMNS. scores: (K,). valid: optional (K,) bool (invalid never kept).
+    boxes: (K, 5) packed (`geometry.BOX_COLUMNS`). scores: (K,). valid: optional (K,) bool
+      (invalid never kept).
     iou_threshold, max_out: static. top_k: preselection size (min(top_k, K)).
   Returns:
     indices (max_out,) int32 into the K boxes, in decreasing score order (0 where invalid),
@@ -304,7 +215,7 @@ def nms(boxes, scores, iou_threshold: float, max_out: int, *, valid=None, top_k:
   ranked = jnp.where(ok, scores, -jnp.inf)
   top_scores, top_idx = jax.lax.top_k(ranked, k)                             # sorted, desc
   alive0 = top_scores > -jnp.inf
-  iou = rotated_iou(boxes[top_idx], boxes[top_idx])                           # (k, k)
+  iou = box_iou_matrix(boxes[top_idx], boxes[top_idx])                        # (k, k)
   later = jnp.arange(k)[None, :] > jnp.arange(k)[:, None]
   suppresses = (iou > iou_threshold) & later
 
@@ -327,20 +238,21 @@ def vote_boxes(kept, candidates, weights, vote_iou: float):
   to the kept box's half-plane first, so a reversed regression does not cancel it).
 
   Args:
-    kept: (D, 5), candidates: (K, 5) boxes in BOX_COLUMNS order; weights: (K,) >= 0.
+    kept: (D, 5), candidates: (K, 5) packed boxes (`geometry.BOX_COLUMNS`); weights: (K,)
+      >= 0.
   Returns:
     (D, 5) voted boxes (a kept box overlapped by no weighted candidate stays as it is).
   """
-  ov = rotated_iou(kept, candidates)                                         # (D, K)
+  ov = box_iou_matrix(kept, candidates)                                      # (D, K)
   w = jnp.where(ov > vote_iou, weights[None, :], 0.0)
   total = jnp.sum(w, -1, keepdims=True)
   norm = w / jnp.maximum(total, 1e-12)
   xy = norm @ candidates[:, 0:2]
-  log_size = norm @ jnp.log(candidates[:, 2:4])
-  flip = jnp.where(jnp.cos(candidates[None, :, 4] - kept[:, None, 4]) >= 0, 1.0, -1.0)
-  c = jnp.sum(norm * flip * jnp.cos(candidates[None, :, 4]), -1)
-  s = jnp.sum(norm * flip * jnp.sin(candidates[None, :, 4]), -1)
-  voted = jnp.concatenate([xy, jnp.exp(log_size), jnp.arctan2(s, c)[:, None]], -1)
+  log_size = norm @ jnp.log(candidates[:, 3:5])
+  flip = jnp.where(jnp.cos(candidates[None, :, 2] - kept[:, None, 2]) >= 0, 1.0, -1.0)
+  c = jnp.sum(norm * flip * jnp.cos(candidates[None, :, 2]), -1)
+  s = jnp.sum(norm * flip * jnp.sin(candidates[None, :, 2]), -1)
+  voted = jnp.concatenate([xy, jnp.arctan2(s, c)[:, None], jnp.exp(log_size)], -1)
   return jnp.where(total > 0, voted, kept)
 
 
@@ -378,9 +290,9 @@ def detect(logits, box_params, feature_grid: BevGrid, *, max_detections: int, nm
       top_score, top_idx = jax.lax.top_k(score, min(int(top_k), score.shape[0]))
       kept = vote_boxes(kept, boxes[top_idx], top_score, vote_iou)
     g = lambda a, fill: jnp.where(ok.reshape(ok.shape + (1,) * (a.ndim - 1)), a, fill)
-    return dict(xy_m=g(kept[:, 0:2], 0.0), yaw_rad=g(kept[:, 4], 0.0),
-                length_m=g(kept[:, 2], 1.0), width_m=g(kept[:, 3], 1.0),
-                score=g(score[idx], 0.0), valid=ok)
+    k_xy, k_yaw, k_length, k_width = unpack_boxes(kept)
+    return dict(xy_m=g(k_xy, 0.0), yaw_rad=g(k_yaw, 0.0), length_m=g(k_length, 1.0),
+                width_m=g(k_width, 1.0), score=g(score[idx], 0.0), valid=ok)
 
   return jax.vmap(one)(xy, yaw, length, width, score)
 

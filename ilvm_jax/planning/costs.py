@@ -10,7 +10,7 @@ is a (K,) array, and the total is their weighted sum:
               are every `collision_stride` fine steps (0.25 s by default); actor boxes
               between the 0.5 s waypoints are interpolated linearly, with the heading of
               the segment ending at the next waypoint. Overlap is an exact separating-axis
-              test of the two rotated rectangles (:func:`boxes_overlap_jnp`).
+              test of the two rotated rectangles (`geometry.separating_gap`).
   collision_steps  the mean over samples of the fraction of collision steps in overlap
               (0 .. 1): grades candidates that all collide in some sample (a collision
               late in the horizon beats one at once), which expected collision alone ties.
@@ -46,40 +46,6 @@ COST_TERMS = ("collision", "collision_steps", "proximity", "lat_accel", "jerk", 
               "red_light", "route")
 
 
-def box_gaps_jnp(a_xy, a_yaw, a_len, a_wid, b_xy, b_yaw, b_len, b_wid, a_cs=None, b_cs=None):
-  """Separating-axis gaps of rotated rectangles (broadcast together), metres.
-
-  Args:
-    a_xy, b_xy: (..., 2) centres; a_yaw, b_yaw: (...) rad; lengths (along the heading) and
-      widths (...) m.
-    a_cs, b_cs: optional precomputed (cos, sin) of the yaws (so that they are not
-      recomputed per broadcast pair inside a fused loop).
-  Returns:
-    (...) the largest separation over the 4 box axes: > 0 where the boxes are apart (a
-    lower bound of their Euclidean distance), <= 0 where they overlap or touch.
-  """
-  dx, dy = b_xy[..., 0] - a_xy[..., 0], b_xy[..., 1] - a_xy[..., 1]
-  ca, sa = (jnp.cos(a_yaw), jnp.sin(a_yaw)) if a_cs is None else a_cs
-  cb, sb = (jnp.cos(b_yaw), jnp.sin(b_yaw)) if b_cs is None else b_cs
-  cos_d = jnp.abs(ca * cb + sa * sb)
-  sin_d = jnp.abs(sa * cb - ca * sb)
-  hla, hwa, hlb, hwb = a_len / 2, a_wid / 2, b_len / 2, b_wid / 2
-  g1 = jnp.abs(dx * ca + dy * sa) - (hla + hlb * cos_d + hwb * sin_d)
-  g2 = jnp.abs(-dx * sa + dy * ca) - (hwa + hlb * sin_d + hwb * cos_d)
-  g3 = jnp.abs(dx * cb + dy * sb) - (hlb + hla * cos_d + hwa * sin_d)
-  g4 = jnp.abs(-dx * sb + dy * cb) - (hwb + hla * sin_d + hwa * cos_d)
-  return jnp.maximum(jnp.maximum(g1, g2), jnp.maximum(g3, g4))
-
-
-def boxes_overlap_jnp(boxes_a, boxes_b, eps: float = 1e-6):
-  """jnp version of `metrics.collision.boxes_overlap`: (..., 5) boxes [x, y, yaw, length,
-  width] broadcast together -> (...) bool, True where they intersect (touching within
-  `eps` metres counts)."""
-  g = box_gaps_jnp(boxes_a[..., :2], boxes_a[..., 2], boxes_a[..., 3], boxes_a[..., 4],
-                   boxes_b[..., :2], boxes_b[..., 2], boxes_b[..., 3], boxes_b[..., 4])
-  return g <= eps
-
-
 def interpolate_boxes(traj, yaw, xy0, substeps: int):
   """(numpy or jnp) Actor waypoints at 0.5 s -> positions and headings at `substeps` times per waypoint.
 
@@ -93,7 +59,7 @@ def interpolate_boxes(traj, yaw, xy0, substeps: int):
   """
   if substeps == 1:
     return traj, yaw
-  xp = geometry._xp(traj)
+  xp = geometry.array_module(traj)
   prev = xp.concatenate([xp.broadcast_to(xy0[..., None, :], traj[..., :1, :].shape),
                          traj[..., :-1, :]], -2)
   f = (xp.arange(1, substeps + 1, dtype=traj.dtype) / substeps)[:, None]  # (U, 1)
@@ -127,12 +93,8 @@ def _route_distance(xy, route_xy, route_valid):
 
 def footprint_points(xy, yaw, length_m, width_m):
   """(..., 2), (...) -> (..., 5, 2): centre and the 4 corners of the ego box."""
-  c, s = jnp.cos(yaw), jnp.sin(yaw)
-  hl, hw = length_m / 2, width_m / 2
-  offs = jnp.asarray([[0.0, 0.0], [1, 1], [1, -1], [-1, 1], [-1, -1]]) * jnp.stack([hl, hw])
-  ox = c[..., None] * offs[:, 0] - s[..., None] * offs[:, 1]
-  oy = s[..., None] * offs[:, 0] + c[..., None] * offs[:, 1]
-  return jnp.stack([xy[..., None, 0] + ox, xy[..., None, 1] + oy], -1)
+  return jnp.concatenate([xy[..., None, :], geometry.box_corners(xy, yaw, length_m, width_m)],
+                         -2)
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "collision_stride"))
@@ -167,9 +129,9 @@ def candidate_costs(cand, ego_size, actors, maps, route, weights, params, *, gri
   a_cos, a_sin = jnp.cos(actors["yaw_rad"]), jnp.sin(actors["yaw_rad"])  # (S, N, Tc)
 
   def per_sample(axy, acos, asin):  # (N, Tc, 2), (N, Tc) x 2 -> (K,) x 3
-    gap = box_gaps_jnp(exy[:, None], None, e_len, e_wid, axy[None], None,
-                       a_len[None, :, None], a_wid[None, :, None], a_cs=e_cs,
-                       b_cs=(acos[None], asin[None]))  # (K, N, Tc)
+    gap = geometry.separating_gap(exy[:, None], None, e_len, e_wid, axy[None], None,
+                                  a_len[None, :, None], a_wid[None, :, None], a_cs=e_cs,
+                                  b_cs=(acos[None], asin[None]))  # (K, N, Tc)
     ok = actors["valid"][None, :, None]
     over = jnp.any((gap <= 1e-6) & ok, axis=1)  # (K, Tc)
     prox = jnp.where(ok, jax.nn.relu(params["proximity_margin_m"] - gap) ** 2, 0.0)

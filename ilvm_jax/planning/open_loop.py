@@ -40,7 +40,6 @@ import os
 import numpy as np
 
 from ilvm_jax import geometry, kinematics
-from ilvm_jax.metrics.collision import boxes_overlap
 from ilvm_jax.planning import candidates as cand_lib
 from ilvm_jax.planning.planner import Forecast, Plan, plan
 from ilvm_jax.types import Scene, ValidationError
@@ -231,15 +230,14 @@ def candidate_collisions(scene: Scene, cand: cand_lib.Candidates, pcfg):
   yaw_e = np.asarray(cand.yaw_rad, np.float64)[:, stride - 1::stride]
   axy, ayaw, av = _collision_times_truth(scene, cand.waypoint_stride // stride)
   tc = min(xy_e.shape[1], axy.shape[1])
-  k, n = xy_e.shape[0], axy.shape[0]
-  ego_size = [float(np.asarray(scene.ego.length_m)), float(np.asarray(scene.ego.width_m))]
-  ego_box = np.concatenate([xy_e[:, :tc], yaw_e[:, :tc, None],
-                            np.broadcast_to(ego_size, (k, tc, 2))], -1)
+  ego_box = geometry.pack_boxes(xy_e[:, :tc], yaw_e[:, :tc],
+                                float(np.asarray(scene.ego.length_m)),
+                                float(np.asarray(scene.ego.width_m)))  # (K, Tc, 5)
   a = scene.actors
-  size = np.stack([np.asarray(a.length_m, np.float64), np.asarray(a.width_m, np.float64)], -1)
-  act_box = np.concatenate([axy[:, :tc], ayaw[:, :tc, None],
-                            np.broadcast_to(size[:, None], (n, tc, 2))], -1)
-  hit = boxes_overlap(ego_box[:, None], act_box[None]) & av[None, :, :tc]  # (K, N, Tc)
+  act_box = geometry.pack_boxes(axy[:, :tc], ayaw[:, :tc],
+                                np.asarray(a.length_m, np.float64)[:, None],
+                                np.asarray(a.width_m, np.float64)[:, None])  # (N, Tc, 5)
+  hit = geometry.boxes_overlap(ego_box[:, None], act_box[None]) & av[None, :, :tc]  # (K, N, Tc)
   return hit.any(axis=(1, 2))
 
 
