@@ -65,7 +65,7 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
   import jax
   import jax.numpy as jnp
 
-  from ilvm_jax import eval_lib, inference, train_lib
+  from ilvm_jax import eval_lib, inference, kinematics, train_lib
   from ilvm_jax.data import loader
   from ilvm_jax.eval_detection import gt_record
   from ilvm_jax.model.ilvm import ILVM, build_model
@@ -102,11 +102,9 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
     mean = np.asarray(actor_to_ego(model.apply(variables, x, xy32, yaw32, jnp.asarray(vis[None]),
                                                method=ILVM.forecast), xy32, yaw32))
     mean = mean.astype(np.float64)                                          # (1, N, T, 2)
-    past = np.asarray(a.past_xy_m, np.float64)
-    pv = np.asarray(a.past_valid)
-    vel = np.where((pv[:, -1] & pv[:, -2])[:, None],
-                   (past[:, -1] - past[:, -2]) / float(config.data.sim.step_s), 0.0)
-    cv = xy[None, :, None] + vel[None, :, None] * t[None, None, :, None]
+    vel, _ = kinematics.last_step_velocity(a.past_xy_m, a.past_valid,
+                                           float(config.data.sim.step_s))
+    cv = kinematics.constant_velocity(xy, vel, dt, t.size)[None]
     length, width = np.asarray(a.length_m), np.asarray(a.width_m)
     for kind, traj in (("samples", samples), ("mean", mean), ("cv", cv)):
       for rule in rules:
