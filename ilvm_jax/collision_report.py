@@ -37,8 +37,7 @@ def _scr(traj, xy, yaw, length, width, valid, rule):
   else:
     heading = np.broadcast_to(yaw[None, :, None], traj.shape[:3])
   box_valid = np.broadcast_to(valid[None, :, None], traj.shape[:3])
-  first = collision.first_collision_step(traj, heading, length, width, box_valid, 1e-3,
-                                         exact="numpy")
+  first = collision.first_collision_step(traj, heading, length, width, box_valid, 1e-3)
   return int(np.sum((first < traj.shape[2]) & valid[None])), int(traj.shape[0] * valid.sum())
 
 
@@ -52,10 +51,8 @@ def _pairs(traj, xy, yaw, length, width, valid, standing):
   for a in range(len(idx)):
     for b in range(a + 1, len(idx)):
       p, q = idx[a], idx[b]
-      box = lambda i: np.concatenate([traj[i], heading[i][:, None],
-                                      np.full((traj.shape[1], 1), length[i]),
-                                      np.full((traj.shape[1], 1), width[i])], -1)
-      hit = np.where(collision.box_iou(box(p), box(q)) > 1e-3)[0]
+      box = lambda i: geometry.pack_boxes(traj[i], heading[i], length[i], width[i])
+      hit = np.where(geometry.box_iou(box(p), box(q)) > 1e-3)[0]
       if hit.size:
         dyaw = abs(float(geometry.wrap_angle(yaw[p] - yaw[q])))
         out.append(dict(step=int(hit[0]), standing=int(standing[p]) + int(standing[q]),
@@ -68,7 +65,7 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
   import jax
   import jax.numpy as jnp
 
-  from ilvm_jax import eval_lib, inference, train_lib
+  from ilvm_jax import eval_lib, inference, kinematics, train_lib
   from ilvm_jax.data import loader
   from ilvm_jax.eval_detection import gt_record
   from ilvm_jax.model.ilvm import ILVM, build_model
@@ -105,11 +102,9 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
     mean = np.asarray(actor_to_ego(model.apply(variables, x, xy32, yaw32, jnp.asarray(vis[None]),
                                                method=ILVM.forecast), xy32, yaw32))
     mean = mean.astype(np.float64)                                          # (1, N, T, 2)
-    past = np.asarray(a.past_xy_m, np.float64)
-    pv = np.asarray(a.past_valid)
-    vel = np.where((pv[:, -1] & pv[:, -2])[:, None],
-                   (past[:, -1] - past[:, -2]) / float(config.data.sim.step_s), 0.0)
-    cv = xy[None, :, None] + vel[None, :, None] * t[None, None, :, None]
+    vel, _ = kinematics.last_step_velocity(a.past_xy_m, a.past_valid,
+                                           float(config.data.sim.step_s))
+    cv = kinematics.constant_velocity(xy, vel, dt, t.size)[None]
     length, width = np.asarray(a.length_m), np.asarray(a.width_m)
     for kind, traj in (("samples", samples), ("mean", mean), ("cv", cv)):
       for rule in rules:

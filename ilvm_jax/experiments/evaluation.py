@@ -14,13 +14,14 @@ from typing import Callable
 import jax
 import numpy as np
 
-from ilvm_jax import eval_lib, inference
+from ilvm_jax import eval_lib
 from ilvm_jax.experiments.cache import ActorFeatureCache, load_cache
 from ilvm_jax.experiments.e2e import e2e_config, e2e_model_and_params, e2e_sampler
 from ilvm_jax.experiments.heads import (head_inputs, head_path, head_sampler, init_head,
                                         load_head, make_head)
 from ilvm_jax.experiments.records import log, read_json, write_json
 from ilvm_jax.experiments.suites import E2E_RUN, MODES, REFERENCE_ROWS
+from ilvm_jax.geometry import pack_boxes
 
 
 def eval_path(workdir: str, run: str, ext: str = "json") -> str:
@@ -30,9 +31,11 @@ def eval_path(workdir: str, run: str, ext: str = "json") -> str:
 
 
 def mode_inputs(cache: ActorFeatureCache, mode: str, i: int) -> dict:
-  """boxes (D, 5) metric order, tp, matched, num_fp, num_fn of scene i in `mode`."""
+  """boxes (D, 5) float64 packed (`geometry.BOX_COLUMNS`), tp, matched, num_fp, num_fn of
+  scene i in `mode`."""
   b = cache.boxes(mode)
-  boxes = inference.metric_boxes(b.xy_m[i], b.yaw_rad[i], b.length_m[i], b.width_m[i])
+  boxes = np.asarray(pack_boxes(*(np.asarray(a[i], np.float64)
+                                  for a in (b.xy_m, b.yaw_rad, b.length_m, b.width_m))))
   if mode == "detections":
     m = cache.matches
     return dict(boxes=boxes, tp=m.tp[i], matched=m.matched[i], num_fp=int(m.num_fp[i]),
