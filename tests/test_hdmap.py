@@ -1,4 +1,5 @@
-"""HD-map rasteriser (ilvm_jax.data.hdmap) and buildings (ilvm_jax.data.buildings).
+"""HD-map rasteriser (ilvm_jax.data.hdmap, hdmap_net, hdmap_raster) and buildings
+(ilvm_jax.data.buildings).
 
 Networks are generated here with SUMO's netgenerate / netconvert (a 3 x 3 grid with turn
 lanes, traffic lights, sidewalks, crossings and bike lanes; a copy with one bus-only lane; a
@@ -14,7 +15,7 @@ import pytest
 import shapely
 
 from ilvm_jax import geometry
-from ilvm_jax.data import buildings, hdmap
+from ilvm_jax.data import buildings, hdmap, hdmap_net, hdmap_raster
 from ilvm_jax.types import ValidationError
 
 CELL = 0.5
@@ -51,12 +52,12 @@ def nets(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def bus_raster(nets):
-  return hdmap.MapRasterizer(nets["bus"], CELL)
+  return hdmap_raster.MapRasterizer(nets["bus"], CELL)
 
 
 @pytest.fixture(scope="module")
 def grid_raster(nets):
-  return hdmap.MapRasterizer(nets["grid"], CELL)
+  return hdmap_raster.MapRasterizer(nets["grid"], CELL)
 
 
 def _near(r, name, xy, tol=1):
@@ -95,12 +96,12 @@ def test_every_static_channel_non_empty(bus_raster, grid_raster):
 
 
 def test_lane_centres_drivable_and_typed(nets, grid_raster):
-  r, net = grid_raster, hdmap.read_net(nets["grid"])
+  r, net = grid_raster, hdmap_net.read_net(nets["grid"])
   drivable, centre = r.world_channel("drivable"), r.world_channel("centerline")
   n = 0
   for e in net.getEdges(withInternal=True):
     for lane in e.getLanes():
-      if not hdmap.is_vehicle_lane(lane):
+      if not hdmap_net.is_vehicle_lane(lane):
         continue
       line = shapely.LineString(lane.getShape())
       for s in np.arange(0.0, line.length, 1.0):
@@ -126,9 +127,9 @@ def test_lane_centres_drivable_and_typed(nets, grid_raster):
 
 
 def test_intersection_cells_inside_junctions(nets, grid_raster):
-  r, net = grid_raster, hdmap.read_net(nets["grid"])
-  shapes = shapely.union_all([hdmap.junction_polygon(n) for n in net.getNodes()
-                              if hdmap.is_intersection(n)])
+  r, net = grid_raster, hdmap_net.read_net(nets["grid"])
+  shapes = shapely.union_all([hdmap_net.junction_polygon(n) for n in net.getNodes()
+                              if hdmap_net.is_intersection(n)])
   u, v = np.nonzero(r.world_channel("intersection"))
   assert len(u) > 100
   xy = r.origin_xy + (np.stack([u, v], -1) + 0.5) * r.cell_m
@@ -154,8 +155,8 @@ def test_dividers(nets, grid_raster):
   assert _near(r, "divider_might_cross", (3.2, 102.0))
   # Plain grid without turn lanes: crossable far from the intersection, "might" within the
   # last 20 m before it. Edge A1B1 runs east from A1 (x=0) to B1 (x=120) at y=120-ish.
-  p = hdmap.MapRasterizer(nets["plain"], CELL)
-  net = hdmap.read_net(nets["plain"])
+  p = hdmap_raster.MapRasterizer(nets["plain"], CELL)
+  net = hdmap_net.read_net(nets["plain"])
   e = net.getEdge("A1B1")
   lanes = sorted(e.getLanes(), key=lambda l: l.getIndex())
   bound = shapely.LineString(lanes[0].getShape()).offset_curve(lanes[0].getWidth() / 2)
@@ -209,10 +210,10 @@ def test_crop_yaw90_rotates(grid_raster):
 
 
 def test_traffic_light_channels(nets, grid_raster):
-  r, net = grid_raster, hdmap.read_net(nets["grid"])
+  r, net = grid_raster, hdmap_net.read_net(nets["grid"])
   assert len(r.tl_lane_ids) > 4
   lane_a, lane_b = r.tl_lane_ids[0], r.tl_lane_ids[-1]
-  poly_a = hdmap.lane_polygon(net.getLane(lane_a))
+  poly_a = hdmap_net.lane_polygon(net.getLane(lane_a))
   grid = geometry.BevGrid(280.0, 280.0, CELL)  # the whole network
 
   def mid(lid):
@@ -250,20 +251,20 @@ def test_traffic_light_channels(nets, grid_raster):
 
 
 def test_deterministic_and_bad_file(nets, grid_raster, tmp_path):
-  again = hdmap.MapRasterizer(nets["grid"], CELL)
+  again = hdmap_raster.MapRasterizer(nets["grid"], CELL)
   np.testing.assert_array_equal(again.packed_vu, grid_raster.packed_vu)
   np.testing.assert_array_equal(again.tl_index_vu, grid_raster.tl_index_vu)
   with pytest.raises(ValidationError, match="not found"):
-    hdmap.MapRasterizer(str(tmp_path / "missing.net.xml"), CELL)
+    hdmap_raster.MapRasterizer(str(tmp_path / "missing.net.xml"), CELL)
   bad = tmp_path / "bad.net.xml"
   bad.write_text("<net><edge")
   with pytest.raises(ValidationError, match="bad.net.xml"):
-    hdmap.MapRasterizer(str(bad), CELL)
+    hdmap_raster.MapRasterizer(str(bad), CELL)
 
 
 def test_paper_cell_size_and_timing(nets, grid_raster):
   t0 = time.perf_counter()
-  fine = hdmap.MapRasterizer(nets["grid"], 0.2)
+  fine = hdmap_raster.MapRasterizer(nets["grid"], 0.2)
   build_s = time.perf_counter() - t0
   grid = geometry.BevGrid(144.0, 80.0, 0.2)
   out = fine.crop((120.0, 120.0), 0.4, grid)
@@ -280,7 +281,7 @@ def test_paper_cell_size_and_timing(nets, grid_raster):
 
 
 def test_buildings(nets):
-  net = hdmap.read_net(nets["grid"])
+  net = hdmap_net.read_net(nets["grid"])
   b = buildings.buildings_from_net(nets["grid"], np.random.default_rng(0))
   assert b.dtype == np.float32 and b.ndim == 2 and b.shape[1] == 7 and len(b) > 8
   assert np.all(b[:, 5] == 0) and np.all((b[:, 6] >= 4) & (b[:, 6] <= 30))
@@ -288,9 +289,9 @@ def test_buildings(nets):
   corners = geometry.box_corners(b[:, :2].astype(np.float64), b[:, 2].astype(np.float64),
                                  b[:, 3].astype(np.float64), b[:, 4].astype(np.float64))
   boxes = shapely.polygons(corners)
-  lanes = shapely.union_all([hdmap.lane_polygon(l) for e in net.getEdges(withInternal=True)
-                             for l in e.getLanes() if hdmap.is_vehicle_lane(l)])
-  road = shapely.union_all(hdmap.road_geometries(net))
+  lanes = shapely.union_all([hdmap_net.lane_polygon(l) for e in net.getEdges(withInternal=True)
+                             for l in e.getLanes() if hdmap_net.is_vehicle_lane(l)])
+  road = shapely.union_all(hdmap_net.road_geometries(net))
   assert not shapely.intersects(boxes, lanes).any()
   assert shapely.distance(boxes, road).min() >= 3.0 - 1e-3  # the setback
   # Boxes do not overlap each other.

@@ -33,7 +33,9 @@ import shapely
 from ilvm_jax import geometry
 from ilvm_jax.data import hdmap, loader, store
 from ilvm_jax.data import nuscenes as nu
+from ilvm_jax.data import nuscenes_actors, nuscenes_devkit, nuscenes_format, nuscenes_map
 from ilvm_jax.data import nuscenes_writer as nw
+from ilvm_jax.data.nuscenes_map_writer import MapBuilder
 from ilvm_jax.types import CLASS_NAMES, ValidationError
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -57,24 +59,25 @@ def data_config():
 
 def test_turn_divider_and_interpolation_rules():
   arc = [(10 * math.sin(a), 10 * (1 - math.cos(a)), a) for a in np.linspace(0, math.pi / 2, 20)]
-  assert nu.turn_of(arc) == "left"
-  assert nu.turn_of([(x, -y, -a) for x, y, a in arc]) == "right"
-  assert nu.turn_of([(0, 0, 0.1), (5, 0.3, 0.2), (10, 0.5, 0.3)]) == "straight"  # 11 deg
+  assert nuscenes_map.turn_of(arc) == "left"
+  assert nuscenes_map.turn_of([(x, -y, -a) for x, y, a in arc]) == "right"
+  assert nuscenes_map.turn_of([(0, 0, 0.1), (5, 0.3, 0.2), (10, 0.5, 0.3)]) == "straight"  # 11 deg
   # A U-turn across +-pi is a 180 deg left turn, not 0.
   u = [(0, 0, 0.0), (1, 1, math.pi / 2), (0, 2, math.pi - 0.01), (-1, 2, -math.pi + 0.01)]
-  assert nu.signed_turn_rad(u) == pytest.approx(math.pi, abs=0.02)
-  assert nu.divider_channel("DOUBLE_DASHED_WHITE") == "divider_crossable"
+  assert nuscenes_map.signed_turn_rad(u) == pytest.approx(math.pi, abs=0.02)
+  assert nuscenes_map.divider_channel("DOUBLE_DASHED_WHITE") == "divider_crossable"
   for t in ("SINGLE_SOLID_WHITE", "DOUBLE_SOLID_WHITE", "SINGLE_SOLID_YELLOW"):
-    assert nu.divider_channel(t) == "divider_not_crossable"
+    assert nuscenes_map.divider_channel(t) == "divider_not_crossable"
   for t in ("NIL", "SINGLE_ZIGZAG_WHITE"):
-    assert nu.divider_channel(t) == "divider_might_cross"
+    assert nuscenes_map.divider_channel(t) == "divider_might_cross"
   times, xy, yaw = [-1.0, -0.5, 0.0], np.array([[0.0, 0], [1, 0], [2, 0]]), [3.0, -3.0, -3.0]
-  p, a = nu._interp_pose(times, xy, yaw, [True, True, False], -0.75)
+  interp = nuscenes_actors.interp_pose
+  p, a = interp(times, xy, yaw, [True, True, False], -0.75)
   np.testing.assert_allclose(p, [0.5, 0])
   assert abs(geometry.wrap_angle(a - math.pi)) < 1e-6  # 3.0 -> -3.0 through pi, not 0
-  assert nu._interp_pose(times, xy, yaw, [False, True, False], -0.75) is None  # chain gap
-  assert nu._interp_pose(times, xy, yaw, [False, True, False], -1.0) is not None  # on a keyframe
-  assert nu._interp_pose(times, xy, yaw, [True, True, False], -1.2) is None
+  assert interp(times, xy, yaw, [False, True, False], -0.75) is None  # chain gap
+  assert interp(times, xy, yaw, [False, True, False], -1.0) is not None  # on a keyframe
+  assert interp(times, xy, yaw, [True, True, False], -1.2) is None
 
 
 def test_writer_links_chains_and_sweeps(tmp_path):
@@ -92,7 +95,7 @@ def test_writer_links_chains_and_sweeps(tmp_path):
   with pytest.raises(ValueError, match="category"):
     w.add_instance("vehicle.spaceship")
   w.close()
-  t = {n: json.load(open(tmp_path / "v1.0-x" / f"{n}.json")) for n in nw.TABLES}
+  t = {n: json.load(open(tmp_path / "v1.0-x" / f"{n}.json")) for n in nuscenes_format.TABLES}
   sds = {r["token"]: r for r in t["sample_data"]}
   assert [sds[x]["prev"] for x in sd] == ["", sd[0], sd[1], sd[2]]
   assert [sds[x]["sample_token"] for x in sd] == [s0, s1, s1, s1]  # sweeps -> next keyframe
@@ -108,8 +111,8 @@ def test_writer_links_chains_and_sweeps(tmp_path):
 
 def test_missing_devkit_is_one_clear_error(monkeypatch):
   monkeypatch.setitem(sys.modules, "nuscenes.nuscenes", None)  # import raises ImportError
-  with pytest.raises(nu.DevkitMissingError) as err:
-    nu.devkit()
+  with pytest.raises(nuscenes_devkit.DevkitMissingError) as err:
+    nuscenes_devkit.devkit()
   assert err.value.where == "nuscenes-devkit"
   assert 'pip install --no-deps "nuscenes-devkit==1.2.0"' in err.value.what
 
@@ -175,7 +178,7 @@ def _world_to_sensor(points_w, t):
 
 def _handmade_map() -> dict:
   """Layers in the ego frame of keyframe KEY (moved to the world), see test_map_channels."""
-  m = nw.MapBuilder("handmade")
+  m = MapBuilder("handmade")
 
   def poly(g):
     return shapely.Polygon(key_frame_xy(np.asarray(g.exterior.coords)),
@@ -422,8 +425,9 @@ def test_splits(handmade, data_config, tmp_path):
   with pytest.raises(ValidationError, match="split 'mini_train'"):
     nu.convert_dataset(handmade, "v1.0-handmade", str(tmp_path / "s"), data_config,
                        split="mini_train", progress=False)
-  assert nu.official_splits_of("scene-0061") == ["mini_train", "train", "train_detect"]
-  assert nu.official_splits_of("scene-handmade") == []
+  assert nuscenes_devkit.official_splits_of("scene-0061") == ["mini_train", "train",
+                                                             "train_detect"]
+  assert nuscenes_devkit.official_splits_of("scene-handmade") == []
 
 
 def test_bad_input_names_the_path_and_resumes(handmade, data_config, tmp_path):

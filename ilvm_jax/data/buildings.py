@@ -4,7 +4,7 @@ The paper's data are real cities; SUMO networks have no buildings, so we add the
 choice) to give the LiDAR realistic occluders and returns beside the road:
 
 1. the right-of-way (every lane of every kind, crossings, walking areas and junction
-   shapes; `hdmap.road_geometries`) is unioned, closed morphologically by `close_m` (fills
+   shapes; `hdmap_net.road_geometries`) is unioned, closed morphologically by `close_m` (fills
    medians) and grown by `setback_m`;
 2. its complement inside the network's bounding box (grown by `margin_m`) splits into block
    polygons;
@@ -27,7 +27,7 @@ import numpy as np
 import shapely
 from shapely import affinity
 
-from ilvm_jax.data import hdmap
+from ilvm_jax.data import hdmap_net
 from ilvm_jax.types import ValidationError
 
 _MAX_DEPTH = 14
@@ -109,7 +109,7 @@ def buildings_from_net(net, rng, *, setback_m: float = 3.0, margin_m: float = 0.
   """Building boxes filling the blocks between the roads of a SUMO network.
 
   Args:
-    net: .net.xml path or a sumolib Net (read with internal lanes, see hdmap.read_net).
+    net: .net.xml path or a sumolib Net (read with internal lanes, see hdmap_net.read_net).
     rng: np.random.Generator (or an int seed).
     setback_m: clearance between the right-of-way (sidewalks included) and buildings.
     margin_m: how far beyond the network's bounding box blocks extend.
@@ -128,8 +128,8 @@ def buildings_from_net(net, rng, *, setback_m: float = 3.0, margin_m: float = 0.
     raise ValidationError(
         f"fields 'min_side_m' / 'max_side_m': want 0 < min <= max, got {min_side_m}, {max_side_m}")
   rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-  net = hdmap.read_net(net)
-  road = shapely.union_all(hdmap.road_geometries(net))
+  net = hdmap_net.read_net(net)
+  road = shapely.union_all(hdmap_net.road_geometries(net))
   if road.is_empty:
     return np.zeros((0, 7), np.float32)
   # Closing (grow by setback + close, shrink by close) also fills lane-free medians that

@@ -52,48 +52,39 @@ translated to its own tile) and, per scene file, one nuScenes `scene`:
   lists name nuScenes scenes, so they select nothing here);
 * `OUT/ilvm_export.json`: per nuScenes scene, its source scene file and the index of the
   keyframe at t.
+
+Modules: `export_nuscenes_network` re-simulates a network and writes its sweeps (in worker
+processes), `export_nuscenes_map` turns the networks into map records; this module
+tabulates them with `nuscenes_writer`.
 """
 from __future__ import annotations
 
 import json
-import math
 import multiprocessing
 import os
-import shutil
 import sys
-import tempfile
+import time
 
-import numpy as np
+from tqdm import tqdm
 
+from ilvm_jax import cli
+from ilvm_jax.data import generate, loader, store
 from ilvm_jax.data import nuscenes_writer as nw
-from ilvm_jax.types import CLASS_NAMES, ValidationError
+from ilvm_jax.data.export_nuscenes_map import add_map, layout
+from ilvm_jax.data.export_nuscenes_network import SENSOR_YAW_RAD, export_network, scene_name
+from ilvm_jax.data.nuscenes_format import LOCATIONS
+from ilvm_jax.data.nuscenes_map_writer import MapBuilder
+from ilvm_jax.types import ValidationError
 
 CATEGORY_OF_CLASS = {"car": "vehicle.car", "van": "vehicle.car", "truck": "vehicle.truck",
                      "bus": "vehicle.bus.rigid"}
-SENSOR_YAW_RAD = -math.pi / 2
 MOVING_MPS = 0.3
-BASE_TIMESTAMP_US = 1_600_000_000_000_000   # 2020-09-13; network j starts 10^4 s * j later
-NETWORK_TIME_STRIDE_US = 10_000 * 1_000_000
-TILE_MARGIN_M = 50.0
-LANE_TYPE_OF_KIND = {"vehicle": "CAR", "bus": "BUS", "bike": "BIKE"}
-SEGMENT_TYPE = {"divider_crossable": "DOUBLE_DASHED_WHITE",
-                "divider_not_crossable": "SINGLE_SOLID_WHITE",
-                "divider_might_cross": "NIL"}
 EXPORT_INFO = "ilvm_export.json"
-
-
-def scene_name(net_index: int, scene_index: int) -> str:
-  return f"sumo-net{net_index:04d}-s{scene_index:03d}"
-
-
-def timestamp_us(net_index: int, time_s: float) -> int:
-  return BASE_TIMESTAMP_US + net_index * NETWORK_TIME_STRIDE_US + int(round(time_s * 1e6))
 
 
 def data_config_from_manifest(sumo_dir: str):
   """(config.data of the generator as recorded in SUMO_DIR/manifest.json, manifest)."""
   from configs import default
-  from ilvm_jax.data import generate
   path = os.path.join(sumo_dir, generate.MANIFEST)
   if not os.path.isfile(path):
     raise ValidationError(f"{path}: field 'manifest': missing; the exporter re-simulates the "
@@ -113,283 +104,13 @@ def data_config_from_manifest(sumo_dir: str):
   return d, manifest
 
 
-# ------------------------------------------------------------------------------ map
-
-
-def _lane_kind(lane) -> str:
-  from ilvm_jax.data import hdmap
-  if hdmap.is_bus_lane(lane):
-    return "bus"
-  if hdmap.is_vehicle_lane(lane):
-    return "vehicle"
-  if hdmap.is_bike_lane(lane):
-    return "bike"
-  return "ped"
-
-
-def _ordered_union(items):
-  """Geometry of [(polygon, fill)] drawn in order (fill 0 erases)."""
-  import shapely
-  acc, run, fill = None, [], None
-  for p, f in list(items) + [(None, None)]:
-    if f != fill and run:
-      g = shapely.union_all(run)
-      acc = (g if acc is None else acc.union(g)) if fill else (
-          acc.difference(g) if acc is not None else None)
-      run = []
-    fill = f
-    if p is not None:
-      run.append(p)
-  return acc
-
-
-def map_primitives(net_file: str) -> list[tuple]:
-  """The nuScenes map records of one SUMO network, in network coordinates (see the module
-  docstring): a list of tuples (kind, ...)."""
-  import shapely
-  from ilvm_jax.data import hdmap
-  net = hdmap.read_net(net_file)
-  polys, lines, _ = hdmap.collect_primitives(net, net_file)
-  out = []
-  drivable = _ordered_union(polys[hdmap.CH["drivable"]])
-  if drivable is not None and not drivable.is_empty:
-    out.append(("drivable_area", drivable))
-  for n in net.getNodes():
-    p = hdmap.junction_polygon(n)
-    if p is not None:
-      out.append(("road_segment", p, bool(hdmap.is_intersection(n))))
-  for e in net.getEdges(withInternal=True):
-    fn = e.getFunction()
-    lane_polys = [(l, hdmap.lane_polygon(l)) for l in e.getLanes()]
-    lane_polys = [(l, p) for l, p in lane_polys if p is not None]
-    if fn == "walkingarea":
-      out += [("walkway", p) for _, p in lane_polys]
-    elif fn == "crossing":
-      out += [("ped_crossing", p) for _, p in lane_polys]
-    elif fn == "":
-      if lane_polys:
-        out.append(("road_segment", shapely.union_all([p for _, p in lane_polys]), False))
-      for l, p in lane_polys:
-        kind = _lane_kind(l)
-        if kind == "ped":
-          out.append(("walkway", p))
-        else:
-          out.append(("lane", l.getID(), p, np.asarray(l.getShape())[:, :2],
-                      LANE_TYPE_OF_KIND[kind]))
-  for e in net.getEdges(withInternal=False):
-    if e.getFunction() != "":
-      continue
-    for l in e.getLanes():
-      if _lane_kind(l) == "ped":
-        continue
-      for c in l.getOutgoing():
-        to = c.getToLane()
-        if to.getEdge().getFunction() != "" or _lane_kind(to) == "ped":
-          continue
-        chain, via = [], c.getViaLaneID()
-        while via and len(chain) < 16:
-          lane = net.getLane(via)
-          chain.append(lane)
-          nxt = [k.getViaLaneID() for k in lane.getOutgoing()]
-          via = nxt[0] if nxt else ""
-        if not chain:
-          out.append(("connect", l.getID(), to.getID()))
-          continue
-        parts = [hdmap.lane_polygon(v) for v in chain]
-        parts = [p for p in parts if p is not None]
-        shape = np.concatenate([np.asarray(v.getShape())[:, :2] for v in chain])
-        keep = np.r_[True, np.any(np.abs(np.diff(shape, axis=0)) > 1e-6, axis=1)]
-        shape = shape[keep]
-        if not parts or len(shape) < 2:
-          out.append(("connect", l.getID(), to.getID()))
-          continue
-        cid = chain[0].getID()
-        out.append(("lane_connector", cid, shapely.union_all(parts), shape))
-        out.append(("connect", l.getID(), cid))
-        out.append(("connect", cid, to.getID()))
-  for name, seg in SEGMENT_TYPE.items():
-    out += [("lane_divider", g, seg) for g in lines[hdmap.CH[name]] if g.length > 0]
-  return out
-
-
-def _primitive_bounds(prims) -> tuple[float, float, float, float]:
-  import shapely
-  geoms = [p[1] if p[0] in ("drivable_area", "road_segment", "walkway", "ped_crossing",
-                            "lane_divider") else p[2] for p in prims if p[0] != "connect"]
-  b = shapely.bounds(np.asarray(geoms, dtype=object))
-  return float(b[:, 0].min()), float(b[:, 1].min()), float(b[:, 2].max()), float(b[:, 3].max())
-
-
-def add_map(builder: nw.MapBuilder, prims, offset) -> None:
-  """Adds one network's primitives, translated by `offset`, to a MapBuilder."""
-  import shapely.affinity
-  dx, dy = float(offset[0]), float(offset[1])
-
-  def tr(g):
-    return shapely.affinity.translate(g, dx, dy)
-
-  ids = {}
-  for p in prims:
-    kind = p[0]
-    if kind == "drivable_area":
-      builder.add_drivable_area(tr(p[1]))
-    elif kind == "road_segment":
-      builder.add_road_segment(tr(p[1]), p[2])
-    elif kind == "walkway":
-      builder.add_walkway(tr(p[1]))
-    elif kind == "ped_crossing":
-      builder.add_ped_crossing(tr(p[1]))
-    elif kind == "lane":
-      ids[p[1]] = builder.add_lane(tr(p[2]), p[3] + (dx, dy), lane_type=p[4])
-    elif kind == "lane_connector":
-      ids[p[1]] = builder.add_lane_connector(tr(p[2]), p[3] + (dx, dy))
-    elif kind == "lane_divider":
-      builder.add_lane_divider(tr(p[1]), p[2])
-  for p in prims:
-    if p[0] == "connect" and ids.get(p[1]) and ids.get(p[2]):
-      builder.connect(ids[p[1]], ids[p[2]])
-
-
-# ------------------------------------------------------------------------------ scenes
-
-
-def _ring_index(points_sensor, elevations_rad) -> np.ndarray:
-  """Beam index of each return from its elevation in the sensor frame."""
-  p = np.asarray(points_sensor, np.float64)
-  elev = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
-  return np.abs(elev[:, None] - np.asarray(elevations_rad)[None]).argmin(1)
-
-
-def _export_network(task) -> dict:
-  """Re-simulates one network and writes its sweeps; returns the records to tabulate.
-
-  Runs in a worker process (libsumo: one simulation per process)."""
-  out_dir, net_index, scene_list, d = task
-  from ilvm_jax import geometry
-  from ilvm_jax.data import buildings, generate, lidar, scenes
-  from ilvm_jax.data.sumo import simulate
-
-  seed = generate.network_seed(d.generate_seed, net_index)
-  family = generate.network_family(d.network, net_index)
-  per = int(d.scenes_per_network)
-  num_for_net = min(per, int(d.num_scenes) - net_index * per)
-  grid = geometry.BevGrid(d.length_m, d.width_m, d.cell_m)
-  params = lidar.lidar_params(d.lidar)
-  elevations = params.elevations_rad
-  h = float(params.sensor_height_m)
-  cs_rot = np.array([[math.cos(SENSOR_YAW_RAD), -math.sin(SENSOR_YAW_RAD)],
-                     [math.sin(SENSOR_YAW_RAD), math.cos(SENSOR_YAW_RAD)]])
-  work = tempfile.mkdtemp(prefix=f"ilvm_export_net{net_index:04d}_")
-  try:
-    net_file, tracks = simulate.simulate_network(family, seed, work, d.sim)
-    rng = np.random.default_rng([seed, 1])
-    building_boxes = buildings.buildings_from_net(net_file, np.random.default_rng([seed, 2]))
-    windows = scenes.candidate_windows(tracks, d, rng, max_windows=num_for_net)
-    prims = map_primitives(net_file)
-    xy, yaw = np.asarray(tracks.xy_m, np.float64), np.asarray(tracks.yaw_rad, np.float64)
-    present = np.asarray(tracks.present)
-    spw = scenes.steps_per_waypoint(d)
-    num_sweeps = int(d.lidar.num_sweeps)
-    out_scenes = []
-    for scene_index, path, meta in scene_list:
-      if scene_index >= len(windows):
-        raise ValidationError(f"{path}: field 'meta.scene_index': re-simulating network "
-                              f"{net_index} gives only {len(windows)} windows")
-      w = windows[scene_index]
-      k, e = w.t_index, w.ego
-      if str(tracks.vehicle_ids[e]) != meta["ego_id"] or \
-          abs(float(tracks.time_s[k]) - float(meta["time_s"])) > 1e-6:
-        raise ValidationError(
-            f"{path}: field 'meta.ego_id' / 'meta.time_s': re-simulation gives ego "
-            f"{tracks.vehicle_ids[e]!r} at {tracks.time_s[k]:.1f} s, the file says "
-            f"{meta['ego_id']!r} at {meta['time_s']} s (was the dataset made by other code?)")
-      first = k
-      for back in (2 * spw, spw):
-        if k - back >= 0 and present[k - back:k + 1, e].all():
-          first = k - back
-          break
-      last = k + spw * int(d.num_future)
-      key_steps = list(range(first, last + 1, spw))
-      name = scene_name(net_index, scene_index)
-      gen_steps = list(range(k - num_sweeps + 1, k + 1))
-      other_steps = [s for s in range(first, last + 1) if s not in gen_steps]
-
-      def cast(steps, stream):
-        poses = np.stack([[xy[s, e, 0], xy[s, e, 1], yaw[s, e]] for s in steps])
-        boxes = [np.concatenate([scenes.vehicle_boxes(tracks, s, exclude=e), building_boxes])
-                 for s in steps]
-        return dict(zip(steps, lidar.simulate_sweeps_hits(poses, boxes, d.lidar, stream)))
-
-      hits = cast(gen_steps, np.random.default_rng([seed, 3, scene_index]))
-      hits.update(cast(other_steps, np.random.default_rng([seed, 4, scene_index])))
-      sweeps = []
-      key_counts = {}
-      for s in range(first, last + 1):
-        pts, box_index = hits[s]
-        p = np.asarray(pts, np.float64)
-        ego_p = np.concatenate([geometry.to_frame(p[:, :2], xy[s, e], yaw[s, e]), p[:, 2:]], 1)
-        sensor = ego_p - np.array([0.0, 0.0, h])
-        sensor[:, :2] = sensor[:, :2] @ cs_rot  # R^T v for each row v
-        ring = _ring_index(sensor, elevations)
-        ts = timestamp_us(net_index, float(tracks.time_s[s]))
-        is_key = s in key_steps
-        rel = nw.lidar_filename(f"{name}__{ts}", is_key)
-        nw.write_points(os.path.join(out_dir, rel),
-                        np.concatenate([sensor, np.zeros((len(sensor), 1)), ring[:, None]], 1))
-        sweeps.append(dict(step=s, timestamp=ts, pose=(float(xy[s, e, 0]), float(xy[s, e, 1]),
-                                                       float(yaw[s, e])), is_key=is_key))
-        if is_key:
-          cols = scenes.vehicle_columns(tracks, s, exclude=e)
-          n = np.bincount(np.asarray(box_index)[np.asarray(box_index) >= 0],
-                          minlength=len(cols) + len(building_boxes))[:len(cols)]
-          key_counts[s] = dict(zip(cols.tolist(), n.tolist()))
-      labelled = set()
-      for s in key_steps:
-        cols = np.flatnonzero(present[s])
-        cols = cols[cols != e]
-        inside = grid.contains(geometry.to_frame(xy[s, cols], xy[s, e], yaw[s, e]))
-        labelled.update(cols[inside].tolist())
-      annotations = {}
-      for v in sorted(labelled):
-        annotations[v] = [
-            dict(key=m, x=float(xy[s, v, 0]), y=float(xy[s, v, 1]), yaw=float(yaw[s, v]),
-                 speed=float(tracks.speed_mps[s, v]), num_lidar_pts=int(key_counts[s].get(v, 0)))
-            for m, s in enumerate(key_steps) if present[s, v]]
-      out_scenes.append(dict(
-          name=name, source=os.path.basename(path), scene_index=int(scene_index),
-          keyframe_at_t=key_steps.index(k), key_steps=key_steps, sweeps=sweeps,
-          ego_id=str(tracks.vehicle_ids[e]), time_s=float(tracks.time_s[k]),
-          classes={v: CLASS_NAMES[int(tracks.class_id[v])] for v in labelled},
-          sizes={v: (float(tracks.width_m[v]), float(tracks.length_m[v]),
-                     float(tracks.height_m[v])) for v in labelled},
-          annotations=annotations))
-    return dict(net_index=int(net_index), family=family, prims=prims,
-                bounds=_primitive_bounds(prims), scenes=out_scenes, sensor_height_m=h)
-  finally:
-    shutil.rmtree(work, ignore_errors=True)
-
-
-def _layout(bounds: dict) -> dict:
-  """Tile offsets {net index: (dx, dy)} placing the networks on a square-ish grid of
-  equal tiles, all coordinates positive."""
-  nets = sorted(bounds)
-  size = max(max(b[2] - b[0], b[3] - b[1]) for b in bounds.values()) + 2 * TILE_MARGIN_M
-  cols = max(1, int(math.ceil(math.sqrt(len(nets)))))
-  out = {}
-  for i, j in enumerate(nets):
-    b = bounds[j]
-    out[j] = ((i % cols) * size + TILE_MARGIN_M - b[0], (i // cols) * size + TILE_MARGIN_M - b[1])
-  return out
-
-
 def export_dataset(sumo_dir: str, out_dir: str, *, version: str = "v1.0-sumo",
                    location: str = "boston-seaport", workers: int = 1,
                    val_fraction: float = 0.1, test_fraction: float = 0.1,
                    progress: bool = True) -> dict:
   """Writes SUMO_DIR's scenes as a nuScenes dataroot OUT. Returns a summary dict."""
-  from ilvm_jax.data import loader, store
-  if location not in nw.LOCATIONS:
-    raise ValidationError(f"field 'location': {location!r}; NuScenesMap accepts {nw.LOCATIONS}")
+  if location not in LOCATIONS:
+    raise ValidationError(f"field 'location': {location!r}; NuScenesMap accepts {LOCATIONS}")
   d, _ = data_config_from_manifest(sumo_dir)
   paths = loader.list_scenes(sumo_dir)
   by_net: dict[int, list] = {}
@@ -398,26 +119,25 @@ def export_dataset(sumo_dir: str, out_dir: str, *, version: str = "v1.0-sumo",
     by_net.setdefault(int(meta["network_id"]), []).append((int(meta["scene_index"]), p, meta))
   os.makedirs(out_dir, exist_ok=True)
   tasks = [(out_dir, j, sorted(v), d) for j, v in sorted(by_net.items())]
-  from tqdm import tqdm
   bar = tqdm(total=len(tasks), desc="networks", unit="net", disable=not progress,
              file=sys.stderr)
   results = []
   if workers <= 1 or len(tasks) <= 1:
     for t in tasks:
-      results.append(_export_network(t))
+      results.append(export_network(t))
       bar.update(1)
   else:
     ctx = multiprocessing.get_context("spawn")
     with ctx.Pool(int(workers), maxtasksperchild=1) as pool:
-      for r in pool.imap_unordered(_export_network, tasks):
+      for r in pool.imap_unordered(export_network, tasks):
         results.append(r)
         bar.update(1)
   bar.close()
   results.sort(key=lambda r: r["net_index"])
 
-  offsets = _layout({r["net_index"]: r["bounds"] for r in results})
+  offsets = layout({r["net_index"]: r["bounds"] for r in results})
   writer = nw.NuScenesWriter(out_dir, version, token_prefix="ilvm-sumo")
-  builder = nw.MapBuilder("ilvm-sumo-map")
+  builder = MapBuilder("ilvm-sumo-map")
   info = {"version": version, "location": location, "source": os.path.abspath(sumo_dir),
           "scenes": {}, "offsets": {}}
   for r in results:
@@ -468,12 +188,11 @@ def export_dataset(sumo_dir: str, out_dir: str, *, version: str = "v1.0-sumo",
 
 
 def main(argv=None) -> int:
-  from ilvm_jax import cli
   p = cli.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("sumo_dir")
   p.add_argument("out_dir")
   p.add_argument("--version", default="v1.0-sumo")
-  p.add_argument("--location", default="boston-seaport", choices=nw.LOCATIONS)
+  p.add_argument("--location", default="boston-seaport", choices=LOCATIONS)
   p.add_argument("--workers", type=int, default=1)
   p.add_argument("--val_fraction", type=float, default=0.1)
   p.add_argument("--test_fraction", type=float, default=0.1)
@@ -481,7 +200,6 @@ def main(argv=None) -> int:
 
 
 def _main(args) -> int:
-  import time
   start = time.time()
   summary = export_dataset(args.sumo_dir, args.out_dir, version=args.version,
                            location=args.location, workers=args.workers,

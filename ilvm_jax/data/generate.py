@@ -114,7 +114,7 @@ def generate_network_scenes(task) -> int:
   out_dir, net_index, num_for_net, data_config = task
   # Imported here: workers are spawned, and the parent need not load SUMO.
   from ilvm_jax import geometry, types
-  from ilvm_jax.data import buildings, hdmap, lidar, scenes, store
+  from ilvm_jax.data import buildings, hdmap, hdmap_raster, lidar, scenes, store
   from ilvm_jax.data.sumo import simulate, variation
 
   done_marker = os.path.join(out_dir, f"net{net_index:04d}.done")
@@ -149,7 +149,7 @@ def generate_network_scenes(task) -> int:
     building_boxes = buildings.buildings_from_net(
         net_file, np.random.default_rng([seed, 2]),
         **({} if params is None else variation.building_options(params)))
-    rasterizer = hdmap.MapRasterizer(net_file, data_config.cell_m)
+    rasterizer = hdmap_raster.MapRasterizer(net_file, data_config.cell_m)
     # Oversample windows so that dropping degenerate ones still leaves enough.
     windows = scenes.candidate_windows(
         tracks, data_config, rng, max_windows=num_for_net,

@@ -22,333 +22,29 @@ added (per instance, per scene, per scene and channel); a non-keyframe sample_da
 to the keyframe that follows it (the last keyframe of its scene if none follows). Tokens
 are 32 hex digits derived from a prefix and a counter, so the same calls give the same
 files.
+
+The map expansion is built by `nuscenes_map_writer.MapBuilder`, the semantic prior by
+`nuscenes_prior`, the shared constants and tokens are in `nuscenes_format`.
 """
 from __future__ import annotations
 
 import collections
-import hashlib
 import json
 import math
 import os
-import struct
-import zlib
 
 import numpy as np
 
-LIDAR_CHANNEL = "LIDAR_TOP"
-# NuScenesMap accepts only these map names (nuscenes.map_expansion.map_api.locations).
-LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown",
-             "boston-seaport")
-MAP_VERSION = "1.3"
-MAP_RESOLUTION_M = 0.1   # the semantic-prior PNG's scale (NuScenes(map_resolution=0.1))
-
-# The 23 object categories of nuScenes v1.0 (descriptions are ours, abridged).
-CATEGORIES = (
-    ("animal", "All animals."),
-    ("human.pedestrian.adult", "Adult pedestrian."),
-    ("human.pedestrian.child", "Child pedestrian."),
-    ("human.pedestrian.construction_worker", "Construction worker."),
-    ("human.pedestrian.personal_mobility", "Person on a personal mobility device."),
-    ("human.pedestrian.police_officer", "Police officer."),
-    ("human.pedestrian.stroller", "Stroller."),
-    ("human.pedestrian.wheelchair", "Wheelchair."),
-    ("movable_object.barrier", "Temporary road barrier."),
-    ("movable_object.debris", "Debris or movable object on the road."),
-    ("movable_object.pushable_pullable", "Object pushed or pulled by a pedestrian."),
-    ("movable_object.trafficcone", "Traffic cone."),
-    ("static_object.bicycle_rack", "Bicycle rack."),
-    ("vehicle.bicycle", "Bicycle."),
-    ("vehicle.bus.bendy", "Articulated bus."),
-    ("vehicle.bus.rigid", "Rigid bus."),
-    ("vehicle.car", "Vehicle for personal use: sedans, hatchbacks, wagons, vans, SUVs."),
-    ("vehicle.construction", "Construction vehicle."),
-    ("vehicle.emergency.ambulance", "Ambulance."),
-    ("vehicle.emergency.police", "Police vehicle."),
-    ("vehicle.motorcycle", "Motorcycle or scooter."),
-    ("vehicle.trailer", "Trailer pulled by a vehicle."),
-    ("vehicle.truck", "Vehicle for moving cargo: pickups, lorries, vans for goods."),
-)
-ATTRIBUTES = (
-    ("vehicle.moving", "Vehicle is moving."),
-    ("vehicle.stopped", "Vehicle with a driver, not moving (e.g. waiting at a light)."),
-    ("vehicle.parked", "Vehicle without a driver, not moving."),
-    ("cycle.with_rider", "Bicycle or motorcycle with a rider."),
-    ("cycle.without_rider", "Bicycle or motorcycle without a rider."),
-    ("pedestrian.sitting_lying_down", "Pedestrian sitting or lying down."),
-    ("pedestrian.standing", "Pedestrian standing."),
-    ("pedestrian.moving", "Pedestrian moving."),
-)
-VISIBILITY = (("1", "v0-40", "0-40% of the object visible in the camera images."),
-              ("2", "v40-60", "40-60% visible."), ("3", "v60-80", "60-80% visible."),
-              ("4", "v80-100", "80-100% visible."))
-TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor",
-          "ego_pose", "log", "scene", "sample", "sample_data", "sample_annotation", "map")
-MAP_POLYGON_LAYERS = ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing",
-                      "walkway", "stop_line", "carpark_area", "lane_connector")
-MAP_LINE_LAYERS = ("road_divider", "lane_divider", "traffic_light")
+from ilvm_jax.data.nuscenes_format import (ATTRIBUTES, CATEGORIES, LIDAR_CHANNEL, LOCATIONS,
+                                           TABLES, VISIBILITY, Tokens)
+from ilvm_jax.data.nuscenes_map_writer import MapBuilder
+from ilvm_jax.data.nuscenes_prior import semantic_prior_png
 
 
 def quaternion_from_yaw(yaw_rad: float) -> list[float]:
   """[w, x, y, z] of a rotation by `yaw_rad` about +z."""
   h = 0.5 * float(yaw_rad)
   return [math.cos(h), 0.0, 0.0, math.sin(h)]
-
-
-def _token(prefix: str, kind: str, n: int) -> str:
-  return hashlib.md5(f"{prefix}/{kind}/{n}".encode()).hexdigest()
-
-
-class _Tokens:
-  def __init__(self, prefix: str):
-    self.prefix = prefix
-    self.count = collections.Counter()
-
-  def __call__(self, kind: str) -> str:
-    self.count[kind] += 1
-    return _token(self.prefix, kind, self.count[kind])
-
-
-# ------------------------------------------------------------------------------ map
-
-
-def arcline_path(xy) -> list[dict]:
-  """A polyline (K, 2) as a list of straight arcline paths (one per segment), the
-  `arcline_path_3` representation the devkit discretises (`discretize_lane`).
-
-  A straight segment is shape 'LSL' with segment lengths [0, L, 0] (the curved parts have
-  zero length, so the radius, which must be positive, is irrelevant)."""
-  p = np.asarray(xy, np.float64).reshape(-1, 2)
-  out = []
-  for a, b in zip(p[:-1], p[1:]):
-    d = b - a
-    length = float(np.hypot(d[0], d[1]))
-    if length < 1e-6:
-      continue
-    yaw = float(math.atan2(d[1], d[0]))
-    out.append({"start_pose": [float(a[0]), float(a[1]), yaw],
-                "end_pose": [float(b[0]), float(b[1]), yaw],
-                "shape": "LSL", "radius": 1000.0, "segment_length": [0.0, length, 0.0]})
-  return out
-
-
-def _polygon_parts(geom) -> list:
-  if geom is None or geom.is_empty:
-    return []
-  if geom.geom_type == "Polygon":
-    return [geom]
-  if hasattr(geom, "geoms"):
-    return [p for g in geom.geoms for p in _polygon_parts(g)]
-  return []
-
-
-class MapBuilder:
-  """Builds a nuScenes map-expansion JSON (version 1.3) from shapely geometry.
-
-  Every polygon layer record points to a `polygon` record (exterior and hole node tokens),
-  every line layer record to a `line`; `drivable_area` records hold a list of polygons.
-  Lanes and lane connectors get an `arcline_path_3` entry (from their centre polyline)
-  and a `connectivity` entry ({incoming, outgoing} lane / connector tokens).
-  """
-
-  def __init__(self, token_prefix: str = "map"):
-    self._tok = _Tokens(token_prefix)
-    self.layers = {name: [] for name in ("polygon", "line", "node") + MAP_POLYGON_LAYERS
-                   + MAP_LINE_LAYERS}
-    self.arcline_path_3: dict[str, list] = {}
-    self.connectivity: dict[str, dict] = {}
-    self._bounds = [math.inf, math.inf, -math.inf, -math.inf]
-
-  # ------------------------------------------------------------------ geometry records
-  def _node(self, x, y) -> str:
-    t = self._tok("node")
-    self.layers["node"].append({"token": t, "x": float(x), "y": float(y)})
-    b = self._bounds
-    b[0], b[1], b[2], b[3] = min(b[0], x), min(b[1], y), max(b[2], x), max(b[3], y)
-    return t
-
-  def _ring(self, coords) -> list[str]:
-    c = np.asarray(coords, np.float64)[:, :2]
-    if len(c) > 1 and np.allclose(c[0], c[-1]):
-      c = c[:-1]
-    return [self._node(x, y) for x, y in c]
-
-  def polygon(self, poly) -> str:
-    """A `polygon` record of one shapely Polygon; returns its token."""
-    t = self._tok("polygon")
-    self.layers["polygon"].append({
-        "token": t, "exterior_node_tokens": self._ring(poly.exterior.coords),
-        "holes": [{"node_tokens": self._ring(r.coords)} for r in poly.interiors]})
-    return t
-
-  def line(self, line) -> tuple[str, list[str]]:
-    """A `line` record of a LineString (or (K, 2) array): (token, node tokens)."""
-    coords = np.asarray(getattr(line, "coords", line), np.float64)[:, :2]
-    nodes = [self._node(x, y) for x, y in coords]
-    t = self._tok("line")
-    self.layers["line"].append({"token": t, "node_tokens": nodes})
-    return t, nodes
-
-  # ------------------------------------------------------------------ semantic layers
-  def add_drivable_area(self, geom) -> str | None:
-    parts = _polygon_parts(geom)
-    if not parts:
-      return None
-    t = self._tok("drivable_area")
-    self.layers["drivable_area"].append(
-        {"token": t, "polygon_tokens": [self.polygon(p) for p in parts]})
-    return t
-
-  def _polygon_records(self, layer, geom, **fields) -> list[str]:
-    out = []
-    for p in _polygon_parts(geom):
-      t = self._tok(layer)
-      self.layers[layer].append({"token": t, "polygon_token": self.polygon(p), **fields})
-      out.append(t)
-    return out
-
-  def add_road_segment(self, geom, is_intersection: bool) -> list[str]:
-    return self._polygon_records("road_segment", geom, is_intersection=bool(is_intersection),
-                                 drivable_area_token="")
-
-  def add_ped_crossing(self, geom) -> list[str]:
-    return self._polygon_records("ped_crossing", geom, road_segment_token="")
-
-  def add_walkway(self, geom) -> list[str]:
-    return self._polygon_records("walkway", geom)
-
-  def _lane_like(self, layer, geom, centerline, **fields) -> str | None:
-    parts = _polygon_parts(geom)
-    if not parts:
-      return None
-    poly = max(parts, key=lambda p: p.area)  # a lane record has one polygon
-    t = self._tok(layer)
-    self.layers[layer].append({"token": t, "polygon_token": self.polygon(poly), **fields})
-    self.arcline_path_3[t] = arcline_path(centerline)
-    self.connectivity[t] = {"incoming": [], "outgoing": []}
-    return t
-
-  def add_lane(self, geom, centerline, lane_type: str = "CAR") -> str | None:
-    """A `lane` (polygon, lane_type, empty edge / divider references) with its arcline."""
-    return self._lane_like("lane", geom, centerline, lane_type=str(lane_type),
-                           from_edge_line_token="", to_edge_line_token="",
-                           left_lane_divider_segments=[], right_lane_divider_segments=[])
-
-  def add_lane_connector(self, geom, centerline) -> str | None:
-    return self._lane_like("lane_connector", geom, centerline)
-
-  def connect(self, from_token: str, to_token: str) -> None:
-    """from -> to in `connectivity` (outgoing of from, incoming of to)."""
-    if from_token not in self.connectivity or to_token not in self.connectivity:
-      raise KeyError(f"connect: unknown lane token {from_token!r} or {to_token!r}")
-    if to_token not in self.connectivity[from_token]["outgoing"]:
-      self.connectivity[from_token]["outgoing"].append(to_token)
-    if from_token not in self.connectivity[to_token]["incoming"]:
-      self.connectivity[to_token]["incoming"].append(from_token)
-
-  def add_lane_divider(self, line, segment_type: str) -> str:
-    """A `lane_divider` whose every segment has `segment_type` (nuScenes values: NIL,
-    DOUBLE_DASHED_WHITE, SINGLE_SOLID_WHITE, SINGLE_SOLID_YELLOW, SINGLE_ZIGZAG_WHITE,
-    DOUBLE_SOLID_WHITE)."""
-    lt, nodes = self.line(line)
-    t = self._tok("lane_divider")
-    self.layers["lane_divider"].append({
-        "token": t, "line_token": lt,
-        "lane_divider_segments": [{"node_token": n, "segment_type": str(segment_type)}
-                                  for n in nodes]})
-    return t
-
-  def add_road_divider(self, line) -> str:
-    lt, _ = self.line(line)
-    t = self._tok("road_divider")
-    self.layers["road_divider"].append({"token": t, "line_token": lt, "road_segment_token": ""})
-    return t
-
-  def canvas_edge(self, margin_m: float = 10.0) -> list[float]:
-    """[width, height] of the map canvas: from the origin to the largest coordinate."""
-    if not math.isfinite(self._bounds[2]):
-      return [margin_m, margin_m]
-    return [float(self._bounds[2] + margin_m), float(self._bounds[3] + margin_m)]
-
-  def min_coordinate(self) -> tuple[float, float]:
-    return (self._bounds[0], self._bounds[1])
-
-  def to_json(self, canvas_edge=None) -> dict:
-    out = {"version": MAP_VERSION,
-           "canvas_edge": list(canvas_edge) if canvas_edge is not None else self.canvas_edge()}
-    out.update({k: v for k, v in self.layers.items()})
-    out["arcline_path_3"] = self.arcline_path_3
-    out["connectivity"] = self.connectivity
-    return out
-
-
-def _png_chunk(kind: bytes, data: bytes) -> bytes:
-  return (struct.pack(">I", len(data)) + kind + data
-          + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
-
-
-def semantic_prior_png(map_json: dict, path: str, resolution_m: float = MAP_RESOLUTION_M,
-                       band_rows: int = 2048):
-  """The `map` table's PNG: drivable_area and walkway polygons (255) on 0, at
-  `resolution_m` per pixel, row 0 at the top of the canvas (nuScenes' MapMask convention:
-  pixel (px, py) = (x / res, height - y / res)). Written in bands of rows (a city-sized
-  canvas at 10 px/m does not fit in memory at once)."""
-  from PIL import Image, ImageDraw
-  w_m, h_m = map_json["canvas_edge"]
-  w, h = max(1, int(math.ceil(w_m / resolution_m))), max(1, int(math.ceil(h_m / resolution_m)))
-  nodes = {n["token"]: (n["x"], n["y"]) for n in map_json["node"]}
-  polys = {p["token"]: p for p in map_json["polygon"]}
-
-  def px(tokens):
-    a = np.asarray([nodes[t] for t in tokens], np.float64).reshape(-1, 2)
-    return np.stack([a[:, 0] / resolution_m, h - a[:, 1] / resolution_m], -1)
-
-  shapes = []  # (row min, row max, exterior px, [hole px])
-  tokens = [t for rec in map_json["drivable_area"] for t in rec["polygon_tokens"]]
-  tokens += [rec["polygon_token"] for rec in map_json["walkway"]]
-  for t in tokens:
-    p = polys[t]
-    if len(p["exterior_node_tokens"]) < 3:
-      continue
-    ext = px(p["exterior_node_tokens"])
-    holes = [px(hh["node_tokens"]) for hh in p["holes"] if len(hh["node_tokens"]) >= 3]
-    shapes.append((ext[:, 1].min(), ext[:, 1].max(), ext, holes))
-  os.makedirs(os.path.dirname(path), exist_ok=True)
-  comp = zlib.compressobj(level=1)
-  tmp = path + ".tmp"
-  with open(tmp, "wb") as f:
-    f.write(b"\x89PNG\r\n\x1a\n")
-    f.write(_png_chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)))
-    for r0 in range(0, h, band_rows):
-      r1 = min(h, r0 + band_rows)
-      band = Image.new("L", (w, r1 - r0), 0)
-      draw = ImageDraw.Draw(band)
-      extra = []
-      for lo, hi, ext, holes in shapes:
-        if hi < r0 - 1 or lo > r1 + 1:
-          continue
-        shift = np.array([0.0, r0])
-        if not holes:
-          draw.polygon([tuple(q) for q in ext - shift], fill=255)
-          continue
-        sub = Image.new("L", (w, r1 - r0), 0)
-        sd = ImageDraw.Draw(sub)
-        sd.polygon([tuple(q) for q in ext - shift], fill=255)
-        for hole in holes:
-          sd.polygon([tuple(q) for q in hole - shift], fill=0)
-        extra.append(np.asarray(sub))
-      a = np.asarray(band)
-      for e in extra:
-        a = np.maximum(a, e)
-      rows = np.concatenate([np.zeros((len(a), 1), np.uint8), a], 1)  # filter byte 0
-      data = comp.compress(rows.tobytes())
-      if data:
-        f.write(_png_chunk(b"IDAT", data))
-    f.write(_png_chunk(b"IDAT", comp.flush()))
-    f.write(_png_chunk(b"IEND", b""))
-  os.replace(tmp, path)
-
-
-# ------------------------------------------------------------------------------ tables
 
 
 def lidar_filename(stem: str, key_frame: bool) -> str:
@@ -379,7 +75,7 @@ class NuScenesWriter:
   def __init__(self, dataroot: str, version: str, token_prefix: str = "ilvm"):
     self.dataroot = os.fspath(dataroot)
     self.version = version
-    self._tok = _Tokens(token_prefix)
+    self._tok = Tokens(token_prefix)
     self.t = {name: [] for name in TABLES}
     for name, desc in CATEGORIES:
       self.t["category"].append({"token": self._tok("category"), "name": name,
