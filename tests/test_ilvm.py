@@ -12,7 +12,7 @@ import pytest
 from configs import paper as paper_config
 from configs import test as test_config
 from ilvm_jax.data import hdmap
-from ilvm_jax.data import lidar as lidar_lib
+from ilvm_jax.data import lidar_voxels
 from ilvm_jax.model import ilvm, latent, sampling
 from ilvm_jax.model.roi import rotated_roi_align
 from ilvm_jax.types import Actors, Ego, Scene
@@ -36,7 +36,7 @@ def make_scene(seed, valid=VALID, cfg=CFG):
   r = np.random.default_rng(seed)
   d = cfg.data
   nx, ny = ilvm.bev_grid(d).shape
-  cl = lidar_lib.num_lidar_channels(d.lidar.num_sweeps, d.height_m, d.height_bin_m)
+  cl = lidar_voxels.num_lidar_channels(d.lidar.num_sweeps, d.height_m, d.height_bin_m)
   b, n = valid.shape
   p, t = d.num_past, d.num_future
   f = lambda *s: r.normal(size=s).astype(np.float32)
@@ -220,7 +220,7 @@ def test_paper_config_builds_paper_sized_model():
   model = ilvm.build_model(c)
   d = c.data
   nx, ny = ilvm.bev_grid(d).shape
-  cl = lidar_lib.num_lidar_channels(d.lidar.num_sweeps, d.height_m, d.height_bin_m)
+  cl = lidar_voxels.num_lidar_channels(d.lidar.num_sweeps, d.height_m, d.height_bin_m)
   n, t, p = 4, d.num_future, d.num_past
   sd = jax.ShapeDtypeStruct
   f32 = lambda *s: sd(s, jnp.float32)

@@ -1,5 +1,5 @@
-"""Tests of the simulated LiDAR (ilvm_jax.data.lidar): ray casting, occlusion, ego-motion
-compensation, voxels."""
+"""Tests of the simulated LiDAR (ilvm_jax.data.lidar, lidar_voxels): ray casting, occlusion,
+ego-motion compensation, voxels."""
 import math
 import time
 
@@ -9,7 +9,7 @@ import pytest
 
 from configs import default, paper
 from ilvm_jax import geometry
-from ilvm_jax.data import lidar
+from ilvm_jax.data import lidar, lidar_voxels
 from ilvm_jax.types import ValidationError
 
 
@@ -260,7 +260,7 @@ def test_ego_motion_compensation_parked_car_coincides():
     own = lidar.to_ego_frame(pts_world, poses[s, :2], poses[s, 2])[pts[:, 2] > 0.15]
     if s < 5:
       assert np.median(np.abs(_box_sdf(own.astype(np.float64), box_ego))) > 1.0
-    idx = lidar.voxelize([obj], grid, 5.0, 1.0)
+    idx = lidar_voxels.voxelize([obj], grid, 5.0, 1.0)
     per_sweep_cells.append({(int(i), int(j)) for i, j, _ in idx})
   # The voxels of the oldest and newest sweeps overlap.
   first, last = per_sweep_cells[0], per_sweep_cells[-1]
@@ -271,8 +271,8 @@ def test_lidar_bev_channels_follow_sweeps():
   poses, boxes, ego_t, parked_ego, _ = _drive_past_parked_car()
   d = default.get_config().data
   idx = lidar.lidar_bev(poses, boxes, ego_t, d, 0)
-  nhb = lidar.num_height_bins(d.height_m, d.height_bin_m)
-  nc = lidar.num_lidar_channels(d.lidar.num_sweeps, d.height_m, d.height_bin_m)
+  nhb = lidar_voxels.num_height_bins(d.height_m, d.height_bin_m)
+  nc = lidar_voxels.num_lidar_channels(d.lidar.num_sweeps, d.height_m, d.height_bin_m)
   assert nc == 10 * 5
   assert idx.dtype == np.int16 and idx.shape[1] == 3
   assert idx[:, 2].max() < nc
@@ -292,19 +292,19 @@ def test_voxelize_indices_and_densify_round_trip():
   s0 = np.array([[-4.5, -2.5, 0.1], [-4.5, -2.5, 0.2], [4.9, 2.9, 1.99],  # dup in one voxel
                  [6.0, 0.0, 0.5], [0.0, 0.0, -0.01], [0.0, 0.0, 2.0]], np.float32)  # dropped
   s1 = np.array([[0.2, 0.3, 1.5]], np.float32)
-  idx = lidar.voxelize([s0, s1], grid, 2.0, 0.5)  # 4 height bins, 8 channels
+  idx = lidar_voxels.voxelize([s0, s1], grid, 2.0, 0.5)  # 4 height bins, 8 channels
   assert idx.dtype == np.int16
   np.testing.assert_array_equal(idx, [[0, 0, 0], [5, 3, 7], [9, 5, 3]])
-  dense = lidar.densify(idx, 10, 6, 8)
+  dense = lidar_voxels.densify(idx, 10, 6, 8)
   assert dense.shape == (10, 6, 8) and dense.dtype == np.float32 and dense.sum() == 3
   np.testing.assert_array_equal(np.argwhere(dense), idx)
   # Random round trip: sorted unique indices -> dense -> the same indices.
   rng = np.random.default_rng(0)
   rand = np.unique(np.stack([rng.integers(0, 10, 200), rng.integers(0, 6, 200),
                              rng.integers(0, 8, 200)], -1), axis=0).astype(np.int16)
-  np.testing.assert_array_equal(np.argwhere(lidar.densify(rand, 10, 6, 8, np.uint8)), rand)
+  np.testing.assert_array_equal(np.argwhere(lidar_voxels.densify(rand, 10, 6, 8, np.uint8)), rand)
   with pytest.raises(ValidationError, match="lidar_indices"):
-    lidar.densify(rand, 10, 6, 4)
+    lidar_voxels.densify(rand, 10, 6, 4)
 
 
 def test_paper_grid_0p2m_voxels():
@@ -312,7 +312,7 @@ def test_paper_grid_0p2m_voxels():
   assert d.cell_m == 0.2 and d.height_bin_m == 0.2
   grid = geometry.BevGrid(d.length_m, d.width_m, d.cell_m)
   assert grid.shape == (720, 400)
-  nc = lidar.num_lidar_channels(d.lidar.num_sweeps, d.height_m, d.height_bin_m)
+  nc = lidar_voxels.num_lidar_channels(d.lidar.num_sweeps, d.height_m, d.height_bin_m)
   assert nc == 250
   d.lidar.azimuth_steps = 720  # fewer azimuths keep the test fast; the grid is the point
   d.lidar.num_beams = 32
@@ -323,7 +323,7 @@ def test_paper_grid_0p2m_voxels():
   # The near face at x = 18 m is cell i = (18 + 72) / 0.2 = 450 (or 449 with noise).
   face = idx[(idx[:, 2] % 25 >= 2) & (idx[:, 2] % 25 <= 6) & (np.abs(idx[:, 1] - 200) <= 4)]
   assert len(face) > 0 and set(np.unique(face[:, 0])) <= {449, 450}
-  dense = lidar.densify(idx, 720, 400, nc, np.uint8)
+  dense = lidar_voxels.densify(idx, 720, 400, nc, np.uint8)
   assert dense.shape == (720, 400, 250) and dense.sum() == len(idx)
 
 
@@ -340,7 +340,7 @@ def test_bad_input_errors_name_the_field():
   with pytest.raises(ValidationError, match="boxes_per_sweep"):
     lidar.simulate_sweeps(np.zeros((2, 3)), [None], _lidar_cfg(), 0)
   with pytest.raises(ValidationError, match="data.height_bin_m"):
-    lidar.num_lidar_channels(10, 5.0, 0.3)
+    lidar_voxels.num_lidar_channels(10, 5.0, 0.3)
   with pytest.raises(ValidationError, match="data.lidar.num_sweeps"):
     lidar.lidar_bev(np.zeros((3, 3)), [None] * 3, np.zeros(3), default.get_config().data, 0)
 

@@ -31,7 +31,7 @@ import pytest
 import shapely
 
 from ilvm_jax import geometry
-from ilvm_jax.data import hdmap, loader, store
+from ilvm_jax.data import hdmap, loader, store, store_format
 from ilvm_jax.data import nuscenes as nu
 from ilvm_jax.data import nuscenes_actors, nuscenes_devkit, nuscenes_format, nuscenes_map
 from ilvm_jax.data import nuscenes_writer as nw
@@ -303,7 +303,7 @@ def test_sensor_ego_global_chain_and_ego_motion_compensation(handmade_converted,
   out, _ = handmade_converted
   a, meta = _read(out, KEY)
   grid = geometry.BevGrid(data_config.length_m, data_config.width_m, data_config.cell_m)
-  bins = store.num_height_bins(meta["grid"])
+  bins = store_format.num_height_bins(meta["grid"])
   want = set()
   for p in POLES:
     i, j = np.floor(grid.xy_to_ij(p)).astype(int)

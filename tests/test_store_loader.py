@@ -9,7 +9,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from ilvm_jax.data import loader, show, stats, store
+from ilvm_jax.data import loader, show, stats, store, store_format
 from ilvm_jax.data.synthetic import make_synthetic_meta, make_synthetic_scene
 from ilvm_jax.types import ValidationError
 
@@ -59,7 +59,7 @@ def test_round_trip(tmp_path):
   assert _tree_equal(got.ego, scene.ego)
   for k, v in meta.items():
     assert got_meta[k] == v
-  assert got_meta["format_version"] == store.FORMAT_VERSION
+  assert got_meta["format_version"] == store_format.FORMAT_VERSION
   assert got_meta["num_actors"] == 6 and got_meta["num_map_channels"] == 3
   assert store.read_meta(str(path)) == got_meta
 

@@ -27,7 +27,7 @@ from ilvm_jax import cli
 
 def bench_config(name: str, iters: int) -> dict:
   from configs import default, paper
-  from ilvm_jax.data import hdmap, lidar
+  from ilvm_jax.data import hdmap, lidar_voxels
   from ilvm_jax.geometry import BevGrid
   from ilvm_jax.model.backbone import Backbone
 
@@ -35,7 +35,7 @@ def bench_config(name: str, iters: int) -> dict:
   d = cfg.data
   grid = BevGrid(d.length_m, d.width_m, d.cell_m)
   nx, ny = grid.shape
-  c_lidar = lidar.num_lidar_channels(d.lidar.num_sweeps, d.height_m, d.height_bin_m)
+  c_lidar = lidar_voxels.num_lidar_channels(d.lidar.num_sweeps, d.height_m, d.height_bin_m)
   c_map = hdmap.NUM_MAP_CHANNELS
   model = Backbone(cfg.model)
   rng = np.random.default_rng(0)

@@ -73,7 +73,7 @@ def _manifest(data_config, num_scenes: int) -> dict:
     del m["variation"]
   m["num_scenes"] = int(num_scenes)
   m["format"] = "ilvm_jax.data.store"
-  from ilvm_jax.data.store import FORMAT_VERSION
+  from ilvm_jax.data.store_format import FORMAT_VERSION
   m["format_version"] = FORMAT_VERSION
   return m
 

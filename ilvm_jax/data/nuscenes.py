@@ -39,7 +39,7 @@ import time
 from tqdm import tqdm
 
 from ilvm_jax import cli
-from ilvm_jax.data import store
+from ilvm_jax.data import store, store_format
 from ilvm_jax.data.nuscenes_devkit import open_nuscenes, scenes_of_split
 from ilvm_jax.data.nuscenes_keyframe import Converter, SkipKeyframe, options_from_config
 from ilvm_jax.types import ValidationError
@@ -125,7 +125,7 @@ def convert_dataset(dataroot: str, version: str, out_dir: str, data_config, *,
   nusc = open_nuscenes(dataroot, version)
   scenes = scenes_of_split(nusc, split)
   os.makedirs(out_dir, exist_ok=True)
-  want = dict(format="ilvm_jax.data.store", format_version=store.FORMAT_VERSION,
+  want = dict(format="ilvm_jax.data.store", format_version=store_format.FORMAT_VERSION,
               source="nuscenes", version=version, split=split, **opts.manifest())
   check_manifest(out_dir, want)
   converter = Converter(nusc, opts)

@@ -22,7 +22,7 @@ import dataclasses
 import numpy as np
 
 from ilvm_jax import geometry
-from ilvm_jax.data import hdmap, lidar, nuscenes_lidar
+from ilvm_jax.data import hdmap, lidar_voxels, nuscenes_lidar
 from ilvm_jax.data.nuscenes_actors import interp_pose, keyframe_actors
 from ilvm_jax.data.nuscenes_devkit import devkit, official_splits_of, open_map
 from ilvm_jax.data.nuscenes_format import LIDAR_CHANNEL
@@ -78,7 +78,7 @@ def options_from_config(data_config, label_radius_m: float = 0.0) -> ConvertOpti
   past_dt = float(sim.get("step_s", 0.1)) if sim is not None else 0.1
   if not float(label_radius_m) >= 0:
     raise ValidationError(f"field 'label_radius_m': {label_radius_m}, want >= 0")
-  lidar.num_height_bins(float(d.height_m), float(d.height_bin_m))  # validates
+  lidar_voxels.num_height_bins(float(d.height_m), float(d.height_bin_m))  # validates
   return ConvertOptions(
       grid=geometry.BevGrid(float(d.length_m), float(d.width_m), float(d.cell_m)),
       height_m=float(d.height_m), height_bin_m=float(d.height_bin_m),

@@ -8,7 +8,7 @@ The keyframe's LIDAR_TOP sweep and the `data.lidar.num_sweeps - 1` sweeps before
 `LidarPointCloud.from_file`, points within 1 m of the sensor removed (`remove_close`, the
 devkit's multisweep default), and mapped sensor -> ego at its own time
 (`calibrated_sensor`) -> global (`ego_pose`) -> flat ego frame of the keyframe, in float64.
-They are voxelised like the SUMO LiDAR (`ilvm_jax.data.lidar.voxelize`: 0 <= z <
+They are voxelised like the SUMO LiDAR (`ilvm_jax.data.lidar_voxels.voxelize`: 0 <= z <
 `data.height_m`, channel = sweep * height bins + bin); the height is not normalised by the
 ground (nuScenes has no ground height). A keyframe with fewer sweeps is skipped and counted
 (`too_few_sweeps`).
@@ -20,7 +20,7 @@ import os
 
 import numpy as np
 
-from ilvm_jax.data import lidar
+from ilvm_jax.data import lidar_voxels
 from ilvm_jax.types import ValidationError
 
 
@@ -75,5 +75,5 @@ def keyframe_sweeps(nusc, dk: dict, opts, chain: list[dict], t_us: int, ego_xy,
   chain = chain[::-1]
   sweeps = [load_points(nusc, dk, sd, to_flat, opts.min_distance_m) for sd in chain]
   sweep_t = [(sd["timestamp"] - t_us) * 1e-6 for sd in chain]
-  indices = lidar.voxelize(sweeps, opts.grid, opts.height_m, opts.height_bin_m)
+  indices = lidar_voxels.voxelize(sweeps, opts.grid, opts.height_m, opts.height_bin_m)
   return sweeps, sweep_t, indices

@@ -13,8 +13,8 @@ on the 2-core CI host while it was loaded):
 
 * the file opens as an npz archive, `meta` is valid JSON with the required keys and the
   format version this code reads (`store.read_meta`);
-* every member of `store.ARRAY_SPEC` is present with its dtype and shape
-  (`store.check_spec`), and the meta agrees: grid shape, LiDAR channels, map channels,
+* every member of `store_format.ARRAY_SPEC` is present with its dtype and shape
+  (`store_format.check_spec`), and the meta agrees: grid shape, LiDAR channels, map channels,
   number of actors;
 * the file fits the config (`check_config`): `data.num_past`, `data.num_future`, the grid
   (`data.length_m / width_m / cell_m`) and the padding budget `data.max_actors`.
@@ -32,7 +32,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ilvm_jax.data import store
+from ilvm_jax.data import store, store_format
 from ilvm_jax.types import ValidationError
 
 
@@ -96,9 +96,9 @@ def check_file(path: str, data_config=None) -> dict:
     raise ValidationError(f"{path}: field 'file': not a readable npz archive "
                           f"({type(err).__name__}: {err})") from None
   with zf:
-    headers = {key: _header(path, zf, key) for key in store.ARRAY_SPEC}
+    headers = {key: _header(path, zf, key) for key in store_format.ARRAY_SPEC}
     for key, (dtype, shape) in headers.items():
-      store.check_spec(path, key, dtype, shape, dims)
+      store_format.check_spec(path, key, dtype, shape, dims)
     try:
       with zf.open("lidar_shape.npy") as f:
         lidar_shape = tuple(int(s) for s in np.lib.format.read_array(f, allow_pickle=False))
@@ -106,12 +106,12 @@ def check_file(path: str, data_config=None) -> dict:
       raise ValidationError(f"{path}: field 'lidar_shape': cannot decode "
                             f"({type(err).__name__}: {err})") from None
   grid = meta["grid"]
-  if lidar_shape[:2] != store.grid_shape(grid):
+  if lidar_shape[:2] != store_format.grid_shape(grid):
     raise ValidationError(f"{path}: field 'lidar_shape': grid {lidar_shape[:2]} differs from "
-                          f"meta grid {store.grid_shape(grid)}")
-  if lidar_shape[2] != store.lidar_channels(grid):
+                          f"meta grid {store_format.grid_shape(grid)}")
+  if lidar_shape[2] != store_format.lidar_channels(grid):
     raise ValidationError(f"{path}: field 'lidar_shape': {lidar_shape[2]} channels, meta grid "
-                          f"implies {store.lidar_channels(grid)}")
+                          f"implies {store_format.lidar_channels(grid)}")
   map_shape = tuple(headers["map_u8"][1])
   if map_shape[:2] != lidar_shape[:2]:
     raise ValidationError(f"{path}: field 'map_u8': grid {map_shape[:2]} differs from lidar "
