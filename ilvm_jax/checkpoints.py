@@ -30,6 +30,8 @@ import logging
 import os
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 from ilvm_jax import cli
 
@@ -263,3 +265,65 @@ def load_params(workdir: str, train_config, step: int | None = None):
   finally:
     mngr.close()
   return restored["params"]
+
+
+class CheckpointMismatchError(ValueError):
+  """The checkpoint's parameter tree differs from the one the config builds."""
+
+
+def _path_str(path) -> str:
+  return "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
+
+
+def _shapes(tree) -> dict[str, tuple]:
+  leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
+  return {_path_str(p): tuple(np.shape(v)) for p, v in leaves}
+
+
+def check_params_match(expected, restored, source: str = "checkpoint") -> None:
+  """Raises CheckpointMismatchError naming the first parameter whose presence or shape
+  differs between `expected` (e.g. the abstract tree of `model.init`) and `restored`."""
+  want, got = _shapes(expected), _shapes(restored)
+  for path in list(want) + [p for p in got if p not in want]:
+    if path not in got:
+      msg = f"parameter '{path}' {want[path]} of the config is missing from it"
+    elif path not in want:
+      msg = f"it has parameter '{path}' {got[path]} that the config does not build"
+    elif want[path] != got[path]:
+      msg = (f"parameter '{path}' has shape {got[path]} in the checkpoint but "
+             f"{want[path]} for the config")
+    else:
+      continue
+    raise CheckpointMismatchError(
+        f"{source}: the checkpoint's parameter shapes differ from the config: {msg}; "
+        "evaluate with the config (config.model / config.data) the model was trained with")
+
+
+def checkpoint_dir(workdir: str) -> str:
+  return os.path.join(os.path.abspath(workdir), "checkpoints")
+
+
+def restore_params(model, config, workdir: str, example_batch):
+  """The latest checkpoint's params, checked against `model.init` on `example_batch`.
+
+  Raises:
+    FileNotFoundError naming WORKDIR/checkpoints when there is no checkpoint;
+    CheckpointMismatchError when its parameter shapes differ from the config's.
+  Returns:
+    (params pytree of jax arrays, step).
+  """
+  ckpt = checkpoint_dir(workdir)
+  if not os.path.isdir(ckpt):
+    raise FileNotFoundError(f"no checkpoint under {ckpt} (train first: python train.py "
+                            f"--workdir {workdir})")
+  mngr = manager(workdir, config.train)
+  step = mngr.latest_step()
+  mngr.close()
+  if step is None:
+    raise FileNotFoundError(f"no checkpoint under {ckpt} (the directory holds no step)")
+  params = load_params(workdir, config.train, step)
+  key = jax.random.PRNGKey(0)
+  abstract = jax.eval_shape(lambda b: model.init({"params": key, "latent": key}, b),
+                            example_batch)["params"]
+  check_params_match(abstract, params, source=f"{ckpt} step {step}")
+  return jax.tree.map(jnp.asarray, params), int(step)

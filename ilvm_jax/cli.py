@@ -13,7 +13,7 @@ command). Anything else is a bug and keeps its traceback (exit status 1).
 
 The project's own errors (`split_error`):
 * `types.ValidationError` (bad data: its message is "PATH: field 'F': what"),
-  `eval_lib.CheckpointMismatchError`, `train_lib.NonFiniteError`, and every exception with
+  `checkpoints.CheckpointMismatchError`, `train_lib.NonFiniteError`, and every exception with
   `what` and `where` attributes (`checkpoints.CheckpointError`, `workdir_lock.WorkdirError`);
 * a ValueError / KeyError whose message names a "config key '...'" (the config validators'
   convention);
@@ -36,7 +36,7 @@ _prog: str | None = None
 # (module, class) of the project's error types, looked up in sys.modules so that this module
 # imports none of them (train.py parses its flags before jax is imported).
 _PROJECT_ERRORS = (("ilvm_jax.types", "ValidationError"),
-                   ("ilvm_jax.eval_lib", "CheckpointMismatchError"),
+                   ("ilvm_jax.checkpoints", "CheckpointMismatchError"),
                    ("ilvm_jax.train_lib", "NonFiniteError"))
 _OS_ERRORS = (FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError,
               PermissionError)

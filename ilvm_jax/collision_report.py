@@ -65,7 +65,7 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
   import jax
   import jax.numpy as jnp
 
-  from ilvm_jax import eval_lib, inference, kinematics, train_lib
+  from ilvm_jax import checkpoints, eval_lib, inference, kinematics, train_lib
   from ilvm_jax.data import loader
   from ilvm_jax.eval_detection import gt_record
   from ilvm_jax.model.ilvm import ILVM, build_model
@@ -75,7 +75,7 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
   paths = paths[:max_scenes] if max_scenes >= 0 else paths
   ds = loader.SceneDataset(paths, config.data, 1, int(config.seed), shuffle=False)
   model = build_model(config)
-  params, step = eval_lib.restore_params(model, config, workdir, eval_lib._batch1(ds.scene(0)))
+  params, step = checkpoints.restore_params(model, config, workdir, eval_lib.batch_of_one(ds.scene(0)))
   variables = {"params": params}
   rules = ("kinematic", "finite_differences", "held")
   counts = {f"{kind}_{rule}": [0, 0] for kind in ("samples", "mean", "cv") for rule in rules}

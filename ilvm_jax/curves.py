@@ -47,10 +47,10 @@ def records_from_checkpoints(config, workdir: str, max_scenes: int) -> list[dict
   steps = sorted(mngr.all_steps())
   mngr.close()
   if not steps:
-    raise FileNotFoundError(f"no checkpoint under {eval_lib.checkpoint_dir(workdir)}")
+    raise FileNotFoundError(f"no checkpoint under {checkpoints.checkpoint_dir(workdir)}")
   paths = loader.scenes_for_split(config.data.data_dir, "val", config.data)
   first = loader.SceneDataset(paths[:1], config.data, 1, 0, shuffle=False).scene(0)
-  eval_lib.restore_params(model, config, workdir, eval_lib._batch1(first))  # shape check
+  checkpoints.restore_params(model, config, workdir, eval_lib.batch_of_one(first))  # shape check
   out = []
   for step in steps:
     params = jax.tree.map(jnp.asarray, checkpoints.load_params(workdir, config.train, step))

@@ -66,84 +66,17 @@ import sys
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from ilvm_jax import checkpoints, inference, kinematics, metrics
+from ilvm_jax import checkpoints, inference, metrics
 from ilvm_jax.eval_detection import (MATCH_IOU, calibrate_threshold, dataset_records,
                                      det_boxes, detection_metrics, gt_record,
                                      threshold_at_recall, unbatch)
-from ilvm_jax.metrics import collision
+from ilvm_jax.eval_rows import ROW_NAMES, reduce_rows, scene_rows
 from ilvm_jax.types import ValidationError
 
-ROW_NAMES = ("ilvm", "ground_truth", "constant_velocity")
 TABLE_COLUMNS = ("scr_5s", "min_sade", "mean_sade", "min_sfde", "mean_sfde", "min_ade",
                  "min_fde")
-
-
-class CheckpointMismatchError(ValueError):
-  """The checkpoint's parameter tree differs from the one the config builds."""
-
-
-# ------------------------------------------------------------------------------ checkpoint
-
-
-def _path_str(path) -> str:
-  return "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
-
-
-def _shapes(tree) -> dict[str, tuple]:
-  leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
-  return {_path_str(p): tuple(np.shape(v)) for p, v in leaves}
-
-
-def check_params_match(expected, restored, source: str = "checkpoint") -> None:
-  """Raises CheckpointMismatchError naming the first parameter whose presence or shape
-  differs between `expected` (e.g. the abstract tree of `model.init`) and `restored`."""
-  want, got = _shapes(expected), _shapes(restored)
-  for path in list(want) + [p for p in got if p not in want]:
-    if path not in got:
-      msg = f"parameter '{path}' {want[path]} of the config is missing from it"
-    elif path not in want:
-      msg = f"it has parameter '{path}' {got[path]} that the config does not build"
-    elif want[path] != got[path]:
-      msg = (f"parameter '{path}' has shape {got[path]} in the checkpoint but "
-             f"{want[path]} for the config")
-    else:
-      continue
-    raise CheckpointMismatchError(
-        f"{source}: the checkpoint's parameter shapes differ from the config: {msg}; "
-        "evaluate with the config (config.model / config.data) the model was trained with")
-
-
-def checkpoint_dir(workdir: str) -> str:
-  return os.path.join(os.path.abspath(workdir), "checkpoints")
-
-
-def restore_params(model, config, workdir: str, example_batch):
-  """The latest checkpoint's params, checked against `model.init` on `example_batch`.
-
-  Raises:
-    FileNotFoundError naming WORKDIR/checkpoints when there is no checkpoint;
-    CheckpointMismatchError when its parameter shapes differ from the config's.
-  Returns:
-    (params pytree of jax arrays, step).
-  """
-  ckpt = checkpoint_dir(workdir)
-  if not os.path.isdir(ckpt):
-    raise FileNotFoundError(f"no checkpoint under {ckpt} (train first: python train.py "
-                            f"--workdir {workdir})")
-  mngr = checkpoints.manager(workdir, config.train)
-  step = mngr.latest_step()
-  mngr.close()
-  if step is None:
-    raise FileNotFoundError(f"no checkpoint under {ckpt} (the directory holds no step)")
-  params = checkpoints.load_params(workdir, config.train, step)
-  key = jax.random.PRNGKey(0)
-  abstract = jax.eval_shape(lambda b: model.init({"params": key, "latent": key}, b),
-                            example_batch)["params"]
-  check_params_match(abstract, params, source=f"{ckpt} step {step}")
-  return jax.tree.map(jnp.asarray, params), int(step)
 
 
 # ------------------------------------------------------------------------------ data
@@ -161,7 +94,7 @@ def eval_paths(config) -> tuple[str, list[str]]:
     paths = loader.list_scenes(data_dir)
   else:
     paths = loader.scenes_for_split(data_dir, e.split, config.data)
-  limit = int(e.get("max_scenes", -1))
+  limit = int(e.max_scenes)
   if limit >= 0:
     paths = paths[:limit]
   if not paths:
@@ -169,145 +102,9 @@ def eval_paths(config) -> tuple[str, list[str]]:
   return data_dir, paths
 
 
-def _batch1(scene):
+def batch_of_one(scene):
+  """A host Scene as a batch of one (leading axis 1)."""
   return jax.tree.map(lambda a: np.asarray(a)[None], scene)
-
-
-# ------------------------------------------------------------------------------ metrics
-
-
-@jax.jit
-def _forecast_scene_metrics(pred, gt, mask, gt_heading, num_fp, num_fn, thresholds):
-  """Jitted per-scene displacement, actor-level, track and hit-rate metrics (fixed shapes).
-
-  pred (S, D, T, 2), gt (D, T, 2), mask (D, T) bool (TP and labelled), gt_heading (D, T).
-  """
-  out = dict(metrics.scene_displacement_errors(pred, gt, mask))
-  out.update(metrics.actor_displacement_errors(pred, gt, mask))
-  out.update(metrics.track_error_breakdown(pred, gt, gt_heading, mask))
-  hits, total = metrics.hit_rate_counts(metrics.l2_errors(pred, gt), num_fp, num_fn,
-                                        thresholds, valid=mask)
-  return out, hits, total
-
-
-def first_collisions(traj, xy0, yaw0, length, width, actor_valid, iou_eps: float,
-                     chunk: int = 100):
-  """First colliding waypoint of each actor sample, processed in chunks of samples.
-
-  Args:
-    traj: (S, N, T, 2) ego-frame waypoints. xy0 (N, 2), yaw0 (N,): current boxes;
-    length, width (N,); actor_valid (N,) bool (others neither collide nor count).
-  Returns:
-    (S, N) int, T where the sample never collides (`collision.first_collision_step`).
-  """
-  traj = np.asarray(traj, np.float64)
-  num_s, num_n, num_t, _ = traj.shape
-  out = []
-  for s0 in range(0, num_s, max(1, int(chunk))):
-    t = traj[s0:s0 + chunk]
-    yaw = collision.future_headings(t, np.asarray(xy0, np.float64),
-                                    np.asarray(yaw0, np.float64))
-    bv = np.broadcast_to(np.asarray(actor_valid, bool)[None, :, None], t.shape[:3])
-    out.append(collision.first_collision_step(t, yaw, length, width, bv, iou_eps))
-  return np.concatenate(out, 0)
-
-
-def collision_counts(first, actor_valid, num_t: int) -> dict:
-  """(S, N) first-collision steps -> colliding counts for every horizon k = 1..T (T,) and
-  the number of counted actor samples (S x valid actors)."""
-  v = np.asarray(actor_valid, bool)
-  colliding = np.asarray([int(np.sum((first < k) & v[None])) for k in range(1, num_t + 1)])
-  return dict(colliding=colliding, samples=int(first.shape[0] * np.sum(v)))
-
-
-def _gt_collision_counts(gt, gt_yaw, length, width, mask, iou_eps):
-  num_t = gt.shape[1]
-  first = collision.first_collision_step(gt[None], gt_yaw[None], length, width, mask[None],
-                                         iou_eps)
-  # An actor counts when any of its waypoints is labelled (as metrics.collision._rate).
-  return collision_counts(first, np.any(mask, -1), num_t)
-
-
-def scene_rows(pred, boxes, tp, matched, actors, config, num_fp: int, num_fn: int) -> dict:
-  """All rows' per-scene metrics of one scene.
-
-  Args:
-    pred: (S, D, T, 2) model samples (ego frame) for the D forecast boxes.
-    boxes: (D, 5) forecast boxes [x, y, yaw, length, width] (detections, or GT in oracle
-      mode). tp: (D,) bool; matched: (D,) index into the scene's actors (-1 if none).
-    actors: the scene's padded `Actors` (numpy). num_fp, num_fn: detection errors.
-  Returns:
-    {row: (scene metric dict, hit counts (K, T), totals (T,), collision counts dict)}.
-  """
-  e, d = config.eval, config.data
-  num_t = int(d.num_future)
-  idx = np.where(tp, matched, 0)
-  fut_valid = np.asarray(actors.future_valid)[idx] & tp[:, None]
-  gt = np.where(fut_valid[..., None], np.asarray(actors.future_xy_m)[idx], 0.0)
-  gt_yaw = np.where(fut_valid, np.asarray(actors.future_yaw_rad)[idx], 0.0)
-  thresholds = metrics.default_thresholds()
-  xy0, yaw0, length, width = boxes[:, :2], boxes[:, 2], boxes[:, 3], boxes[:, 4]
-  iou_eps = float(e.collision_iou)
-  chunk = int(e.get("scr_chunk", 100))
-
-  vel, _ = kinematics.last_step_velocity(np.asarray(actors.past_xy_m)[idx],
-                                         np.asarray(actors.past_valid)[idx] & tp[:, None],
-                                         float(d.sim.step_s))
-  cv = kinematics.constant_velocity(xy0, vel, float(d.future_dt_s), num_t)[None]
-  forecasts = {"ilvm": np.asarray(pred, np.float64), "ground_truth": gt[None],
-               "constant_velocity": cv}
-  rows = {}
-  for name, p in forecasts.items():
-    out, hits, total = _forecast_scene_metrics(
-        jnp.asarray(p, jnp.float32), jnp.asarray(gt, jnp.float32), jnp.asarray(fut_valid),
-        jnp.asarray(gt_yaw, jnp.float32), num_fp, num_fn, thresholds)
-    out = {k: np.asarray(v) for k, v in out.items()}
-    if name == "ground_truth":
-      gl = np.asarray(actors.length_m)[idx]
-      gw = np.asarray(actors.width_m)[idx]
-      coll = _gt_collision_counts(gt, gt_yaw, gl, gw, fut_valid, iou_eps)
-    else:
-      first = first_collisions(p, xy0, yaw0, length, width, tp, iou_eps, chunk)
-      coll = collision_counts(first, tp, num_t)
-    rows[name] = (out, np.asarray(hits), np.asarray(total), coll)
-  return rows
-
-
-def reduce_rows(per_scene: list[dict], config) -> dict:
-  """Dataset values of every row from the `scene_rows` dicts of all scenes."""
-  d = config.data
-  num_t = int(d.num_future)
-  horizon_s = num_t * float(d.future_dt_s)
-  thresholds = np.asarray(metrics.default_thresholds(), np.float64)
-  out = {}
-  for name in ROW_NAMES:
-    scene_dicts = [r[name][0] for r in per_scene]
-    red = metrics.reduce_scenes(scene_dicts)
-    hits = np.sum([r[name][1] for r in per_scene], 0)
-    total = np.sum([r[name][2] for r in per_scene], 0)
-    hit_rate = np.where(total > 0, hits / np.maximum(total, 1), 0.0)
-    colliding = np.sum([r[name][3]["colliding"] for r in per_scene], 0)
-    samples = int(np.sum([r[name][3]["samples"] for r in per_scene]))
-    scr = colliding / samples if samples else np.zeros(num_t)
-    row = {k: (float(v) if np.ndim(v) == 0 else np.asarray(v).tolist())
-           for k, v in red.items() if not k.startswith("num_")}
-    row[f"scr_{horizon_s:g}s"] = 100.0 * float(scr[-1])
-    row["scr_percent_by_horizon"] = (100.0 * np.asarray(scr, np.float64)).tolist()
-    row["scr_num_colliding"] = int(colliding[-1])
-    row["scr_num_actor_samples"] = samples
-    row["hit_rate"] = dict(
-        thresholds_m=thresholds.tolist(),
-        horizons_s=(float(d.future_dt_s) * np.arange(1, num_t + 1)).tolist(),
-        rate=hit_rate.tolist())  # (K thresholds, T horizons)
-    row["num_actors"] = int(red.get("num_actors", 0))
-    # Undefined without true positives: null, not a misleading 0 m / 0 %.
-    undefined = [k for k in red if not k.startswith("num_")] if not row["num_actors"] else []
-    if not samples:
-      undefined += [f"scr_{horizon_s:g}s", "scr_percent_by_horizon"]
-    for k in undefined:
-      row[k] = None
-    out[name] = row
-  return out
 
 
 # ------------------------------------------------------------------------------ figures
@@ -380,12 +177,12 @@ def forecast_scenes(model, variables, config, ds, score_threshold, base_key, *,
   """
   from tqdm import tqdm
   e = config.eval
-  use_gt = bool(e.get("use_gt_boxes", False))
+  use_gt = bool(e.use_gt_boxes)
   thr = score_threshold
   num_s = int(e.num_samples)
   chunk = int(config.model.sample_chunk)
-  fan_s = int(e.get("fan_samples", 50))
-  num_fig = int(e.get("num_figures", 3)) if figure_paths is not None else 0
+  fan_s = int(e.fan_samples)
+  num_fig = int(e.num_figures) if figure_paths is not None else 0
   min_points = int(config.data.min_points)
   det_records, det_points, per_scene, fig_scenes = [], [], [], []
   num_tp = num_fp = num_fn = num_ignored = num_ignored_gt = 0
@@ -458,27 +255,27 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
   from ilvm_jax.model.ilvm import build_model
 
   validate_eval_config(config)
-  train_lib.setup_compilation_cache(config.train.get("compilation_cache_dir", ""))
+  train_lib.setup_compilation_cache(config.train.compilation_cache_dir)
   train_lib.setup_prng(config.train)
   e = config.eval
-  if not os.path.isdir(checkpoint_dir(workdir)):
-    raise FileNotFoundError(f"no checkpoint under {checkpoint_dir(workdir)} (train first: "
+  if not os.path.isdir(checkpoints.checkpoint_dir(workdir)):
+    raise FileNotFoundError(f"no checkpoint under {checkpoints.checkpoint_dir(workdir)} (train first: "
                             f"python train.py --workdir {workdir})")
   data_dir, paths = eval_paths(config)
   ds = loader.SceneDataset(paths, config.data, 1, int(config.seed), shuffle=False)
   model = build_model(config)
   first = ds.scene(0)
-  params, step = restore_params(model, config, workdir, _batch1(first))
+  params, step = checkpoints.restore_params(model, config, workdir, batch_of_one(first))
   variables = {"params": params}
 
   if bool(e.detection_only):
     return _evaluate_detection(model, variables, config, ds, step, data_dir, len(paths),
                                workdir, progress)
-  use_gt = bool(e.get("use_gt_boxes", False))
+  use_gt = bool(e.use_gt_boxes)
   if use_gt:
     calib = dict(score_threshold=None, recall_point_achieved=None,
                  recall_point_precision=None, calibration_scenes=0, calibration_split=None)
-  elif float(e.get("score_threshold", -1.0)) >= 0:
+  elif float(e.score_threshold) >= 0:
     calib = dict(score_threshold=float(e.score_threshold), recall_point_achieved=None,
                  recall_point_precision=None, calibration_scenes=0, calibration_split=None)
   else:

@@ -312,9 +312,9 @@ def ilvm_loss_from_config(outputs, cls_target, box_target, positive, ignore=None
   return ilvm_loss(outputs, cls_target, box_target, positive, ignore, beta=beta,
                    alpha=float(train_config.alpha), lam=float(train_config.lam),
                    huber_delta=float(train_config.huber_delta),
-                   neg_ratio=int(train_config.get("hard_negative_ratio", 3)),
-                   min_negatives=int(train_config.get("min_hard_negatives", 32)),
-                   velocity_weight=float(train_config.get("velocity_weight", 1.0)),
+                   neg_ratio=int(train_config.hard_negative_ratio),
+                   min_negatives=int(train_config.min_hard_negatives),
+                   velocity_weight=float(train_config.velocity_weight),
                    det_cls_loss=str(train_config.det_cls_loss),
                    det_reg_min_heat=float(train_config.det_reg_min_heat),
                    det_iou_weight=float(train_config.det_iou_weight), det_cell_m=det_cell_m)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import jax
 
-from ilvm_jax import eval_detection, eval_lib
+from ilvm_jax import eval_detection, eval_lib, eval_rows
 from ilvm_jax.data import loader
 from ilvm_jax.types import ValidationError
 
@@ -46,7 +46,7 @@ def validation_summary(model, params, config, data_dir: str, max_scenes: int) ->
   ds = loader.SceneDataset(paths, config.data, 1, int(config.seed), shuffle=False)
   run = eval_lib.forecast_scenes(model, variables, config, ds, calib["score_threshold"],
                                  jax.random.PRNGKey(int(config.seed) + 2))
-  rows = eval_lib.reduce_rows(run["per_scene"], config)
+  rows = eval_rows.reduce_rows(run["per_scene"], config)
   for prefix, name in (("", "ilvm"), ("cv_", "constant_velocity")):
     for k in ("min_sfde", "mean_sfde", "scr_5s") if name == "ilvm" else ("min_sfde", "scr_5s"):
       v = rows[name].get(k)

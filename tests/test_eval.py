@@ -17,7 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ilvm_jax import checkpoints, eval_lib, inference, kinematics, train_lib, validation
+from ilvm_jax import (checkpoints, eval_lib, eval_rows, inference, kinematics, train_lib,
+                      validation)
 from ilvm_jax.data import loader
 from ilvm_jax.metrics import collision
 from ilvm_jax.model.ilvm import ILVM, build_model
@@ -122,11 +123,11 @@ def test_most_distinct_pair():
 
 def test_check_params_match_names_first_difference():
   a = {"enc": {"w": np.zeros((2, 3))}, "dec": {"w": np.zeros(4)}}
-  eval_lib.check_params_match(a, {"enc": {"w": np.ones((2, 3))}, "dec": {"w": np.ones(4)}})
-  with pytest.raises(eval_lib.CheckpointMismatchError, match=r"'dec/w' has shape \(5,\)"):
-    eval_lib.check_params_match(a, {"enc": {"w": np.ones((2, 3))}, "dec": {"w": np.ones(5)}})
-  with pytest.raises(eval_lib.CheckpointMismatchError, match="'enc/w'.*missing"):
-    eval_lib.check_params_match(a, {"dec": {"w": np.ones(4)}})
+  checkpoints.check_params_match(a, {"enc": {"w": np.ones((2, 3))}, "dec": {"w": np.ones(4)}})
+  with pytest.raises(checkpoints.CheckpointMismatchError, match=r"'dec/w' has shape \(5,\)"):
+    checkpoints.check_params_match(a, {"enc": {"w": np.ones((2, 3))}, "dec": {"w": np.ones(5)}})
+  with pytest.raises(checkpoints.CheckpointMismatchError, match="'enc/w'.*missing"):
+    checkpoints.check_params_match(a, {"dec": {"w": np.ones(4)}})
 
 
 def test_chunked_collisions_equal_scene_collision_rate():
@@ -136,10 +137,10 @@ def test_chunked_collisions_equal_scene_collision_rate():
   traj = xy0[None, :, None] + np.cumsum(rng.normal(0, 1.5, (s, n, t, 2)), 2)
   yaw0, length, width = rng.uniform(-3, 3, n), np.full(n, 4.5), np.full(n, 2.0)
   valid = np.array([True, True, True, True, False, True])
-  first = eval_lib.first_collisions(traj, xy0, yaw0, length, width, valid, 1e-3, chunk=3)
+  first = collision.first_collisions(traj, xy0, yaw0, length, width, valid, 1e-3, chunk=3)
   np.testing.assert_array_equal(
-      first, eval_lib.first_collisions(traj, xy0, yaw0, length, width, valid, 1e-3, chunk=100))
-  counts = eval_lib.collision_counts(first, valid, t)
+      first, collision.first_collisions(traj, xy0, yaw0, length, width, valid, 1e-3, chunk=100))
+  counts = collision.collision_counts(first, valid, t)
   ref = collision.scene_collision_rate(traj, xy0, yaw0, length, width, valid, 1e-3)
   assert counts["colliding"][-1] == ref["num_colliding"] > 0
   assert counts["samples"] == ref["num_actor_samples"] == s * 5
@@ -150,7 +151,7 @@ def test_chunked_collisions_equal_scene_collision_rate():
 
 
 def _check_rows(m, num_samples):
-  for name in eval_lib.ROW_NAMES:
+  for name in eval_rows.ROW_NAMES:
     r = m["rows"][name]
     if m["num_tp_actors"] == 0:  # undefined without true positives: null, not 0
       assert r["min_sade"] is None and r["scr_5s"] is None and r["num_actors"] == 0
@@ -183,7 +184,7 @@ def test_evaluate_detections_mode(setup):
   assert set(on_disk["det_ap_iou07_by_return_count"]) == {"1-4", "5-19", ">=20"}
   assert sum(on_disk["det_num_gt_by_distance"].values()) == on_disk["num_gt"]
   assert on_disk["min_points"] == config.data.min_points and on_disk["num_ignored"] >= 0
-  assert set(on_disk["rows"]) == set(eval_lib.ROW_NAMES)
+  assert set(on_disk["rows"]) == set(eval_rows.ROW_NAMES)
   assert on_disk["mode"] == "detections"
   assert on_disk["num_scenes"] == len(loader.scenes_for_split(config.data.data_dir, "test",
                                                               config.data))
@@ -289,7 +290,7 @@ def test_config_not_matching_checkpoint(setup):
   config, workdir, _, _, _ = setup
   c = make_config(config, config.data.data_dir)
   c.model.sim_hidden = 8
-  with pytest.raises(eval_lib.CheckpointMismatchError,
+  with pytest.raises(checkpoints.CheckpointMismatchError,
                      match=r"parameter shapes differ from the config: parameter "
                      r"'[\w/]+' has shape \(16,\) in the checkpoint but \(8,\)"):
     eval_lib.evaluate(c, workdir, progress=False)

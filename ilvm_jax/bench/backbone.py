@@ -13,7 +13,6 @@ The last line printed is one JSON object with all figures.
 from __future__ import annotations
 
 import json
-import time
 
 import jax
 import jax.numpy as jnp

@@ -278,7 +278,7 @@ def _run_pool(tasks, workers: int, data_config, bar) -> None:
   (BrokenProcessPool) where multiprocessing.Pool waits for its lost task forever (seen here
   as an intermittent hang with 2 workers)."""
   ctx = multiprocessing.get_context("spawn")
-  per_worker = int(data_config.get("networks_per_worker", 0)) or None
+  per_worker = int(data_config.networks_per_worker) or None
   with concurrent.futures.ProcessPoolExecutor(
       workers, mp_context=ctx, initializer=_die_with_parent, initargs=(os.getpid(),),
       max_tasks_per_child=per_worker) as pool:

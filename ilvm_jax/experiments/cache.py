@@ -81,7 +81,7 @@ class ActorFeatureCache:
     return self.detections if mode == "detections" else self.actors
 
   def scene_truth(self, i: int):
-    """The fields of scene i's padded ground truth that `eval_lib.scene_rows` reads."""
+    """The fields of scene i's padded ground truth that `eval_rows.scene_rows` reads."""
     a, m = self.actors, self.motion
     return pytypes.SimpleNamespace(
         future_valid=m.future_valid[i], future_xy_m=m.future_xy_m[i],

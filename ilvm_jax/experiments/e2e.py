@@ -9,7 +9,7 @@ from typing import Callable
 import jax
 import numpy as np
 
-from ilvm_jax import eval_lib, inference, train_loop
+from ilvm_jax import checkpoints, eval_lib, inference, train_loop
 from ilvm_jax.data import generate, loader, stats, store
 from ilvm_jax.experiments.suites import E2E_RUN
 from ilvm_jax.model.ilvm import build_model
@@ -66,7 +66,7 @@ def e2e_model_and_params(config, workdir: str):
   model = build_model(config)
   paths = loader.scenes_for_split(config.data.data_dir, "train", config.data)
   first = loader.SceneDataset(paths[:1], config.data, 1, 0, shuffle=False).scene(0)
-  params, step = eval_lib.restore_params(model, config, os.path.join(workdir, E2E_RUN),
+  params, step = checkpoints.restore_params(model, config, os.path.join(workdir, E2E_RUN),
                                          jax.tree.map(lambda a: np.asarray(a)[None], first))
   return model, {"params": params}, step
 

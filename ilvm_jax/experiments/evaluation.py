@@ -1,5 +1,5 @@
 """Stage eval: every run's S scene samples of the test cache, scored in both perception
-modes with the metric code of the full evaluation (`eval_lib.scene_rows` / `reduce_rows`).
+modes with the metric code of the full evaluation (`eval_rows.scene_rows` / `reduce_rows`).
 
 detections: the true positives at the recall operating point; gt_boxes: oracle perception
 (every visible ground-truth actor). Every run uses the same sampling keys per test batch
@@ -14,7 +14,7 @@ from typing import Callable
 import jax
 import numpy as np
 
-from ilvm_jax import eval_lib
+from ilvm_jax import eval_rows
 from ilvm_jax.experiments.cache import ActorFeatureCache, load_cache
 from ilvm_jax.experiments.e2e import e2e_config, e2e_model_and_params, e2e_sampler
 from ilvm_jax.experiments.heads import (head_inputs, head_path, head_sampler, init_head,
@@ -69,15 +69,15 @@ def sample_test(config, sampler: Callable, cache: ActorFeatureCache, mode: str,
 
 
 def evaluate_samples(config, cache: ActorFeatureCache, mode: str, samples: np.ndarray) -> dict:
-  """Rows {model, ground_truth, constant_velocity} of `eval_lib.reduce_rows` for
+  """Rows {model, ground_truth, constant_velocity} of `eval_rows.reduce_rows` for
   (M, S, N, T, 2) ego-frame samples; the run's own row is under 'model'."""
   c = e2e_config(config)
   per_scene = []
   for i in range(samples.shape[0]):
     m = mode_inputs(cache, mode, i)
-    per_scene.append(eval_lib.scene_rows(samples[i], m["boxes"], m["tp"], m["matched"],
+    per_scene.append(eval_rows.scene_rows(samples[i], m["boxes"], m["tp"], m["matched"],
                                          cache.scene_truth(i), c, m["num_fp"], m["num_fn"]))
-  rows = eval_lib.reduce_rows(per_scene, c)
+  rows = eval_rows.reduce_rows(per_scene, c)
   out = {"model": rows["ilvm"]}
   out.update({k: rows[k] for k in REFERENCE_ROWS})
   for r in out.values():

@@ -207,3 +207,33 @@ def ground_truth_overlap_rate(gt, gt_yaw, length, width, valid, iou_eps: float =
   first = first_collision_step(gt[None], np.asarray(gt_yaw, np.float64)[None], length, width,
                                step_valid[None], iou_eps)
   return _rate(first, step_valid, 1, horizon_steps)
+
+
+def first_collisions(traj, xy0, yaw0, length, width, actor_valid, iou_eps: float,
+                     chunk: int = 100):
+  """First colliding waypoint of each actor sample, processed in chunks of samples.
+
+  Args:
+    traj: (S, N, T, 2) ego-frame waypoints. xy0 (N, 2), yaw0 (N,): current boxes;
+    length, width (N,); actor_valid (N,) bool (others neither collide nor count).
+  Returns:
+    (S, N) int, T where the sample never collides (`first_collision_step`).
+  """
+  traj = np.asarray(traj, np.float64)
+  num_s, num_n, num_t, _ = traj.shape
+  out = []
+  for s0 in range(0, num_s, max(1, int(chunk))):
+    t = traj[s0:s0 + chunk]
+    yaw = future_headings(t, np.asarray(xy0, np.float64),
+                                    np.asarray(yaw0, np.float64))
+    bv = np.broadcast_to(np.asarray(actor_valid, bool)[None, :, None], t.shape[:3])
+    out.append(first_collision_step(t, yaw, length, width, bv, iou_eps))
+  return np.concatenate(out, 0)
+
+
+def collision_counts(first, actor_valid, num_t: int) -> dict:
+  """(S, N) first-collision steps -> colliding counts for every horizon k = 1..T (T,) and
+  the number of counted actor samples (S x valid actors)."""
+  v = np.asarray(actor_valid, bool)
+  colliding = np.asarray([int(np.sum((first < k) & v[None])) for k in range(1, num_t + 1)])
+  return dict(colliding=colliding, samples=int(first.shape[0] * np.sum(v)))
