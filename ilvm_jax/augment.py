@@ -46,15 +46,6 @@ def is_noisy(model_config) -> bool:
                                                   "graph_drop_prob", "graph_distractor_prob"))
 
 
-def labelled_graph(actors, min_points: int) -> ForecastGraph:
-  """The clean graph: the visible labelled actors (`Actors.visible`) at their boxes, padding
-  sanitised to 0 (it may hold anything) before any arithmetic. actors: batched (..., N)."""
-  valid = jnp.asarray(actors.visible(int(min_points)), bool)
-  xy = jnp.where(valid[..., None], jnp.asarray(actors.xy_m, jnp.float32), 0.0)
-  yaw = jnp.where(valid, jnp.asarray(actors.yaw_rad, jnp.float32), 0.0)
-  return ForecastGraph(xy_m=xy, yaw_rad=yaw, valid=valid, loss_valid=valid)
-
-
 def perturb_poses(key, xy_m, yaw_rad, valid, *, xy_std_m: float, yaw_std_deg: float):
   """Centre offsets ~ N(0, xy_std_m^2) per axis and heading offsets ~ N(0, yaw_std_deg^2)
   (wrapped to (-pi, pi]) on valid actors; padded actors untouched.
@@ -107,8 +98,8 @@ def perturb_actor_set(key, xy_m, yaw_rad, valid, *, drop_prob: float, distractor
 
 
 def training_graph(key, graph: ForecastGraph, model_config, data_config) -> ForecastGraph:
-  """`graph` (clean, `labelled_graph`) with the pose noise, then the actor-set noise of
-  `config.model`; the identity when both are off. Batched (B, N)."""
+  """`graph` (clean: `model.ilvm.labelled_graph`) with the pose noise, then the actor-set
+  noise of `config.model`; the identity when both are off. Batched (B, N)."""
   m = model_config
   k_pose, k_set = jax.random.split(key)
   xy, yaw = perturb_poses(k_pose, graph.xy_m, graph.yaw_rad, graph.valid,

@@ -7,6 +7,7 @@ training loop's validation AP (`train_lib`) and the experiments' feature cache.
 """
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 import numpy as np
@@ -39,6 +40,44 @@ def det_boxes(det: dict) -> np.ndarray:
 
 def unbatch(det: dict) -> dict:
   return {k: np.asarray(v)[0] for k, v in det.items()}
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneDetections:
+  """One scene's detections above the operating threshold, matched to its visible actors.
+
+  Attributes:
+    det: the thresholded `inference.perceive` dict of the scene (D slots; `valid` marks the
+      detections kept): xy_m (D, 2), yaw_rad, length_m, width_m, score (D,).
+    boxes: (D, 5) float64 packed boxes (`geometry.BOX_COLUMNS`).
+    tp: (D,) bool, matched to a visible actor at IoU > MATCH_IOU.
+    matched: (D,) int, index of that actor in the scene's padded actors, -1 if none.
+    ignored: (D,) bool, took an invisible (ignored) actor in the matching.
+    num_fp: detections that are neither true positives nor ignored.
+    num_fn: visible actors left unmatched.
+  """
+  det: dict
+  boxes: np.ndarray
+  tp: np.ndarray
+  matched: np.ndarray
+  ignored: np.ndarray
+  num_fp: int
+  num_fn: int
+
+
+def detect_and_match(det_all: dict, actors, score_threshold: float,
+                     min_points: int) -> SceneDetections:
+  """Threshold one scene's detections (`det_all`: unbatched `perceive` dict, every score)
+  and match them greedily by score to the scene's actors (`metrics.match_detections`)."""
+  det = inference.apply_score_threshold(det_all, score_threshold)
+  valid = det["valid"]
+  gt, gt_valid, gt_ignore = gt_record(actors, min_points)
+  boxes = det_boxes(det)
+  tp, matched, ignored = metrics.match_detections(boxes, det["score"], valid, gt, gt_valid,
+                                                  MATCH_IOU, gt_ignore=gt_ignore)
+  return SceneDetections(det=det, boxes=boxes, tp=tp, matched=matched, ignored=ignored,
+                         num_fp=int(np.sum(valid & ~tp & ~ignored)),
+                         num_fn=int(np.sum(gt_valid & ~gt_ignore)) - int(np.sum(tp)))
 
 
 def detection_records(model, params, config, data_dir: str, split: str, *,

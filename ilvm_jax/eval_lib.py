@@ -68,9 +68,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from ilvm_jax import checkpoints, inference, metrics
-from ilvm_jax.eval_detection import (MATCH_IOU, calibrate_threshold, dataset_records,
-                                     det_boxes, detection_metrics, gt_record,
+from ilvm_jax import checkpoints, inference
+from ilvm_jax.eval_detection import (calibrate_threshold, dataset_records, det_boxes,
+                                     detect_and_match, detection_metrics, gt_record,
                                      threshold_at_recall, unbatch)
 from ilvm_jax.eval_rows import ROW_NAMES, reduce_rows, scene_rows
 from ilvm_jax.types import ValidationError
@@ -203,14 +203,12 @@ def forecast_scenes(model, variables, config, ds, score_threshold, base_key, *,
       boxes = gt_boxes
       tp, matched = visible.copy(), np.where(visible, np.arange(visible.size), -1)
       ignored = np.zeros_like(visible)
+      n_fp, n_fn = 0, 0
     else:
-      det = inference.apply_score_threshold(det_all, thr)
-      xy, yaw, valid = det["xy_m"], det["yaw_rad"], det["valid"]
-      boxes = det_boxes(det)
-      tp, matched, ignored = metrics.match_detections(boxes, det["score"], valid, gt_boxes,
-                                                      gt_valid, MATCH_IOU, gt_ignore=gt_ignore)
-    n_fp = int(np.sum(valid & ~tp & ~ignored))  # real false positives only
-    n_fn = int(np.sum(visible)) - int(np.sum(tp))
+      sd = detect_and_match(det_all, a, thr, min_points)
+      xy, yaw, valid = sd.det["xy_m"], sd.det["yaw_rad"], sd.det["valid"]
+      boxes, tp, matched, ignored = sd.boxes, sd.tp, sd.matched, sd.ignored
+      n_fp, n_fn = sd.num_fp, sd.num_fn
     num_tp, num_fp, num_fn = num_tp + int(np.sum(tp)), num_fp + n_fp, num_fn + n_fn
     num_ignored += int(np.sum(valid & ignored))
     num_ignored_gt += int(np.sum(gt_ignore))

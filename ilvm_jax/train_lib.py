@@ -24,7 +24,7 @@ from jax.sharding import Mesh
 
 from ilvm_jax import augment, distributed, losses, schedules
 from ilvm_jax.geometry import BevGrid
-from ilvm_jax.model import backbone
+from ilvm_jax.model import backbone, ilvm
 from ilvm_jax.model.detection import detection_targets
 
 class NonFiniteError(FloatingPointError):
@@ -100,7 +100,7 @@ def compute_loss(params, batch, key, *, model, config, beta, noise: bool = True)
   noise: perturb the forecasting graph (`augment.training_graph` with `augment.noise_key`);
   False for validation, which scores the clean labelled graph.
   """
-  graph = augment.labelled_graph(batch.actors, int(config.data.min_points))
+  graph = ilvm.labelled_graph(batch.actors, int(config.data.min_points))
   if noise and augment.is_noisy(config.model):
     graph = augment.training_graph(augment.noise_key(key), graph, config.model, config.data)
   outputs = model.apply({"params": params}, batch, graph, rngs={"latent": key})

@@ -12,7 +12,7 @@ from test_ilvm import CFG, MODEL, SCENE, VALID, VARS, _config
 from ilvm_jax import augment, train_lib
 from ilvm_jax.model import ilvm
 
-CLEAN = augment.labelled_graph(SCENE.actors, int(CFG.data.min_points))
+CLEAN = ilvm.labelled_graph(SCENE.actors, int(CFG.data.min_points))
 
 
 def _noisy_config(**overrides):

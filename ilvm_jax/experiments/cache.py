@@ -14,7 +14,7 @@ import types as pytypes
 
 import numpy as np
 
-from ilvm_jax import eval_detection, inference, metrics
+from ilvm_jax import eval_detection, inference
 from ilvm_jax.data import loader
 from ilvm_jax.experiments.e2e import e2e_config, e2e_model_and_params
 from ilvm_jax.model.latent import ego_to_actor
@@ -184,22 +184,18 @@ def _scene_truth_arrays(scene, min_points: int) -> tuple[dict, dict]:
   return boxes, motion
 
 
-def _scene_detections(scene, det_all, score_threshold: float, gt_valid, min_points: int):
+def _scene_detections(scene, det_all, score_threshold: float, min_points: int):
   """(ActorBoxes fields but features, DetectionMatches fields) of one scene's detections
-  above `score_threshold`."""
-  det = inference.apply_score_threshold(eval_detection.unbatch(det_all), score_threshold)
-  dv = det["valid"]
-  gt_boxes, gt_real, gt_ignore = eval_detection.gt_record(scene.actors, min_points)
-  tp, matched, ignored = metrics.match_detections(
-      eval_detection.det_boxes(det), det["score"], dv, gt_boxes, gt_real,
-      eval_detection.MATCH_IOU, gt_ignore=gt_ignore)
+  above `score_threshold` (`eval_detection.detect_and_match`)."""
+  sd = eval_detection.detect_and_match(eval_detection.unbatch(det_all), scene.actors,
+                                       score_threshold, min_points)
+  det, dv = sd.det, sd.det["valid"]
   boxes = dict(xy_m=np.where(dv[:, None], det["xy_m"], 0.0).astype(np.float32),
                yaw_rad=np.where(dv, det["yaw_rad"], 0.0).astype(np.float32), valid=dv,
                length_m=np.where(dv, det["length_m"], 0.0).astype(np.float32),
                width_m=np.where(dv, det["width_m"], 0.0).astype(np.float32))
-  matches = dict(tp=tp, matched=matched.astype(np.int32),
-                 num_fp=np.int32(np.sum(dv & ~tp & ~ignored)),
-                 num_fn=np.int32(np.sum(gt_valid) - np.sum(tp)))
+  matches = dict(tp=sd.tp, matched=sd.matched.astype(np.int32), num_fp=np.int32(sd.num_fp),
+                 num_fn=np.int32(sd.num_fn))
   return boxes, matches
 
 
@@ -224,8 +220,7 @@ def build_cache(config, model, variables, split: str,
     rows["actors"].append(dict(boxes, features=_pool(model, variables, feats, boxes)))
     rows["motion"].append(motion)
     if score_threshold is not None:
-      det, matches = _scene_detections(scene, det_all, score_threshold, boxes["valid"],
-                                       min_points)
+      det, matches = _scene_detections(scene, det_all, score_threshold, min_points)
       rows["detections"].append(dict(det, features=_pool(model, variables, feats, det)))
       rows["matches"].append(matches)
 

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import ml_collections
 from flax import struct
 
-from ilvm_jax import augment, kinematics
+from ilvm_jax import kinematics
 from ilvm_jax.geometry import BevGrid
 from ilvm_jax.model import backbone as backbone_lib
 from ilvm_jax.model.detection import DetectionHead
@@ -202,7 +202,7 @@ class ILVM(nn.Module):
 
     Args:
       scene: the batch. graph: the boxes to pool at and the actors to forecast; default the
-        clean labelled graph of the visible actors (`augment.labelled_graph`), which is what
+        clean labelled graph of the visible actors (`labelled_graph`), which is what
         inference, able to detect only what the sensor saw, forecasts. The train step passes
         a perturbed one (`augment.training_graph`).
     Needs the 'latent' rng stream (`rngs={'latent': key}`) for the posterior sample.
@@ -219,7 +219,7 @@ class ILVM(nn.Module):
     """
     a = scene.actors
     if graph is None:
-      graph = augment.labelled_graph(a, int(self.data_config.min_points))
+      graph = labelled_graph(a, int(self.data_config.min_points))
     xy, yaw, graph_valid, valid = graph.xy_m, graph.yaw_rad, graph.valid, graph.loss_valid
     x, vel, (logits, box) = self.actor_features_and_velocity(scene.lidar, scene.map, xy, yaw,
                                                              graph_valid)
@@ -238,6 +238,15 @@ class ILVM(nn.Module):
       out.update(velocity_mps=vel, velocity_target_mps=v_target,
                  velocity_valid=v_valid & valid)
     return out
+
+
+def labelled_graph(actors, min_points: int) -> ForecastGraph:
+  """The clean graph: the visible labelled actors (`Actors.visible`) at their boxes, padding
+  sanitised to 0 (it may hold anything) before any arithmetic. actors: batched (..., N)."""
+  valid = jnp.asarray(actors.visible(int(min_points)), bool)
+  xy = jnp.where(valid[..., None], jnp.asarray(actors.xy_m, jnp.float32), 0.0)
+  yaw = jnp.where(valid, jnp.asarray(actors.yaw_rad, jnp.float32), 0.0)
+  return ForecastGraph(xy_m=xy, yaw_rad=yaw, valid=valid, loss_valid=valid)
 
 
 def scale_gradient(x, scale: float):

@@ -2,9 +2,8 @@
 
 The BEV backbone downsamples by 4 (2 m feature cells at the CPU default's 0.5 m input) and
 mixes the ten sweeps of the last second into one feature map, so the few cells an actor's
-past sweeps occupy are blurred together. Measured on the default model (docs/results.md),
-actors that moved 15 m or more in 5 s were forecast to move far less, on oracle boxes as on
-detections, while stationary ones were forecast to within decimetres. The motion of an actor
+past sweeps occupy are blurred together, and fast actors were forecast far too slow
+(docs/results.md, "What changed the detection-mode numbers"). The motion of an actor
 is plain in the input: with ego-motion compensated sweeps, sweep k shows the actor where it
 was k x 0.1 s ago, i.e. displaced along its heading by its speed times that time.
 

@@ -12,12 +12,10 @@ zero, points further out are exactly zero).
 Gradients: `rotated_roi_align` has a custom VJP. The backward of a gather is a scatter-add,
 which dominates on XLA CPU; the custom backward does ONE scatter-add (`segment_sum`) of all
 four bilinear corners over flattened (batch, cell) indices instead of four, and keeps only
-the indices and weights as residuals. Measured here (2 shared CPU cores, B=4, N=64, R=16,
-C=96 on the 72 x 40 default feature grid): forward 2-3.5 ms, forward+gradient 50-52 ms with
-the custom VJP vs 64-67 ms with autodiff (a ~25% gain; sorted-index and cumsum variants of
-the scatter were slower). Gradients flow to the features only: sampling positions
-(detections or ground-truth boxes) are treated as constants (`stop_gradient`), their
-cotangents are zero. `rotated_roi_align_reference` is the same forward differentiated by
+the indices and weights as residuals (about a quarter faster than autodiff on XLA:CPU:
+docs/results.md, "Rotated RoI Align backward"). Gradients flow to the features only:
+sampling positions (detections or ground-truth boxes) are treated as constants
+(`stop_gradient`), their cotangents are zero. `rotated_roi_align_reference` is the same forward differentiated by
 plain autodiff (for tests and comparison).
 """
 from __future__ import annotations
