@@ -28,13 +28,30 @@ def tiny_dataset(tmp_path_factory, tiny_config):
   return out
 
 
-# Compiling random-number generation under jax's default partitionable threefry takes ~5 s
-# per new shape on this CPU (measured), which dominates parameter init in tests. The
-# non-partitionable variant is equally deterministic; tests only compare runs made under
-# the same setting.
-import jax  # noqa: E402
+NUSCENES_SKIP_REASON = (
+    "nuscenes-devkit is not installed; these tests need it: pip install --no-deps "
+    "nuscenes-devkit==1.2.0 (after pip install -e '.[nuscenes]'), see README")
 
-jax.config.update("jax_threefry_partitionable", False)
+
+@pytest.fixture(scope="session")  # session: skips before the session's tiny_dataset is made
+def devkit():
+  """The official nuscenes-devkit module; skips the test (with the reason) without it."""
+  return pytest.importorskip("nuscenes", reason=NUSCENES_SKIP_REASON)
+
+
+@pytest.fixture(scope="module")
+def data_config():
+  """`config.data` of configs/nuscenes.py:test (the nuScenes adapter's tests)."""
+  from configs import nuscenes as nuscenes_config
+  return nuscenes_config.get_config("test").data
+
+
+# The production RNG: the threefry variant of the configs' train.threefry_partitionable,
+# selected by the same function the entry points call (tests that build models in-process
+# never pass through train.py).
+from ilvm_jax import train_lib  # noqa: E402
+
+train_lib.setup_prng(test_config.get_config().train)
 
 # Property tests draw the same examples on every run (CI must not be flaky); a run with
 # HYPOTHESIS_PROFILE=explore searches new examples.

@@ -1,4 +1,4 @@
-"""Constants and the shapely box oracle shared by the test modules."""
+"""Constants, jitted module init and the shapely box oracle shared by the test modules."""
 import os
 
 # A persistent compilation cache kept across test sessions (entries are keyed by the
@@ -26,3 +26,11 @@ def shapely_iou(boxes_a, boxes_b):
   inter = shapely.area(shapely.intersection(pa, pb))
   union = shapely.area(pa) + shapely.area(pb) - inter
   return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
+def init_module(module, *args):
+  """Jitted flax init with key 0 under the classic threefry (the partitionable one, jax's
+  default, compiles very slowly on this XLA CPU build: seconds per random-array shape)."""
+  import jax
+  with jax.threefry_partitionable(False):
+    return jax.jit(module.init)(jax.random.key(0), *args)

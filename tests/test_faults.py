@@ -1,8 +1,8 @@
 """Faults and bad input: one clean line each, and no earlier file changed.
 
 One test per kind. Each runs the command a user runs (a subprocess, so the exit status and
-stderr are what a user sees; the stats file kinds call `stats.main` in this process, the
-same code path without an interpreter start each) and asserts:
+stderr are what a user sees) and asserts (helpers: tests/fault_helpers.py; the bad scene
+file and benchmark-flag kinds are tests/test_faults_files.py):
 
 * the exit status (2 for an error, 0 for a fault the command recovers from);
 * stderr holds ONE line of the project's form, `PROG: error: <what>, <where>` (or
@@ -14,10 +14,10 @@ Training kinds use the synthetic 32 m x 16 m grid of tests/test_train.py (same c
 values, so the persistent compilation cache is shared with it) on one network: no val
 split, so a run is init + 4 steps + 2 saves. The two long scenarios (SIGKILL during a
 checkpoint save, then the restart; SIGKILL during generation, then the rerun) run in
-threads from the start of the module (`background`) while the quick kinds are tested.
+threads from the start of the module (`background`) while the command-line kinds are
+tested.
 """
 import concurrent.futures
-import hashlib
 import json
 import os
 import random
@@ -30,113 +30,10 @@ import time
 import numpy as np
 import pytest
 
-from ilvm_jax.data import loader, stats, store, synthetic
-from tests.helpers import JAX_CACHE
-
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CACHE = JAX_CACHE
-TRAIN = dict(num_steps=4, checkpoint_every=2, log_every=2, keep_checkpoints=3,
-             val_eval_every=0)
-
-
-# ------------------------------------------------------------------------------ helpers
-
-
-def hashes(root) -> dict:
-  """{relative path: sha256} of every file under `root` (a file: just that one)."""
-  root = str(root)
-  if os.path.isfile(root):
-    return {"": hashlib.sha256(open(root, "rb").read()).hexdigest()}
-  out = {}
-  for d, _, files in os.walk(root):
-    for f in files:
-      p = os.path.join(d, f)
-      with open(p, "rb") as fh:
-        out[os.path.relpath(p, root)] = hashlib.sha256(fh.read()).hexdigest()
-  return out
-
-
-def assert_unchanged(before: dict, after: dict) -> None:
-  """Every file of `before` is in `after` with the same bytes (new files allowed)."""
-  changed = sorted(k for k in before if after.get(k) != before[k])
-  assert not changed, f"files changed or removed: {changed[:5]}"
-
-
-def env(**extra):
-  e = dict(os.environ, JAX_PLATFORMS="cpu", JAX_THREEFRY_PARTITIONABLE="0")
-  e["PYTHONPATH"] = REPO + os.pathsep + e.get("PYTHONPATH", "")
-  e.update(extra)
-  return e
-
-
-def run(args, timeout=180):
-  """Runs `python ARGS...` in the repository root; the CompletedProcess (text)."""
-  return subprocess.run([sys.executable, *args], cwd=REPO, env=env(), capture_output=True,
-                        text=True, timeout=timeout)
-
-
-def _lines(text, kind):
-  return [line for line in text.splitlines() if f": {kind}: " in line]
-
-
-def assert_one_line(res, prog, kind, *culprits, status=None):
-  """Exit status, exactly one `PROG: kind: ...` line on stderr naming every culprit, no
-  traceback anywhere; for an error, nothing else on stderr either."""
-  status = (2 if kind == "error" else 0) if status is None else status
-  out = res.stdout + res.stderr
-  assert res.returncode == status, out[-3000:]
-  assert "Traceback" not in out, out[-3000:]
-  lines = _lines(res.stderr, kind)
-  assert len(lines) == 1, res.stderr[-3000:]
-  line = lines[0]
-  assert line.startswith(f"{prog}: {kind}: "), line
-  for c in culprits:
-    assert str(c) in line, (c, line)
-  if kind == "error":
-    assert res.stderr.strip() == line, res.stderr[-3000:]
-  return line
-
-
-def write_config(path, data_dir, **train):
-  """A configs/-style file: configs/test.py on the synthetic grid of tests/test_train.py."""
-  body = [f"c.data.data_dir = {data_dir!r}",
-          "c.data.length_m, c.data.width_m, c.data.cell_m = 32.0, 16.0, 1.0",
-          "c.data.height_m, c.data.height_bin_m, c.data.lidar.num_sweeps = 2.0, 1.0, 2",
-          "c.data.max_actors = 8",
-          f"c.train.compilation_cache_dir = {CACHE!r}"]
-  body += [f"c.train.{k} = {v!r}" for k, v in train.items()]
-  with open(path, "w") as f:
-    f.write("from configs import test\n\n\ndef get_config():\n  c = test.get_config()\n"
-            + "".join(f"  {line}\n" for line in body) + "  return c\n")
-  return str(path)
-
-
-def write_synthetic(d, networks, per_network=2, seed=0):
-  os.makedirs(d, exist_ok=True)
-  rng = np.random.default_rng(seed)
-  for net in range(networks):
-    for k in range(per_network):
-      scene = synthetic.make_synthetic_scene(rng, int(rng.integers(1, 6)), (32, 16),
-                                             num_map_channels=13)
-      meta = synthetic.make_synthetic_meta(scene, network_id=net, scene_index=k)
-      store.write_scene(os.path.join(d, f"net{net}_scene{k}.npz"), scene, meta)
-  return str(d)
-
-
-def rewrite(src, dst, change):
-  """Copies scene file `src` to `dst` with `change(arrays)` applied (no validation)."""
-  with np.load(src, allow_pickle=False) as z:
-    arrays = {k: z[k] for k in z.files}
-  change(arrays)
-  np.savez_compressed(dst, **arrays)
-  os.replace(dst if dst.endswith(".npz") else dst + ".npz", dst)
-
-
-def truncate_files(root, fraction=0.5):
-  for d, _, files in os.walk(root):
-    for f in files:
-      p = os.path.join(d, f)
-      os.truncate(p, int(os.path.getsize(p) * fraction))
+from ilvm_jax.data import loader
+from tests.fault_helpers import (REPO, TRAIN, assert_one_line, assert_unchanged, env, hashes,
+                                 make_one_net, rewrite, run, truncate_files, write_config,
+                                 write_synthetic)
 
 
 # ------------------------------------------------------------------------------ fixtures
@@ -144,10 +41,7 @@ def truncate_files(root, fraction=0.5):
 
 @pytest.fixture(scope="module")
 def one_net(tmp_path_factory):
-  """Synthetic scenes of one network (train split only) and a training config file."""
-  root = tmp_path_factory.mktemp("faults_one_net")
-  data = write_synthetic(str(root / "data"), networks=1)
-  return data, write_config(root / "cfg.py", data, **TRAIN)
+  return make_one_net(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
@@ -234,123 +128,6 @@ def background(request, one_net, tmp_path_factory):
 @pytest.fixture(scope="module")
 def killed_run(background):
   return background["save"].result(timeout=900)
-
-
-# ------------------------------------------------------------------------------ scene files
-# python -m ilvm_jax.data.stats on bad files: in process (stats.main), one as a subprocess.
-
-
-def _stats_error(capsys, argv):
-  with pytest.raises(SystemExit) as e:
-    stats.main(argv)
-  res = subprocess.CompletedProcess(argv, e.value.code, *capsys.readouterr())
-  return res
-
-
-@pytest.fixture
-def scenes_copy(one_net, tmp_path):
-  d = str(tmp_path / "scenes")
-  shutil.copytree(one_net[0], d)
-  return d, sorted(loader.list_scenes(d))
-
-
-def test_stats_truncated_file(scenes_copy, capsys):
-  d, paths = scenes_copy
-  os.truncate(paths[1], os.path.getsize(paths[1]) // 2)
-  before = hashes(d)
-  res = _stats_error(capsys, [d])
-  assert_one_line(res, "ilvm_jax.data.stats", "error", paths[1], "not a readable npz")
-  assert_unchanged(before, hashes(d))
-
-
-def test_stats_junk_file(scenes_copy, capsys):
-  d, paths = scenes_copy
-  with open(paths[0], "wb") as f:
-    f.write(b"not a scene\n" * 50)
-  before = hashes(d)
-  res = _stats_error(capsys, [d])
-  assert_one_line(res, "ilvm_jax.data.stats", "error", paths[0], "field 'file'")
-  assert_unchanged(before, hashes(d))
-
-
-def test_stats_nan_coordinate(scenes_copy, capsys):
-  d, paths = scenes_copy
-
-  def nan(a):
-    a["actors.xy_m"] = a["actors.xy_m"].copy()
-    a["actors.xy_m"][0, 0] = np.nan
-  rewrite(paths[1], paths[1], nan)
-  before = hashes(d)
-  res = _stats_error(capsys, [d])
-  assert_one_line(res, "ilvm_jax.data.stats", "error", paths[1], "actors.xy_m")
-  assert_unchanged(before, hashes(d))
-
-
-def test_stats_wrong_dtype(scenes_copy, capsys):
-  d, paths = scenes_copy
-  rewrite(paths[0], paths[0],
-          lambda a: a.update({"actors.class_id": a["actors.class_id"].astype(np.float32)}))
-  before = hashes(d)
-  res = _stats_error(capsys, [d])
-  assert_one_line(res, "ilvm_jax.data.stats", "error", paths[0], "actors.class_id",
-                  "dtype float32")
-  assert_unchanged(before, hashes(d))
-
-
-def test_stats_empty_directory(tmp_path):
-  """The module entry point itself (a subprocess)."""
-  (tmp_path / "notes.txt").write_text("a user's file\n")
-  before = hashes(tmp_path)
-  res = run(["-m", "ilvm_jax.data.stats", str(tmp_path)])
-  assert_one_line(res, "ilvm_jax.data.stats", "error", str(tmp_path), "no scene files")
-  assert_unchanged(before, hashes(tmp_path))
-
-
-def test_stats_check_names_every_bad_file(scenes_copy, capsys):
-  """--check reads every file in full: one error line per bad file, exit status 2."""
-  d, paths = scenes_copy
-  os.truncate(paths[0], 100)
-
-  def nan(a):
-    a["ego.past_xy_m"] = np.full_like(a["ego.past_xy_m"], np.inf)
-  rewrite(paths[1], paths[1], nan)
-  before = hashes(d)
-  assert stats.main([d, "--check"]) == 2
-  err = capsys.readouterr().err
-  lines = err.strip().splitlines()
-  assert len(lines) == 2 and "Traceback" not in err, err
-  assert paths[0] in lines[0] and paths[1] in lines[1] and "ego.past_xy_m" in lines[1]
-  assert all(line.startswith("ilvm_jax.data.stats: error: field '") for line in lines)
-  assert_unchanged(before, hashes(d))
-
-
-def test_show_bad_file(scenes_copy, capsys, tmp_path):
-  from ilvm_jax.data import show
-  d, paths = scenes_copy
-  os.truncate(paths[0], 10)
-  before = hashes(d)
-  with pytest.raises(SystemExit) as e:
-    show.main([paths[0], "--out", str(tmp_path / "s.png")])
-  res = subprocess.CompletedProcess([], e.value.code, *capsys.readouterr())
-  assert_one_line(res, "ilvm_jax.data.show", "error", paths[0])
-  assert_unchanged(before, hashes(d))
-  assert not (tmp_path / "s.png").exists()
-
-
-def test_traceback_only_in_debug_mode_and_for_bugs(scenes_copy, capsys):
-  """--verbosity=1 shows the project error's traceback (the exception propagates); an
-  exception that is not the project's (a bug) always does."""
-  from ilvm_jax import cli
-  from ilvm_jax.types import ValidationError
-  d, paths = scenes_copy
-  os.truncate(paths[0], 10)
-  with pytest.raises(ValidationError, match="not a readable npz"):
-    stats.main([d, "--verbosity=1"])
-  with pytest.raises(ZeroDivisionError):
-    cli.run(lambda: 1 / 0)
-  with pytest.raises(ValueError, match="a bug"):   # a ValueError naming no config key
-    cli.run(lambda: (_ for _ in ()).throw(ValueError("a bug")))
-  assert capsys.readouterr().err == ""
 
 
 # ------------------------------------------------------------------------------ command-line input
@@ -612,38 +389,3 @@ def _alive(pid):
       return f.read().rsplit(")", 1)[1].split()[0] != "Z"
   except OSError:
     return False
-
-
-def test_bench_unknown_benchmark_and_bad_flag():
-  res = run(["-m", "ilvm_jax.bench", "no_such_bench"], timeout=120)
-  assert_one_line(res, "ilvm_jax.bench", "error", "'no_such_bench'", "command line")
-  res = run(["-m", "ilvm_jax.bench", "train_step", "--steps", "abc"], timeout=120)
-  assert_one_line(res, "ilvm_jax.bench train_step", "error", "--steps", "'abc'")
-
-
-def test_bench_missing_config_file(tmp_path):
-  missing = tmp_path / "nope.py"
-  res = run(["-m", "ilvm_jax.bench", "train_step", "--config", str(missing)], timeout=120)
-  assert_one_line(res, "ilvm_jax.bench train_step", "error", "no such config file",
-                  str(missing))
-  assert not missing.exists()
-
-
-def test_bench_sampling_bad_peer(tmp_path):
-  """A peer interpreter that is missing, or cannot import torch, fails in one line before any
-  timing; so does a missing peer script."""
-  script = tmp_path / "peer.py"
-  res = run(["-m", "ilvm_jax.bench", "sampling", "--peer", sys.executable, "--peer_script",
-             str(script)], timeout=120)
-  assert_one_line(res, "ilvm_jax.bench sampling", "error", "no peer script", "--peer_script")
-  script.write_text("")
-  missing = tmp_path / "no_python"
-  res = run(["-m", "ilvm_jax.bench", "sampling", "--peer", str(missing), "--peer_script",
-             str(script)], timeout=120)
-  assert_one_line(res, "ilvm_jax.bench sampling", "error", "cannot run", "--peer")
-  fake = tmp_path / "python_without_torch"
-  fake.write_text("#!/bin/sh\nexec python3 -S -c 'import torch'\n")
-  fake.chmod(0o755)
-  res = run(["-m", "ilvm_jax.bench", "sampling", "--peer", str(fake), "--peer_script",
-             str(script)], timeout=120)
-  assert_one_line(res, "ilvm_jax.bench sampling", "error", "cannot import torch", "--peer")

@@ -1,0 +1,100 @@
+"""Rotated RoI Align and the actor CNN (ilvm_jax.model.roi): sampling pattern in the actor
+frame, zeros outside the map and for padding, the custom VJP against autodiff."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import test as test_config
+from ilvm_jax.geometry import BevGrid
+from ilvm_jax.model import roi
+from tests.helpers import init_module
+
+CFG = test_config.get_config()
+
+
+# ----------------------------------------------------------------------------- RoI Align
+
+
+FGRID = BevGrid(144.0, 80.0, 4.0)   # (36, 20) feature cells
+
+
+def _coord_features():
+  c = jnp.asarray(FGRID.cell_centres())                       # (fx, fy, 2): x, y coordinates
+  return jnp.concatenate([c, jnp.ones(c.shape[:-1] + (1,))], -1)[None]   # (1, fx, fy, 3)
+
+
+def test_roi_constant_map_gives_constant_features_inside():
+  feats = jnp.full((1,) + FGRID.shape + (2,), 3.5)
+  xy = jnp.array([[[0.0, 0.0], [20.0, 5.0]]])
+  yaw = jnp.array([[0.7, -2.0]])
+  out = roi.rotated_roi_align(feats, FGRID, xy, yaw, behind_m=10, ahead_m=20, side_m=10, size=8)
+  assert out.shape == (1, 2, 8, 8, 2)
+  np.testing.assert_allclose(np.asarray(out), 3.5, rtol=1e-6)
+
+
+@pytest.mark.parametrize("yaw", [0.0, math.pi / 2])
+def test_roi_samples_coordinate_pattern_in_actor_frame(yaw):
+  x0, y0 = 6.0, -4.0
+  out = roi.rotated_roi_align(_coord_features(), FGRID, jnp.array([[[x0, y0]]]),
+                              jnp.array([[yaw]]), behind_m=10, ahead_m=30, side_m=10, size=4)
+  out = np.asarray(out[0, 0])                                 # (R, R, 3)
+  u = -10 + (np.arange(4) + 0.5) * 10.0                       # along the heading
+  v = -10 + (np.arange(4) + 0.5) * 5.0                        # across, right to left
+  if yaw == 0.0:   # rows run along +x, columns along +y
+    want_x = x0 + u[:, None] + 0 * v[None]
+    want_y = y0 + 0 * u[:, None] + v[None]
+  else:            # heading +y: rows run along +y, columns (towards the left) along -x
+    want_x = x0 - v[None] + 0 * u[:, None]
+    want_y = y0 + u[:, None] + 0 * v[None]
+  np.testing.assert_allclose(out[..., 0], want_x, atol=1e-4)
+  np.testing.assert_allclose(out[..., 1], want_y, atol=1e-4)
+
+
+def test_roi_zero_outside_map_and_padding():
+  feats = jnp.ones((1,) + FGRID.shape + (1,))
+  xy = jnp.array([[[500.0, 0.0], [np.nan, np.nan], [30.0, 0.0]]])
+  yaw = jnp.array([[0.0, np.nan, 0.0]])
+  valid = jnp.array([[True, False, True]])
+  out = np.asarray(roi.rotated_roi_align(feats, FGRID, xy, yaw, valid=valid, size=8))
+  assert np.isfinite(out).all()
+  np.testing.assert_array_equal(out[0, :2], 0.0)
+  # The default region (10 m behind, 70 ahead, 40 each side) at x = 30 m runs off the map.
+  assert out[0, 2].max() == 1.0 and out[0, 2].min() == 0.0
+
+
+def test_roi_gradients_custom_vjp_equal_autodiff_and_jit():
+  rng = np.random.default_rng(3)
+  feats = jnp.asarray(rng.normal(size=(2,) + FGRID.shape + (5,)), jnp.float32)
+  xy = jnp.asarray(rng.uniform(-30, 30, (2, 3, 2)), jnp.float32)
+  yaw = jnp.asarray(rng.uniform(-3, 3, (2, 3)), jnp.float32)
+  valid = jnp.array([[True, True, False], [True, False, True]])
+  w = jnp.asarray(rng.normal(size=(2, 3, 8, 8, 5)), jnp.float32)
+
+  def loss(fn):
+    return lambda f: jnp.sum(w * fn(f, FGRID, xy, yaw, valid=valid, size=8) ** 2)
+
+  g_custom = jax.grad(loss(roi.rotated_roi_align))(feats)
+  g_ref = jax.grad(loss(roi.rotated_roi_align_reference))(feats)
+  g_jit = jax.jit(jax.grad(loss(roi.rotated_roi_align)))(feats)
+  assert float(jnp.abs(g_custom).sum()) > 0                # gradients reach the feature map
+  assert float(jnp.abs(g_custom).max()) > 0 and not np.all(np.asarray(g_custom) != 0)
+  np.testing.assert_allclose(np.asarray(g_custom), np.asarray(g_ref), rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(g_jit), np.asarray(g_ref), rtol=1e-5, atol=1e-5)
+  f_jit = jax.jit(lambda f: roi.rotated_roi_align(f, FGRID, xy, yaw, valid=valid, size=8))(feats)
+  f_eager = roi.rotated_roi_align(feats, FGRID, xy, yaw, valid=valid, size=8)
+  np.testing.assert_allclose(np.asarray(f_jit), np.asarray(f_eager), atol=1e-5)
+  # Positions are constants for the custom VJP.
+  gxy = jax.grad(lambda p: jnp.sum(roi.rotated_roi_align(feats, FGRID, p, yaw, size=8)))(xy)
+  np.testing.assert_array_equal(np.asarray(gxy), 0.0)
+
+
+def test_actor_cnn_shape():
+  m = CFG.model
+  x = jnp.ones((2, 3, m.roi_size, m.roi_size, CFG.model.header_filters))
+  cnn = roi.ActorCNN(tuple(m.actor_cnn_filters), m.actor_feature_dim, m.groups)
+  params = init_module(cnn, x)
+  out = jax.jit(cnn.apply)(params, x)
+  assert out.shape == (2, 3, m.actor_feature_dim) and bool(jnp.all(jnp.isfinite(out)))
