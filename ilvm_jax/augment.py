@@ -40,12 +40,6 @@ def noise_key(step_key: jax.Array) -> jax.Array:
   return jax.random.fold_in(step_key, _NOISE_STREAM)
 
 
-def is_noisy(model_config) -> bool:
-  """Whether any training-time noise of `config.model` is on."""
-  return any(float(model_config[k]) > 0 for k in ("pose_noise_xy_m", "pose_noise_yaw_deg",
-                                                  "graph_drop_prob", "graph_distractor_prob"))
-
-
 def perturb_poses(key, xy_m, yaw_rad, valid, *, xy_std_m: float, yaw_std_deg: float):
   """Centre offsets ~ N(0, xy_std_m^2) per axis and heading offsets ~ N(0, yaw_std_deg^2)
   (wrapped to (-pi, pi]) on valid actors; padded actors untouched.

@@ -31,7 +31,6 @@ import os
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ilvm_jax import cli
 
@@ -271,19 +270,11 @@ class CheckpointMismatchError(ValueError):
   """The checkpoint's parameter tree differs from the one the config builds."""
 
 
-def _path_str(path) -> str:
-  return "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
-
-
-def _shapes(tree) -> dict[str, tuple]:
-  leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
-  return {_path_str(p): tuple(np.shape(v)) for p, v in leaves}
-
-
 def check_params_match(expected, restored, source: str = "checkpoint") -> None:
   """Raises CheckpointMismatchError naming the first parameter whose presence or shape
   differs between `expected` (e.g. the abstract tree of `model.init`) and `restored`."""
-  want, got = _shapes(expected), _shapes(restored)
+  want, got = ({k: shape for k, (shape, _) in leaf_specs(t).items()}
+               for t in (expected, restored))
   for path in list(want) + [p for p in got if p not in want]:
     if path not in got:
       msg = f"parameter '{path}' {want[path]} of the config is missing from it"

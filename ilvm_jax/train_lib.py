@@ -101,7 +101,7 @@ def compute_loss(params, batch, key, *, model, config, beta, noise: bool = True)
   False for validation, which scores the clean labelled graph.
   """
   graph = ilvm.labelled_graph(batch.actors, int(config.data.min_points))
-  if noise and augment.is_noisy(config.model):
+  if noise:   # the identity when every noise key is 0
     graph = augment.training_graph(augment.noise_key(key), graph, config.model, config.data)
   outputs = model.apply({"params": params}, batch, graph, rngs={"latent": key})
   grid = detection_grid(config)

@@ -32,6 +32,14 @@ def _stats_error(capsys, argv):
   return res
 
 
+def _stats_fails_on(capsys, d, *culprits):
+  """stats on `d` ends in one error line naming every culprit; no file of `d` changed."""
+  before = hashes(d)
+  res = _stats_error(capsys, [d])
+  assert_one_line(res, "ilvm_jax.data.stats", "error", *culprits)
+  assert_unchanged(before, hashes(d))
+
+
 @pytest.fixture
 def scenes_copy(one_net, tmp_path):
   d = str(tmp_path / "scenes")
@@ -42,20 +50,14 @@ def scenes_copy(one_net, tmp_path):
 def test_stats_truncated_file(scenes_copy, capsys):
   d, paths = scenes_copy
   os.truncate(paths[1], os.path.getsize(paths[1]) // 2)
-  before = hashes(d)
-  res = _stats_error(capsys, [d])
-  assert_one_line(res, "ilvm_jax.data.stats", "error", paths[1], "not a readable npz")
-  assert_unchanged(before, hashes(d))
+  _stats_fails_on(capsys, d, paths[1], "not a readable npz")
 
 
 def test_stats_junk_file(scenes_copy, capsys):
   d, paths = scenes_copy
   with open(paths[0], "wb") as f:
     f.write(b"not a scene\n" * 50)
-  before = hashes(d)
-  res = _stats_error(capsys, [d])
-  assert_one_line(res, "ilvm_jax.data.stats", "error", paths[0], "field 'file'")
-  assert_unchanged(before, hashes(d))
+  _stats_fails_on(capsys, d, paths[0], "field 'file'")
 
 
 def test_stats_nan_coordinate(scenes_copy, capsys):
@@ -65,21 +67,14 @@ def test_stats_nan_coordinate(scenes_copy, capsys):
     a["actors.xy_m"] = a["actors.xy_m"].copy()
     a["actors.xy_m"][0, 0] = np.nan
   rewrite(paths[1], paths[1], nan)
-  before = hashes(d)
-  res = _stats_error(capsys, [d])
-  assert_one_line(res, "ilvm_jax.data.stats", "error", paths[1], "actors.xy_m")
-  assert_unchanged(before, hashes(d))
+  _stats_fails_on(capsys, d, paths[1], "actors.xy_m")
 
 
 def test_stats_wrong_dtype(scenes_copy, capsys):
   d, paths = scenes_copy
   rewrite(paths[0], paths[0],
           lambda a: a.update({"actors.class_id": a["actors.class_id"].astype(np.float32)}))
-  before = hashes(d)
-  res = _stats_error(capsys, [d])
-  assert_one_line(res, "ilvm_jax.data.stats", "error", paths[0], "actors.class_id",
-                  "dtype float32")
-  assert_unchanged(before, hashes(d))
+  _stats_fails_on(capsys, d, paths[0], "actors.class_id", "dtype float32")
 
 
 def test_stats_empty_directory(tmp_path):
