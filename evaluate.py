@@ -28,7 +28,8 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   logging.set_verbosity(logging.WARNING)  # orbax logs every restore at INFO
-  from ilvm_jax import eval_lib
+  from ilvm_jax import eval_lib, train_lib
+  train_lib.setup_compilation_cache(FLAGS.config.train.compilation_cache_dir)
   eval_lib.evaluate(FLAGS.config, FLAGS.workdir)
 
 

@@ -27,7 +27,8 @@ def main(argv):
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   if not FLAGS["verbosity"].present:  # orbax logs every checkpoint at INFO: default WARNING
     logging.set_verbosity(logging.WARNING)
-  from ilvm_jax import train_loop
+  from ilvm_jax import train_lib, train_loop
+  train_lib.setup_compilation_cache(FLAGS.config.train.compilation_cache_dir)
   train_loop.train_and_evaluate(FLAGS.config, FLAGS.workdir)
 
 

@@ -163,6 +163,8 @@ def main(argv=None) -> int:
 
   def run(args) -> int:
     config = cli.load_config(args.config)
+    from ilvm_jax import train_lib
+    train_lib.setup_compilation_cache(config.train.compilation_cache_dir)
     print(json.dumps(report(config, args.workdir, args.split, args.scenes, args.samples),
                      indent=1), flush=True)
     return 0

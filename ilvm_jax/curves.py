@@ -106,6 +106,9 @@ def main(argv=None) -> int:
 
   def run(args) -> int:
     config = cli.load_config(args.config) if args.from_checkpoints else None
+    if config is not None:
+      from ilvm_jax import train_lib
+      train_lib.setup_compilation_cache(config.train.compilation_cache_dir)
     runs = {}
     for w in args.workdirs:
       label = os.path.basename(os.path.normpath(w))

@@ -253,7 +253,6 @@ def evaluate(config, workdir: str, progress: bool = True) -> dict:
   from ilvm_jax.model.ilvm import build_model
 
   validate_eval_config(config)
-  train_lib.setup_compilation_cache(config.train.compilation_cache_dir)
   train_lib.setup_prng(config.train)
   e = config.eval
   if not os.path.isdir(checkpoints.checkpoint_dir(workdir)):

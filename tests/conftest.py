@@ -46,6 +46,15 @@ def data_config():
   return nuscenes_config.get_config("test").data
 
 
+@pytest.fixture(scope="session", autouse=True)
+def jax_compile_cache():
+  """The persistent test compilation cache (`tests.helpers.JAX_CACHE`), on for every test:
+  the library never sets it, the entry points do (from `train.compilation_cache_dir`)."""
+  from ilvm_jax import train_lib
+  from tests.helpers import JAX_CACHE
+  return train_lib.setup_compilation_cache(JAX_CACHE)
+
+
 # The production RNG: the threefry variant of the configs' train.threefry_partitionable,
 # selected by the same function the entry points call (tests that build models in-process
 # never pass through train.py).

@@ -46,7 +46,6 @@ def make_config(tiny_config, data_dir, **eval_overrides):
 def setup(tiny_dataset, tiny_config, tmp_path_factory):
   """(config, workdir with a step-0 checkpoint, model, params, a padded test scene)."""
   config = make_config(tiny_config, tiny_dataset)
-  train_lib.setup_compilation_cache(CACHE)
   workdir = str(tmp_path_factory.mktemp("eval_run"))
   paths = loader.scenes_for_split(tiny_dataset, "train", config.data)
   ds = loader.SceneDataset(paths, config.data, 1, 0, shuffle=False)

@@ -39,7 +39,6 @@ def run_experiments(config, workdir: str, suite: str = "all") -> dict:
   runs = suite_runs(config, suite)
   if suite in ("planning", "all"):
     validate_planning_config(config)
-  train_lib.setup_compilation_cache(config.train.compilation_cache_dir)
   train_lib.setup_prng(config.train)
   os.makedirs(workdir, exist_ok=True)
   timings: dict[str, Any] = {}
@@ -95,6 +94,7 @@ def main(argv=None) -> int:
       raise app.UsageError(f"unexpected arguments: {argv_[1:]}")
     if not FLAGS["verbosity"].present:
       absl_logging.set_verbosity(absl_logging.WARNING)
+    train_lib.setup_compilation_cache(FLAGS.config.train.compilation_cache_dir)
     s = run_experiments(FLAGS.config, FLAGS.workdir, FLAGS.suite)
     for t in s["tables"]:
       with open(os.path.join(FLAGS.workdir, "results", t)) as fh:
