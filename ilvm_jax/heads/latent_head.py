@@ -22,15 +22,14 @@ Z-independent terms (W_x x, the SIM's pose term) are computed once, as in
 `ilvm.sample_scenes`). M1 then draws every waypoint from its own Gaussian (ancestral).
 Noise leaves: 'z' (S, B, N, latent_dim) and, for M1, 'waypoints' (S, B, N, T, 2).
 
-S is decoded in chunks of `model.sample_chunk` samples (0: `ilvm.auto_chunk`, cache-sized
-edge tensors), sequentially over chunks, as `ilvm.sample_scenes` (see `sample_with_noise`).
+S is decoded in chunks of `model.sample_chunk` samples (0: cache-sized edge tensors),
+sequentially over chunks, with the full model's `sampling.map_chunks` (`sample_with_noise`).
 """
 from __future__ import annotations
 
 import functools
 import math
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
@@ -42,7 +41,7 @@ from ilvm_jax.heads.explicit_decoder import GaussianSimDecoder
 from ilvm_jax.heads.mlp_decoder import MlpDecoder
 from ilvm_jax.heads.mlp_latent import MlpEncoder, MlpPrior
 from ilvm_jax.model import latent
-from ilvm_jax.model.sampling import auto_chunk
+from ilvm_jax.model import sampling
 
 PRIOR_KINDS = ("sim", "mlp", "fixed")
 ENCODER_KINDS = ("sim", "mlp")
@@ -150,47 +149,31 @@ class LatentHead(HeadBase):
     return spec
 
   def sample_chunk(self, num_samples: int, batch_shape) -> int:
-    """Samples decoded at once: `model.sample_chunk`, 0 = `ilvm.auto_chunk` (cache-sized)."""
-    chunk = int(self.model_config.sample_chunk)
-    if chunk < 0:
-      raise ValueError(f"config key 'model.sample_chunk': {chunk}, want >= 0 (0: auto)")
-    if not chunk:
-      chunk = auto_chunk(batch_shape[-1], math.prod(batch_shape[:-1]),
-                         neighbours=int(self.model_config.sim_neighbours))
-    return max(1, min(chunk, num_samples))
+    """Samples decoded at once: `model.sample_chunk` (0: cache-sized), balanced over S
+    (`sampling.resolve_chunk`, as the full model)."""
+    return sampling.resolve_chunk(int(self.model_config.sample_chunk), num_samples,
+                                  batch_shape[-1], math.prod(batch_shape[:-1]),
+                                  int(self.model_config.sim_neighbours))
 
   def sample_with_noise(self, x, xy_m, yaw_rad, valid, noise):
     """(S, B, N, T, 2): Z^s = mu + sigma * noise['z'][s] from the prior, decoded.
 
-    The prior runs once. S is decoded in ceil(S / chunk) sequential chunks (`nn.scan`,
-    i.e. lax.scan, over chunks; within a chunk the samples broadcast through the decoder)
-    so that the (chunk, B, N, N, hidden) edge tensors stay cache-sized, as
-    `ilvm.sample_scenes` does; the last chunk is padded with copies of the last sample's
-    noise and the padding dropped. Chunking does not change the samples (tested).
+    The prior runs once. S is decoded in sequential chunks by `sampling.map_chunks`, the
+    full model's chunking (within a chunk the samples broadcast through the decoder), so
+    the (chunk, B, N, N, hidden) edge tensors stay cache-sized. The decoder runs there as a
+    pure function of its variables (an unbound clone), since a bound flax module cannot be
+    called inside `lax.map`. Chunking does not change the samples (tested).
     """
     x, xy_m, yaw_rad, valid = sanitize_inputs(x, xy_m, yaw_rad, valid)
     mu, sigma = self.prior(x, xy_m, yaw_rad, valid)
     ctx = (x, mu, sigma, xy_m, yaw_rad, valid)
-    s = noise["z"].shape[0]
-    chunk = self.sample_chunk(s, valid.shape)
-    body = functools.partial(_decode_noise, explicit=self.explicit)
-    if chunk >= s:
-      return body(self.decoder, noise, ctx)
-    n_chunks = -(-s // chunk)
-    pad = n_chunks * chunk - s
-
-    def split(a):
-      if pad:
-        a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
-      return a.reshape((n_chunks, chunk) + a.shape[1:])
-
-    scan = nn.scan(lambda mdl, c, nz, cx: (c, body(mdl, nz, cx)), variable_broadcast="params",
-                   split_rngs={"params": False}, in_axes=(0, nn.broadcast), out_axes=0)
-    _, y = scan(self.decoder, jnp.zeros(()), jax.tree.map(split, noise), ctx)
-    return y.reshape((n_chunks * chunk,) + y.shape[2:])[:s]
+    chunk = self.sample_chunk(noise["z"].shape[0], valid.shape)
+    decoder = functools.partial(self.decoder.clone(parent=None).apply, self.decoder.variables)
+    return sampling.map_chunks(
+        functools.partial(_decode_noise, decoder, ctx=ctx, explicit=self.explicit), noise, chunk)
 
 
-def _decode_noise(decoder, noise, ctx, *, explicit: bool):
+def _decode_noise(decoder, noise, *, ctx, explicit: bool):
   """Decodes latent noise (leading sample axis) with the prior (mu, sigma) of `ctx`:
   (S', B, N, T, 2) trajectories (M1: one independent draw per waypoint), 0 for padding."""
   x, mu, sigma, xy_m, yaw_rad, valid = ctx

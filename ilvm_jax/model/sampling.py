@@ -17,7 +17,8 @@ chunk, not S. What keeps the work down:
 * Terms that do not depend on Z (the pose part of the edge MLP, W_x x in H0) are computed
   once per call by construction (latent.py, sim.py); the last edge bias after the max.
 * Chunks are cache-sized (`auto_chunk`) and balanced (S = 15 at a budget of 14 runs two
-  chunks of 8, not 14 + 14).
+  chunks of 8, not 14 + 14): `resolve_chunk` and `map_chunks`, which the latent heads
+  (`heads/latent_head.py`) sample with too.
 """
 from __future__ import annotations
 
@@ -62,6 +63,41 @@ def auto_chunk(num_actors: int, num_scenes: int = 1, num_samples: int | None = N
   return balanced_chunk(num_samples, chunk) if num_samples else chunk
 
 
+def resolve_chunk(chunk: int | None, num_samples: int, num_actors: int, num_scenes: int = 1,
+                  neighbours: int = 0) -> int:
+  """Samples per decoding chunk: `chunk` (None or 0: `auto_chunk`), balanced over
+  `num_samples`. Raises ValueError naming `model.sample_chunk` for chunk < 0 or S < 1."""
+  if chunk is None or int(chunk) == 0:
+    chunk = auto_chunk(num_actors, num_scenes, neighbours=neighbours)
+  if int(num_samples) < 1 or int(chunk) < 1:
+    raise ValueError(f"sampling: num_samples={num_samples} must be >= 1 and chunk={chunk} "
+                     ">= 1 or 0 for auto (config key 'model.sample_chunk')")
+  return balanced_chunk(num_samples, int(chunk))
+
+
+def map_chunks(fn, xs, chunk: int):
+  """fn over the leading (sample) axis of the pytree `xs`, `chunk` samples at a time.
+
+  The S samples are cut into ceil(S / chunk) chunks run one after the other (`lax.map`; no
+  loop for one chunk), the last one padded with copies of the last sample and the padding
+  dropped. fn maps a chunk (leading axis `chunk`) to outputs with the same leading axis;
+  returns fn's outputs for all S samples. Peak memory follows the chunk, not S.
+  """
+  s = jax.tree.leaves(xs)[0].shape[0]
+  if chunk >= s:
+    return fn(xs)
+  n_chunks = -(-s // chunk)
+  pad = n_chunks * chunk - s
+
+  def split(a):
+    if pad:
+      a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
+    return a.reshape((n_chunks, chunk) + a.shape[1:])
+
+  y = jax.lax.map(fn, jax.tree.map(split, xs))
+  return jax.tree.map(lambda a: a.reshape((n_chunks * chunk,) + a.shape[2:])[:s], y)
+
+
 def sample_keys(rng, num_samples: int):
   """The per-sample keys `sample_scenes` uses: sample s decodes z_s drawn with keys[s]."""
   return jax.random.split(rng, num_samples)
@@ -103,14 +139,10 @@ def sample_scenes(model, params, x, xy_m, yaw_rad, valid, rng, num_samples: int,
     (S, ..., N, T, 2) waypoints in each actor's frame, metres (0 for padded actors).
   """
   perm, kept = slot_order(valid, bucket)
-  scenes = math.prod(valid.shape[:-1])
-  if chunk is None or chunk == 0:
-    chunk = auto_chunk(kept, scenes, neighbours=int(model.model_config.sim_neighbours))
-  if num_samples < 1 or chunk < 1:
-    raise ValueError(f"sample_scenes: num_samples={num_samples} must be >= 1 and chunk={chunk} "
-                     ">= 1 or 0 for auto (config key 'model.sample_chunk')")
+  chunk = resolve_chunk(chunk, num_samples, kept, math.prod(valid.shape[:-1]),
+                        int(model.model_config.sim_neighbours))
   return _sample(model, params, x, xy_m, yaw_rad, valid, jnp.asarray(perm), rng,
-                 int(num_samples), balanced_chunk(num_samples, chunk), int(kept))
+                 int(num_samples), chunk, int(kept))
 
 
 def _take(a, idx, axis: int):
@@ -129,24 +161,12 @@ def _sample(model, params, x, xy_m, yaw_rad, valid, perm, rng, num_samples: int,
   mu, sigma = model.apply(params, xk, xyk, yawk, vk, method=ILVM.prior)
   noise_shape = valid.shape + mu.shape[-1:]          # the caller's slots: bucket-invariant
 
-  keys = sample_keys(rng, num_samples)
-  n_chunks = -(-num_samples // chunk)
-  pad = n_chunks * chunk - num_samples
-  if pad:
-    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)])
-  keys = keys.reshape((n_chunks, chunk) + keys.shape[1:])
-
   def decode_one(key):
     eps = _take(jax.random.normal(key, noise_shape, mu.dtype), slots, -2)
     z = mu + sigma * eps
     return model.apply(params, xk, z, xyk, yawk, vk, method=ILVM.decode)
 
-  decode_chunk = jax.vmap(decode_one)
-  if n_chunks == 1:
-    y = decode_chunk(keys[0])[None]
-  else:
-    y = jax.lax.map(decode_chunk, keys)
-  y = y.reshape((n_chunks * chunk,) + y.shape[2:])[:num_samples]   # (S, ..., kept, T, 2)
+  y = map_chunks(jax.vmap(decode_one), sample_keys(rng, num_samples), chunk)  # (S, ..., kept, T, 2)
   n = valid.shape[-1]
   if kept < n:
     y = jnp.concatenate([y, jnp.zeros(y.shape[:-3] + (n - kept,) + y.shape[-2:], y.dtype)], -3)
