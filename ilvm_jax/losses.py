@@ -305,16 +305,22 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
   return loss, terms
 
 
+# `ilvm_loss` argument <- (config.train key, type): the only place the weights are read.
+LOSS_ARGS = {"alpha": ("alpha", float), "lam": ("lam", float),
+             "huber_delta": ("huber_delta", float),
+             "neg_ratio": ("hard_negative_ratio", int),
+             "min_negatives": ("min_hard_negatives", int),
+             "velocity_weight": ("velocity_weight", float),
+             "det_cls_loss": ("det_cls_loss", str),
+             "det_reg_min_heat": ("det_reg_min_heat", float),
+             "det_iou_weight": ("det_iou_weight", float)}
+TRAIN_KEYS = tuple(key for key, _ in LOSS_ARGS.values())
+
+
 def ilvm_loss_from_config(outputs, cls_target, box_target, positive, ignore=None, *, beta,
                           train_config, det_cell_m: float = 1.0):
-  """`ilvm_loss` with the weights of a `config.train` ConfigDict (`det_cell_m`: the
-  detection grid's cell size)."""
+  """`ilvm_loss` with the weights of a `config.train` ConfigDict (`LOSS_ARGS`; `det_cell_m`:
+  the detection grid's cell size)."""
+  weights = {arg: cast(train_config[key]) for arg, (key, cast) in LOSS_ARGS.items()}
   return ilvm_loss(outputs, cls_target, box_target, positive, ignore, beta=beta,
-                   alpha=float(train_config.alpha), lam=float(train_config.lam),
-                   huber_delta=float(train_config.huber_delta),
-                   neg_ratio=int(train_config.hard_negative_ratio),
-                   min_negatives=int(train_config.min_hard_negatives),
-                   velocity_weight=float(train_config.velocity_weight),
-                   det_cls_loss=str(train_config.det_cls_loss),
-                   det_reg_min_heat=float(train_config.det_reg_min_heat),
-                   det_iou_weight=float(train_config.det_iou_weight), det_cell_m=det_cell_m)
+                   det_cell_m=det_cell_m, **weights)

@@ -21,6 +21,12 @@ from typing import Callable
 import jax.numpy as jnp
 
 
+# Train-config keys the schedules read (make_beta_schedule, make_lr_schedule; num_steps only
+# through lr_decay_steps = -1, which step configs resolve).
+TRAIN_KEYS = ("beta", "beta_cycle_steps", "beta_warmup_steps", "beta_ramp_fraction",
+              "learning_rate", "lr_warmup_steps", "lr_decay_steps", "lr_final_fraction")
+
+
 def cyclic_beta(step, *, beta_max: float, cycle_steps: int, warmup_steps: int,
                 ramp_fraction: float = 0.5):
   """Cyclical KL-weight annealing (Fu et al. 2019).

@@ -1,15 +1,18 @@
 """Training: state, optimiser, the pure jitted train step, and the run's setup.
 
-    state, metrics = train_step(state, batch, model=model, config=config)   # pure
+    state, metrics = train_step(state, batch, loss_fn=ModelLoss(model, cfg), config=cfg)  # pure
     step_fn = make_train_step(model, config)          # jitted, state donated
 
-The loop that drives it (checkpoints, logging, validation) is `ilvm_jax.train_loop`.
+`train_step` is generic over the loss: the full model's (`ModelLoss`) and each forecasting
+head's (`ilvm_jax.experiments.heads.HeadLoss`) go through the same step and the same loop
+(`ilvm_jax.train_loop.fit`: checkpoints, logging, validation).
 `make_mesh` builds the 1-D data-parallel mesh (axis 'data') that the loop shards batches
 over (`distributed.shard_batch`); `setup_compilation_cache` / `setup_prng` configure jax for
 a run.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 from typing import Any
@@ -94,6 +97,10 @@ def detection_grid(config) -> BevGrid:
                                  config.model.det_stride)
 
 
+# Train-config keys that compute_loss reads itself (the loss weights: losses.TRAIN_KEYS).
+LOSS_TRAIN_KEYS = ("det_heat_size_fraction",)
+
+
 def compute_loss(params, batch, key, *, model, config, beta, noise: bool = True):
   """(loss, terms) of the model on a batch, latents sampled with `key`.
 
@@ -112,46 +119,67 @@ def compute_loss(params, batch, key, *, model, config, beta, noise: bool = True)
                                       train_config=config.train, det_cell_m=grid.cell_m)
 
 
-def train_step(state: TrainState, batch, *, model, config):
-  """One optimiser step (pure; jit it with `make_train_step`).
+@dataclasses.dataclass(frozen=True)
+class ModelLoss:
+  """`compute_loss` of `model` as a step's `loss_fn(params, batch, key, beta)`; hashable by
+  value (model and frozen config), so equal runs share one compiled step."""
+  model: Any
+  config: ml_collections.FrozenConfigDict
+
+  def __call__(self, params, batch, key, beta):
+    return compute_loss(params, batch, key, model=self.model, config=self.config, beta=beta)
+
+
+def train_step(state: TrainState, batch, *, loss_fn, config):
+  """One optimiser step (pure; jit it with `make_step` / `make_train_step`).
 
   Args:
     state: TrainState.
-    batch: a batched `Scene` (jax arrays, leading axis B).
-    model: the flax module; config: the full ConfigDict.
+    batch: the loss's batch (a batched `Scene` for the model; jax arrays, leading axis B).
+    loss_fn: (params, batch, key, beta) -> (loss, terms): `ModelLoss` or a head's loss.
+    config: reads train.* of the schedules (`schedules.TRAIN_KEYS`) and the optimiser
+      (`OPTIMIZER_TRAIN_KEYS`).
   Returns:
-    (new_state, metrics): metrics are scalars: 'loss' and every loss term, 'beta', 'kl',
-    'learning_rate' (`schedules.make_lr_schedule`), 'grad_norm' (before clipping), 'param_norm' (after the update), 'update_norm', and
-    'finite' (1.0 when the loss and gradient are finite).
+    (new_state, metrics): metrics are scalars: 'loss' and every loss term, 'beta',
+    'learning_rate' (`schedules.make_lr_schedule`), 'grad_norm' (before clipping),
+    'param_norm' (after the update), 'update_norm', and 'finite' (1.0 when the loss and
+    gradient are finite).
   """
   beta = schedules.make_beta_schedule(config.train)(state.step)
   key = jax.random.fold_in(state.rng, state.step)
-  grad_fn = jax.value_and_grad(
-      functools.partial(compute_loss, model=model, config=config, beta=beta), has_aux=True)
-  (loss, terms), grads = grad_fn(state.params, batch, key)
+  grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+  (loss, terms), grads = grad_fn(state.params, batch, key, beta)
   tx = make_optimizer(config.train)
   lr = schedules.make_lr_schedule(config.train)(state.step)
   updates, opt_state = tx.update(grads, set_learning_rate(state.opt_state, lr), state.params)
   params = optax.apply_updates(state.params, updates)
   grad_norm = optax.tree.norm(grads)
   metrics = dict(terms)
-  metrics.update(learning_rate=lr, grad_norm=grad_norm, param_norm=optax.tree.norm(params),
-                 update_norm=optax.tree.norm(updates),
+  metrics.update(beta=beta, learning_rate=lr, grad_norm=grad_norm,
+                 param_norm=optax.tree.norm(params), update_norm=optax.tree.norm(updates),
                  finite=(jnp.isfinite(loss) & jnp.isfinite(grad_norm)).astype(jnp.float32))
   new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
   return new_state, metrics
 
 
-# Train-config keys the jitted step depends on (the rest only steer the loop).
-STEP_TRAIN_KEYS = ("alpha", "lam", "beta", "beta_cycle_steps", "beta_warmup_steps",
-                   "beta_ramp_fraction", "huber_delta", "hard_negative_ratio",
-                   "min_hard_negatives", "grad_clip_norm", "learning_rate",
-                   "lr_warmup_steps", "lr_final_fraction", "velocity_weight", "det_cls_loss",
-                   "det_reg_min_heat", "det_iou_weight", "det_heat_size_fraction")
+# Train-config keys the optimiser reads (make_optimizer).
+OPTIMIZER_TRAIN_KEYS = ("learning_rate", "grad_clip_norm")
+# Every train-config key a step reads, each declared next to the code that reads it; the
+# rest only steer the loop.
+STEP_TRAIN_KEYS = tuple(sorted(set(schedules.TRAIN_KEYS + OPTIMIZER_TRAIN_KEYS
+                                   + losses.TRAIN_KEYS + LOSS_TRAIN_KEYS)))
+
+
+def step_train_config(train_config, keys=STEP_TRAIN_KEYS) -> dict:
+  """The `keys` of `config.train`, with lr_decay_steps resolved (-1: train.num_steps)."""
+  out = {k: train_config[k] for k in keys if k != "lr_decay_steps"}
+  out["lr_decay_steps"] = schedules.lr_decay_steps(train_config)
+  return out
 
 
 def step_config(config) -> ml_collections.FrozenConfigDict:
-  """The part of `config` that the step functions read, frozen (hashable, a static jit arg).
+  """The part of `config` that the model's step functions read, frozen (hashable, a static
+  jit arg).
 
   Loop-only keys (num_steps, log_every, paths, ...) are left out so that runs differing only
   in them reuse one traced and compiled step within a process.
@@ -161,13 +189,24 @@ def step_config(config) -> ml_collections.FrozenConfigDict:
       "data": {k: d[k] for k in ("length_m", "width_m", "cell_m", "min_points")},
       "model": dict({k: config.model[k] for k in augment.KEYS},
                     det_stride=config.model.det_stride),
-      "train": dict({k: config.train[k] for k in STEP_TRAIN_KEYS if k in config.train},
-                    lr_decay_steps=schedules.lr_decay_steps(config.train))})
+      "train": step_train_config(config.train)})
 
 
-@functools.partial(jax.jit, static_argnames=("model", "config"), donate_argnums=0)
-def _jit_train_step(state, batch, model, config):
-  return train_step(state, batch, model=model, config=config)
+@functools.partial(jax.jit, static_argnames=("loss_fn", "config"), donate_argnums=0)
+def _jit_train_step(state, batch, loss_fn, config):
+  return train_step(state, batch, loss_fn=loss_fn, config=config)
+
+
+def optimizer_config(train_config) -> ml_collections.FrozenConfigDict:
+  """What `train_step` itself reads (schedules, optimiser) of `config.train`, frozen."""
+  return ml_collections.FrozenConfigDict({"train": step_train_config(
+      train_config, schedules.TRAIN_KEYS + OPTIMIZER_TRAIN_KEYS)})
+
+
+def make_step(loss_fn, config):
+  """`train_step` of `loss_fn` jitted with the state donated: `(state, batch) -> (state,
+  metrics)`; `config` frozen (`optimizer_config`), a static argument with `loss_fn`."""
+  return functools.partial(_jit_train_step, loss_fn=loss_fn, config=config)
 
 
 @functools.partial(jax.jit, static_argnames=("model", "config"))
@@ -182,8 +221,9 @@ def _jit_init(rngs, batch, model):
 
 
 def make_train_step(model, config):
-  """`train_step` jitted with the state donated: `(state, batch) -> (state, metrics)`."""
-  return functools.partial(_jit_train_step, model=model, config=step_config(config))
+  """The model's `train_step` jitted with the state donated: `(state, batch) -> (state,
+  metrics)`."""
+  return make_step(ModelLoss(model, step_config(config)), optimizer_config(config.train))
 
 
 def make_eval_step(model, config):
@@ -248,15 +288,23 @@ def setup_prng(train_config) -> None:
   jax.config.update("jax_threefry_partitionable", bool(train_config.threefry_partitionable))
 
 
+def init_params(model, config, example_batch):
+  """(params, rng): the model's parameters from config.seed (initialised on an example
+  batch) and the base key of its step keys."""
+  k_params, k_latent, k_train = jax.random.split(jax.random.PRNGKey(int(config.seed)), 3)
+  variables = _jit_init({"params": k_params, "latent": k_latent}, example_batch, model=model)
+  return variables["params"], k_train
+
+
+def new_state(params, rng, train_config) -> TrainState:
+  """TrainState at step 0: `params`, a fresh `make_optimizer` state, base key `rng`."""
+  return TrainState(step=jnp.asarray(0, jnp.int32), params=params,
+                    opt_state=make_optimizer(train_config).init(params), rng=rng)
+
+
 def init_state(model, config, example_batch) -> TrainState:
   """Fresh TrainState from config.seed (params from an example batch)."""
-  key = jax.random.PRNGKey(int(config.seed))
-  k_params, k_latent, k_train = jax.random.split(key, 3)
-  variables = _jit_init({"params": k_params, "latent": k_latent}, example_batch, model=model)
-  params = variables["params"]
-  opt_state = make_optimizer(config.train).init(params)
-  return TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=opt_state,
-                    rng=k_train)
+  return new_state(*init_params(model, config, example_batch), config.train)
 
 
 def validate_train_config(config) -> None:

@@ -27,9 +27,10 @@ Loop (`train_and_evaluate`)
 * Health: a non-finite loss or gradient stops the run with `NonFiniteError` naming the step
   and the offending terms; the non-finite state is never saved, the last good checkpoint stays.
 * At the end the mean loss terms on the val split are printed and returned.
-* Compilation cache: XLA executables are cached on disk under `train.compilation_cache_dir`
-  (default `~/.cache/ilvm_jax/jax_cache`, every compilation cached: min compile time 0 s);
-  an empty string disables it. Restarts and repeated test runs then skip most compilation.
+* Compilation cache: the entry points (train.py, evaluate.py, `python -m ...` tools) turn on
+  the persistent XLA cache at `train.compilation_cache_dir` (`train_lib.setup_compilation_cache`)
+  before calling the library; the library itself never sets process-wide jax options other
+  than the RNG (`train_lib.setup_prng`).
 
 Parallelism
 -----------
@@ -131,6 +132,105 @@ def evaluate_split(model, config, params, data_dir: str, split: str, mesh: Mesh,
   return {k: v / n for k, v in sums.items()}
 
 
+def fit(init_fn, loss_fn, batch_fn, config, workdir: str, *, mesh: Mesh | None = None,
+        on_step=None, writer=None, progress: bool = True) -> tuple:
+  """Trains the parameters of `init_fn` on `loss_fn` in `workdir`, resuming from its checkpoints.
+
+  The one training loop, for the model (`train_and_evaluate`) and every forecasting head
+  (`ilvm_jax.experiments.heads.train_head`).
+
+  Args:
+    init_fn: () -> (params, rng): the initial parameters (host) and the base key of the
+      step keys (step s uses fold_in(rng, s)).
+    loss_fn: (params, batch, key, beta) -> (loss, terms), hashable (a static jit argument).
+    batch_fn: step -> host batch, a pure function of the step (a resumed run sees the
+      batches it would have seen).
+    config: a ConfigDict whose `train` holds what `train_lib.train_step` reads and the
+      loop's num_steps, log_every, checkpoint_every, keep_checkpoints (and tensorboard when
+      `writer` is None).
+    mesh: batches are sharded over it and the state replicated; None: one device, no
+      sharding.
+    on_step: (done, state) -> dict or None, called after every step on process 0; a dict
+      is logged at that step (validation).
+    writer: a `metric_writer.MetricWriter` the caller keeps open; None: one of WORKDIR,
+      closed at the end. progress: tqdm bar and the projected wall time on stderr.
+  Returns:
+    (state, records): the final TrainState and the records logged by this call.
+  """
+  t = config.train
+  is_main = distributed.is_main()
+  os.makedirs(workdir, exist_ok=True)
+  place = ((lambda tree: distributed.replicate(tree, mesh)) if mesh is not None
+           else (lambda tree: tree))
+  shard = ((lambda b: distributed.shard_batch(b, mesh)) if mesh is not None
+           else (lambda b: b))
+  state = place(train_lib.new_state(*init_fn(), t))
+  mngr = checkpoints.manager(workdir, t)
+  state = checkpoints.restore_or_init(mngr, state)
+  state = place(state.replace(opt_state=train_lib.set_learning_rate(
+      state.opt_state, float(t.learning_rate))))
+  start = int(jax.device_get(state.step))
+  if start and is_main and progress:
+    print(f"resumed from the checkpoint at step {start} in {mngr.directory}", file=sys.stderr)
+  num_steps = int(t.num_steps)
+  step_fn = train_lib.make_step(loss_fn, train_lib.optimizer_config(t))
+  log_every, ckpt_every = int(t.log_every), int(t.checkpoint_every)
+  own_writer = writer is None and is_main
+  if own_writer:
+    writer = metric_writer.MetricWriter(workdir, bool(t.tensorboard))
+  records: list[dict] = []
+
+  def write(record: dict) -> None:
+    records.append(record)
+    if is_main:
+      writer.write(record)
+
+  bar = tqdm(total=num_steps, initial=start, desc="train", unit="step",
+             disable=not (is_main and progress), file=sys.stderr, dynamic_ncols=True)
+  t0 = t_log = time.perf_counter()
+  s_log, t_project = start, t_log
+  # The next host batch is read (npz decompression, padding) in a background thread while
+  # the current step runs: batch_fn is a pure function of the step, so no number changes.
+  loader_pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+  pending = loader_pool.submit(batch_fn, start) if start < num_steps else None
+  try:
+    for step in range(start, num_steps):
+      batch = shard(pending.result())
+      pending = loader_pool.submit(batch_fn, step + 1) if step + 1 < num_steps else None
+      state, metrics = step_fn(state, batch)
+      done = step + 1
+      if float(jax.device_get(metrics["finite"])) != 1.0:
+        train_lib.check_finite(jax.device_get(metrics), done)
+      bar.update(1)
+      if is_main and progress and done == start + PROJECT_AFTER_STEPS[1] < num_steps:
+        bar.write(projection_line(t_project, start, done, num_steps), file=sys.stderr)
+      elif done == start + PROJECT_AFTER_STEPS[0]:
+        t_project = time.perf_counter()
+      # Step 1 is logged too: the starting values of every loss term.
+      if done % log_every == 0 or done == num_steps or done == 1:
+        now = time.perf_counter()
+        last = _scalars(metrics)
+        last.pop("finite", None)
+        write({"step": done, **last, "steps_per_s": (done - s_log) / max(now - t_log, 1e-9),
+               "wall_s": now - t0})
+        t_log, s_log = now, done
+        bar.set_postfix(loss=f"{last['loss']:.4g}")
+      if on_step is not None and is_main:
+        extra = on_step(done, state)
+        if extra:
+          write({"step": done, **extra})
+      if done % ckpt_every == 0 or done == num_steps:
+        mngr.save(done, args=checkpoints.save_args(state))
+  finally:
+    loader_pool.shutdown(wait=True, cancel_futures=True)
+    bar.close()
+    mngr.wait_until_finished()
+    mngr.close()
+    if own_writer:
+      writer.close()
+  return state, records
+
+
 @workdir_lock.exclusive_workdir("training", validate=train_lib.validate_train_config)
 def train_and_evaluate(config, workdir: str) -> dict:
   """Trains `config` in `workdir` (resuming from its checkpoints) and validates.
@@ -138,11 +238,8 @@ def train_and_evaluate(config, workdir: str) -> dict:
   Returns:
     {'step': final step, 'train': last logged train metrics, 'val': mean val loss terms}.
   """
-
-
   train_lib.validate_train_config(config)
   group = distributed.initialize(config.train)   # None unless train.distributed
-  train_lib.setup_compilation_cache(config.train.compilation_cache_dir)
   train_lib.setup_prng(config.train)
   mesh = train_lib.make_mesh()
   train_lib.check_batch_size(int(config.train.batch_size), mesh.size)
@@ -159,83 +256,35 @@ def train_and_evaluate(config, workdir: str) -> dict:
   preflight.check_split(data_dir, "val", config.data)  # read after the last step: check now
   ds = loader.SceneDataset(train_paths, config.data, int(config.train.batch_size),
                            int(config.seed), shuffle=True, rows=rows)
-
   model = ilvm.build_model(config)
-  host_first = ds.batch(0)
-  first = distributed.shard_batch(host_first, mesh)
-  # Initialised from the host batch (one device), so init compiles the same for any mesh.
-  state = distributed.replicate(train_lib.init_state(model, config, host_first), mesh)
-  mngr = checkpoints.manager(workdir, config.train)
-  state = checkpoints.restore_or_init(mngr, state)
-  state = distributed.replicate(state.replace(opt_state=train_lib.set_learning_rate(
-      state.opt_state, float(config.train.learning_rate))), mesh)
-  start = int(jax.device_get(state.step))
-  if start and is_main:
-    print(f"resumed from the checkpoint at step {start} in {mngr.directory}", file=sys.stderr)
   num_steps = int(config.train.num_steps)
-  step_fn = train_lib.make_train_step(model, config)
-  log_every = int(config.train.log_every)
-  ckpt_every = int(config.train.checkpoint_every)
   writer = (metric_writer.MetricWriter(workdir, bool(config.train.tensorboard)) if is_main
             else None)
   val_every = int(config.train.val_eval_every)
 
-  def log_validation(step: int, write: bool = True) -> dict:
-    summary = validation.validation_summary(model, distributed.host_local(state.params), config,
-                                          data_dir, int(config.train.val_eval_scenes))
-    if write:
-      writer.write({"step": step, **{f"val_{k}": v for k, v in summary.items()}})
-    return summary
+  def validate(params) -> dict:
+    return validation.validation_summary(model, distributed.host_local(params), config,
+                                         data_dir, int(config.train.val_eval_scenes))
 
-  last: dict = {}
-  bar = tqdm(total=num_steps, initial=start, desc="train", unit="step", disable=not is_main,
-             file=sys.stderr, dynamic_ncols=True)
-  t_log, s_log = time.perf_counter(), start
-  t_project = t_log
-  # The next step's host batch is read (npz decompression, padding) in a background thread
-  # while the current step runs: ds.batch(step) is a pure function of the step, so this
-  # changes no number, and it took 35-65 ms of a ~0.65 s default step when done in series.
-  loader_pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
-  pending = loader_pool.submit(ds.batch, start) if 0 < start < num_steps else None
-  try:
-    for step in range(start, num_steps):
-      batch = first if step == 0 else distributed.shard_batch(pending.result(), mesh)
-      pending = loader_pool.submit(ds.batch, step + 1) if step + 1 < num_steps else None
-      state, metrics = step_fn(state, batch)
-      done = step + 1
-      if float(jax.device_get(metrics["finite"])) != 1.0:
-        train_lib.check_finite(jax.device_get(metrics), done)
-      bar.update(1)
-      if is_main and done == start + PROJECT_AFTER_STEPS[1] < num_steps:
-        bar.write(projection_line(t_project, start, done, num_steps), file=sys.stderr)
-      elif done == start + PROJECT_AFTER_STEPS[0]:
-        t_project = time.perf_counter()
-      # Step 1 is logged too: the starting values of every loss term.
-      if done % log_every == 0 or done == num_steps or done == 1:
-        now = time.perf_counter()
-        last = _scalars(metrics)
-        last.pop("finite", None)
-        record = {"step": done, **last, "steps_per_s": (done - s_log) / max(now - t_log, 1e-9)}
-        t_log, s_log = now, done
-        bar.set_postfix(loss=f"{last['loss']:.4g}")
-        if is_main:
-          writer.write(record)
-      if val_every > 0 and done % val_every == 0 and done != num_steps and is_main:
-        log_validation(done)
-      if done % ckpt_every == 0 or done == num_steps:
-        mngr.save(done, args=checkpoints.save_args(state))
-  finally:
-    loader_pool.shutdown(wait=True, cancel_futures=True)
-    bar.close()
-    mngr.wait_until_finished()
-    mngr.close()
+  def on_step(done: int, state):
+    if val_every > 0 and done % val_every == 0 and done != num_steps:
+      return {f"val_{k}": v for k, v in validate(state.params).items()}
+    return None
+
+  # Initialised from the host batch (one device), so init compiles the same for any mesh.
+  state, records = fit(lambda: train_lib.init_params(model, config, ds.batch(0)),
+                       train_lib.ModelLoss(model, train_lib.step_config(config)), ds.batch,
+                       config, workdir, mesh=mesh, on_step=on_step, writer=writer)
+  last = next((r for r in reversed(records) if "loss" in r), {})
+  last = {k: v for k, v in last.items() if k not in ("step", "wall_s", "steps_per_s")}
 
   final_step = int(jax.device_get(state.step))
   beta = float(schedules.make_beta_schedule(config.train)(final_step))
   val = evaluate_split(model, config, state.params, data_dir, "val", mesh, beta)
   if val and is_main:   # process 0 alone, on a host copy of the parameters
-    # The curves' last point (val_eval_scenes); not logged again by a finished run's rerun.
-    summary = log_validation(final_step, write=start < num_steps)
+    summary = validate(state.params)
+    if records:   # the curves' last point; not logged again by a finished run's rerun
+      writer.write({"step": final_step, **{f"val_{k}": v for k, v in summary.items()}})
     for k in ("min_sfde", "scr_5s", "cv_min_sfde", "cv_scr_5s"):
       if k in summary:
         val[f"{k}_first{int(config.train.val_eval_scenes)}"] = summary[k]

@@ -100,7 +100,6 @@ def _flat(tree):
 
 def test_train_step_lowers_loss_on_fixed_batch(synth_dir, cache_dir):
   config = make_config(synth_dir, cache_dir)
-  train_lib.setup_compilation_cache(cache_dir)
   mesh = train_lib.make_mesh()
   host_batch = _batch(config)
   batch = distributed.shard_batch(host_batch, mesh)

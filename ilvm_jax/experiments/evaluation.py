@@ -94,7 +94,7 @@ def run_sampler(config, workdir: str, run: str, head_name: str | None,
     return e2e_sampler(config, model, variables)
   head = make_head(config, head_name)
   template = init_head(head, config, train_cache)["params"]
-  return head_sampler(config, head, load_head(head_path(workdir, run), template))
+  return head_sampler(head, load_head(head_path(workdir, run), template))
 
 
 def figure_scene_index(cache: ActorFeatureCache) -> int:

@@ -1,13 +1,17 @@
 """Stage heads: every forecasting head trained on the frozen, cached train features.
 
-Adam (`experiments.head_learning_rate`, clipped at `train.grad_clip_norm`),
+Through the model's own step and loop (`train_lib.train_step`, `train_loop.fit`): Adam
+(`experiments.head_learning_rate`, clipped at `train.grad_clip_norm`),
 `experiments.head_steps` steps of `experiments.head_batch_size` scenes, cyclic beta (Fu et
-al.) with the run's peak over `experiments.head_beta_cycle_steps` / `head_beta_warmup_steps`.
-Parameters go to W/heads/RUN.msgpack (flax.serialization), the loss log to W/heads/RUN.json.
+al.) with the run's peak over `experiments.head_beta_cycle_steps` / `head_beta_warmup_steps`
+(`head_fit_config`). The run's checkpoint and metrics.jsonl are in W/heads/RUN/; the final
+parameters go to W/heads/RUN.msgpack (flax.serialization), the loss log to W/heads/RUN.json.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
+import json
 import os
 import time
 from typing import Any, Callable
@@ -16,11 +20,10 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
-import optax
 from flax import serialization
 
 from ilvm_jax import heads as heads_lib
-from ilvm_jax import schedules, train_lib
+from ilvm_jax import train_lib, train_loop
 from ilvm_jax.experiments.cache import ActorFeatureCache, load_cache
 from ilvm_jax.experiments.records import log, read_json, write_json
 from ilvm_jax.model.latent import actor_to_ego
@@ -57,90 +60,80 @@ def init_head(head, config, cache: ActorFeatureCache):
                                             beta, method="loss"))(b, jnp.float32(0.0))
 
 
-def _make_head_fns(head, learning_rate: float, clip: float):
-  """(optimizer, jitted train_step, jitted sample) of a head; beta is a traced argument."""
-  tx = train_lib.make_optimizer(ml_collections.ConfigDict(
-      dict(learning_rate=learning_rate, grad_clip_norm=clip)))
+@dataclasses.dataclass(frozen=True)
+class HeadLoss:
+  """A head's 'loss' as the shared step's `loss_fn(params, batch, key, beta)` (`train_lib.
+  train_step`); hashable by value, so equal head runs share one compiled step."""
+  head: Any
 
-  def loss_fn(params, batch, beta, key):
-    return head.apply({"params": params}, *_loss_args(batch), beta, method="loss",
-                      rngs={"sample": key})
-
-  @functools.partial(jax.jit, donate_argnums=(0, 1))
-  def step(params, opt_state, batch, beta, key):
-    (loss, m), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, beta, key)
-    updates, opt_state = tx.update(grads, opt_state, params)
-    params = optax.apply_updates(params, updates)
-    m = dict(m)
-    m.update(loss=loss, grad_norm=optax.tree.norm(grads))
-    return params, opt_state, m
-
-  @functools.partial(jax.jit, static_argnames=("num_samples",))
-  def sample(params, x, xy, yaw, valid, key, num_samples):
-    return head.apply({"params": params}, x, xy, yaw, valid, num_samples, method="sample",
-                      rngs={"sample": key})
-
-  return tx, step, sample
+  def __call__(self, params, batch, key, beta):
+    return self.head.apply({"params": params}, *_loss_args(batch), beta, method="loss",
+                           rngs={"sample": key})
 
 
-# Per (head module, lr, clip): the beta sweep and the later stages compile each head once.
-_cached_head_fns = functools.lru_cache(maxsize=None)(_make_head_fns)
+@functools.partial(jax.jit, static_argnames=("head", "num_samples"))
+def _sample(head, params, x, xy, yaw, valid, key, num_samples):
+  return head.apply({"params": params}, x, xy, yaw, valid, num_samples, method="sample",
+                    rngs={"sample": key})
 
 
-def head_fns(config, head):
-  """(optimizer, train_step, sample) of `head`, cached when the module is hashable."""
-  args = (head, float(config.experiments.head_learning_rate),
-          float(config.train.grad_clip_norm))
-  try:
-    hash(args)
-  except TypeError:
-    return _make_head_fns(*args)
-  return _cached_head_fns(*args)
+def head_fit_config(config, beta: float) -> ml_collections.ConfigDict:
+  """The `train` section `train_loop.fit` runs a head with: Adam at a constant
+  `experiments.head_learning_rate`, clipped at `train.grad_clip_norm`, cyclic beta with peak
+  `beta` over `experiments.head_beta_cycle_steps` / `head_beta_warmup_steps`,
+  `experiments.head_steps` steps, one checkpoint at the end, no TensorBoard."""
+  e, t = config.experiments, config.train
+  return ml_collections.ConfigDict({"train": dict(
+      learning_rate=float(e.head_learning_rate), grad_clip_norm=float(t.grad_clip_norm),
+      lr_warmup_steps=0, lr_decay_steps=0, lr_final_fraction=1.0, beta=float(beta),
+      beta_cycle_steps=int(e.head_beta_cycle_steps),
+      beta_warmup_steps=int(e.head_beta_warmup_steps),
+      beta_ramp_fraction=float(t.beta_ramp_fraction), num_steps=int(e.head_steps),
+      log_every=int(e.log_every), checkpoint_every=int(e.head_steps), keep_checkpoints=1,
+      tensorboard=False)})
 
 
-def head_beta_schedule(config, beta: float) -> Callable:
-  """step -> the KL weight of a head run with peak `beta`."""
-  e = config.experiments
-  return lambda step: schedules.cyclic_beta(
-      step, beta_max=float(beta), cycle_steps=int(e.head_beta_cycle_steps),
-      warmup_steps=int(e.head_beta_warmup_steps),
-      ramp_fraction=float(config.train.beta_ramp_fraction))
+def _read_log(path: str) -> list[dict]:
+  """The records of a metrics.jsonl, the last one of each step kept (a resumed run)."""
+  by_step: dict[int, dict] = {}
+  with open(path) as f:
+    for line in f:
+      r = json.loads(line)
+      by_step[int(r["step"])] = r
+  return [by_step[k] for k in sorted(by_step)]
 
 
 def train_head(config, head, cache: ActorFeatureCache, beta: float,
-               run: str) -> tuple[Any, dict]:
-  """Trains one head on the train cache. Returns (params, log dict).
+               run: str, workdir: str) -> tuple[Any, dict]:
+  """Trains one head on the train cache with `train_loop.fit` in WORKDIR/heads/RUN
+  (checkpoint, metrics.jsonl; a killed run resumes). Returns (params, log dict).
 
   Batches: step s takes `head_batch_size` scenes drawn without replacement with
-  `np.random.default_rng([seed, s])` (a pure function of the step). A non-finite loss or
-  gradient raises train_lib.NonFiniteError naming the run and step.
+  `np.random.default_rng([seed, s])` (a pure function of the step); step keys fold the step
+  into PRNGKey(seed + 7). A non-finite loss or gradient raises train_lib.NonFiniteError
+  naming the run and step.
   """
-  e = config.experiments
-  params = init_head(head, config, cache)["params"]
-  tx, step_fn, _ = head_fns(config, head)
-  opt_state = tx.init(params)
-  schedule = head_beta_schedule(config, beta)
   m_scenes = cache.num_scenes
-  bs = min(int(e.head_batch_size), m_scenes)
-  base = jax.random.PRNGKey(int(config.seed) + 7)
-  records, t0 = [], time.perf_counter()
-  num_steps = int(e.head_steps)
-  for s in range(num_steps):
-    idx = np.sort(np.random.default_rng([int(config.seed), s]).choice(m_scenes, bs,
-                                                                     replace=False))
-    beta_s = schedule(s)
-    params, opt_state, m = step_fn(params, opt_state, head_inputs(cache, idx), beta_s,
-                                   jax.random.fold_in(base, s))
-    if (s + 1) % int(e.log_every) == 0 or s + 1 == num_steps:
-      m = {k: float(np.asarray(v)) for k, v in jax.device_get(m).items()}
-      bad = train_lib.nonfinite_terms(m)
-      if bad:
-        raise train_lib.NonFiniteError(f"head run {run!r}: non-finite {', '.join(bad)} at "
-                                       f"step {s + 1}")
-      records.append(dict(step=s + 1, beta=float(beta_s), wall_s=time.perf_counter() - t0,
-                          **m))
-  return params, dict(run=run, steps=num_steps, batch_size=bs, beta=float(beta),
-                      wall_s=time.perf_counter() - t0, log=records)
+  bs = min(int(config.experiments.head_batch_size), m_scenes)
+  seed = int(config.seed)
+
+  def batch_fn(s):
+    idx = np.sort(np.random.default_rng([seed, s]).choice(m_scenes, bs, replace=False))
+    return head_inputs(cache, idx)
+
+  run_dir = os.path.join(workdir, "heads", run)
+  fit_config = head_fit_config(config, beta)
+  t0 = time.perf_counter()
+  try:
+    state, _ = train_loop.fit(
+        lambda: (init_head(head, config, cache)["params"], jax.random.PRNGKey(seed + 7)),
+        HeadLoss(head), batch_fn, fit_config, run_dir, progress=False)
+  except train_lib.NonFiniteError as err:
+    raise train_lib.NonFiniteError(f"head run {run!r}: {err}") from None
+  records = [r for r in _read_log(os.path.join(run_dir, "metrics.jsonl")) if "loss" in r]
+  return jax.device_get(state.params), dict(
+      run=run, steps=int(fit_config.train.num_steps), batch_size=bs, beta=float(beta),
+      wall_s=time.perf_counter() - t0, log=records)
 
 
 def save_head(path: str, params) -> None:
@@ -156,12 +149,10 @@ def load_head(path: str, template):
     return serialization.from_bytes(jax.device_get(template), f.read())
 
 
-def head_sampler(config, head, params) -> Callable:
+def head_sampler(head, params) -> Callable:
   """`sampler(x, xy, yaw, valid, key, S)` -> (S, B, N, T, 2) ego-frame samples of a head."""
-  _, _, sample = head_fns(config, head)
-
   def sampler(x, xy, yaw, valid, key, num_s):
-    y = sample(params, x, xy, yaw, valid, key, num_samples=int(num_s))
+    y = _sample(head, params, x, xy, yaw, valid, key, num_samples=int(num_s))
     return actor_to_ego(y, jnp.asarray(xy), jnp.asarray(yaw))
   return sampler
 
@@ -178,7 +169,8 @@ def stage_heads(config, workdir: str, runs) -> dict:
       continue
     log(f"head {run}: training {head_name} (beta peak {beta:g}, "
         f"{config.experiments.head_steps} steps)")
-    params, run_log = train_head(config, make_head(config, head_name), cache, beta, run)
+    params, run_log = train_head(config, make_head(config, head_name), cache, beta, run,
+                                 workdir)
     run_log["head"] = head_name
     save_head(path, params)
     write_json(log_path, run_log)
