@@ -10,6 +10,7 @@ from configs import paper as paper_config
 from configs import test as test_config
 from ilvm_jax.geometry import BevGrid
 from ilvm_jax.model import backbone as bb
+from ilvm_jax.model.specs import BackboneSpec
 from ilvm_jax.model import detection as det
 from ilvm_jax.types import Actors
 from tests.helpers import init_module
@@ -34,7 +35,7 @@ def test_backbone_output_shape_test_config():
   rng = np.random.default_rng(0)
   lidar = jnp.asarray(rng.uniform(size=(2, nx, ny, _lidar_channels(CFG))) > 0.9, jnp.float32)
   hd = jnp.asarray(rng.uniform(size=(2, nx, ny, 13)), jnp.float32)
-  model = bb.Backbone(CFG.model)
+  model = bb.Backbone(BackboneSpec.from_config(CFG.model))
   params = init_module(model, lidar[:, :8, :8], hd[:, :8, :8])   # params do not depend on nx, ny
   apply = jax.jit(model.apply)
   out, det_out = apply(params, lidar, hd)
@@ -48,7 +49,7 @@ def test_backbone_output_shape_test_config():
 
 
 def test_backbone_pads_grids_not_divisible_by_8_and_rejects_bad_grids():
-  model = bb.Backbone(CFG.model)
+  model = bb.Backbone(BackboneSpec.from_config(CFG.model))
   x, m = jnp.zeros((1, 36, 20, 3)), jnp.zeros((1, 36, 20, 2))   # 36, 20: multiples of 4, not 8
   params = jax.eval_shape(model.init, jax.random.key(0), x, m)
   out, _ = jax.eval_shape(model.apply, params, x, m)
@@ -83,7 +84,7 @@ def test_backbone_with_patch_stem_shapes_and_key_errors():
   cfg.model.det_stride = 2
   cfg.model.det_neck_kernel = 1
   x, m = jnp.zeros((1, 40, 24, 3)), jnp.zeros((1, 40, 24, 2))   # 40, 24: multiples of 8
-  model = bb.Backbone(cfg.model)
+  model = bb.Backbone(BackboneSpec.from_config(cfg.model))
   params = jax.eval_shape(model.init, jax.random.key(0), x, m)
   assert "stem" in params["params"]["lidar"] and "block0" in params["params"]["lidar"]
   assert params["params"]["lidar"]["stem"]["Dense_0"]["kernel"].shape == (12, 8)
@@ -93,10 +94,10 @@ def test_backbone_with_patch_stem_shapes_and_key_errors():
   assert det_out.shape == (1, 20, 12, cfg.model.det_neck_filters)
   cfg.model.det_stride = 1
   with pytest.raises(ValueError, match="model.det_stride"):
-    jax.eval_shape(bb.Backbone(cfg.model).init, jax.random.key(0), x, m)
+    jax.eval_shape(bb.Backbone(BackboneSpec.from_config(cfg.model)).init, jax.random.key(0), x, m)
   cfg.model.det_stride, cfg.model.input_patch = 2, 3
   with pytest.raises(ValueError, match="model.input_patch"):
-    jax.eval_shape(bb.Backbone(cfg.model).init, jax.random.key(0), x, m)
+    jax.eval_shape(bb.Backbone(BackboneSpec.from_config(cfg.model)).init, jax.random.key(0), x, m)
 
 
 @settings(max_examples=20, deadline=None)
@@ -121,7 +122,7 @@ def test_paper_config_builds():
   grid = _grid(cfg)
   nx, ny = grid.shape
   assert (nx, ny) == (720, 400)
-  model = bb.Backbone(cfg.model)
+  model = bb.Backbone(BackboneSpec.from_config(cfg.model))
   lidar = jax.ShapeDtypeStruct((1, nx, ny, _lidar_channels(cfg)), jnp.float32)
   hd = jax.ShapeDtypeStruct((1, nx, ny, 13), jnp.float32)
   params = jax.eval_shape(model.init, jax.random.key(0), lidar, hd)

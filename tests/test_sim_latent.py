@@ -14,6 +14,7 @@ from hypothesis import given, settings, strategies as st
 from configs import test as test_config
 from ilvm_jax import geometry
 from ilvm_jax.model import graph, latent, sim
+from ilvm_jax.model.specs import LatentSpec
 
 CFG = test_config.get_config().model
 N = 6           # actors (valid ones first in the base scene)
@@ -39,11 +40,11 @@ _KEY = jax.random.PRNGKey(42)
 SIM_MOD = sim.SIM(hidden=CFG.sim_hidden, out_dim=7)
 H = jax.random.normal(jax.random.PRNGKey(3), (N, CFG.sim_hidden))
 SIM_P = SIM_MOD.init(_KEY, H, S0["xy"], S0["yaw"], S0["valid"])
-PRIOR = latent.Prior(CFG)
+PRIOR = latent.Prior(LatentSpec.from_config(CFG))
 PRIOR_P = PRIOR.init(_KEY, S0["x"], S0["xy"], S0["yaw"], S0["valid"])
-ENC = latent.Encoder(CFG)
+ENC = latent.Encoder(LatentSpec.from_config(CFG))
 ENC_P = ENC.init(_KEY, S0["x"], S0["fut"], S0["fv"], S0["xy"], S0["yaw"], S0["valid"])
-DEC = latent.Decoder(CFG, num_future=T)
+DEC = latent.Decoder(LatentSpec.from_config(CFG), num_future=T)
 DEC_P = DEC.init(_KEY, S0["x"], S0["z"], S0["xy"], S0["yaw"], S0["valid"])
 
 sim_f = jax.jit(lambda h, xy, yaw, v: SIM_MOD.apply(SIM_P, h, xy, yaw, v))
@@ -284,7 +285,7 @@ def test_sigmas_positive_and_encoder_sees_only_valid_future():
 def test_gru_future_embedding_variant():
   cfg = CFG.copy_and_resolve_references()
   cfg.future_embed = "gru"
-  enc = latent.Encoder(cfg)
+  enc = latent.Encoder(LatentSpec.from_config(cfg))
   args = (S0["x"], S0["fut"], S0["fv"], S0["xy"], S0["yaw"], S0["valid"])
   p = enc.init(_KEY, *args)
   assert "gru" in p["params"]["future"]
@@ -295,4 +296,4 @@ def test_gru_future_embedding_variant():
   assert mu.shape == (N, CFG.latent_dim) and np.all(np.asarray(sig) > 0)
   cfg.future_embed = "lstm"
   with pytest.raises(ValueError, match="future_embed"):
-    latent.Encoder(cfg).init(_KEY, *args)
+    latent.Encoder(LatentSpec.from_config(cfg)).init(_KEY, *args)

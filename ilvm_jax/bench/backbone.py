@@ -22,6 +22,7 @@ from ilvm_jax.bench.common import cost_flops as _cost_flops
 from ilvm_jax.bench.common import matmul_peak_gflops
 from ilvm_jax.bench.common import time_compiled as _time
 from ilvm_jax import cli
+from ilvm_jax.model.specs import BackboneSpec
 
 
 def bench_config(name: str, iters: int) -> dict:
@@ -36,7 +37,7 @@ def bench_config(name: str, iters: int) -> dict:
   nx, ny = grid.shape
   c_lidar = lidar_voxels.num_lidar_channels(d.lidar.num_sweeps, d.height_m, d.height_bin_m)
   c_map = hdmap.NUM_MAP_CHANNELS
-  model = Backbone(cfg.model)
+  model = Backbone(BackboneSpec.from_config(cfg.model))
   rng = np.random.default_rng(0)
   x = jnp.asarray(rng.uniform(size=(1, nx, ny, c_lidar)) < 0.05, jnp.float32)
   m = jnp.asarray(rng.uniform(size=(1, nx, ny, c_map)) < 0.3, jnp.float32)

@@ -9,14 +9,13 @@ waypoint instead of 2: mean, two sigmas and the correlation, parameterised as in
 """
 from __future__ import annotations
 
-from typing import Any
-
 import flax.linen as nn
 
 from ilvm_jax.heads import gaussian
 from ilvm_jax.heads.base import Mlp, masked
 from ilvm_jax.model.latent import TRAJ_SCALE_M, sim_graph
 from ilvm_jax.model.sim import SIM
+from ilvm_jax.model.specs import LatentSpec
 
 
 class GaussianSimDecoder(nn.Module):
@@ -24,7 +23,7 @@ class GaussianSimDecoder(nn.Module):
 
   z may carry extra leading sample axes (broadcast against x, as `latent.Decoder`).
   """
-  config: Any
+  config: LatentSpec   # specs.LatentSpec of config.model
   num_future: int = 10
   sigma_min_m: float = 0.05
 

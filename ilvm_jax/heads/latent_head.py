@@ -42,6 +42,7 @@ from ilvm_jax.heads.mlp_decoder import MlpDecoder
 from ilvm_jax.heads.mlp_latent import MlpEncoder, MlpPrior
 from ilvm_jax.model import latent
 from ilvm_jax.model import sampling
+from ilvm_jax.model.specs import LatentSpec
 
 PRIOR_KINDS = ("sim", "mlp", "fixed")
 ENCODER_KINDS = ("sim", "mlp")
@@ -67,7 +68,7 @@ class LatentHead(HeadBase):
                                 ("decoder_kind", self.decoder_kind, DECODER_KINDS)):
       if value not in kinds:
         raise ValueError(f"LatentHead.{field}: {value!r}, want one of {kinds}")
-    m, t = self.model_config, int(self.num_future)
+    m, t = LatentSpec.from_config(self.model_config), int(self.num_future)
     if self.prior_kind == "sim":
       self.prior_net = latent.Prior(m)
     elif self.prior_kind == "mlp":

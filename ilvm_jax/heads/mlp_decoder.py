@@ -9,12 +9,11 @@ TRAJ_SCALE_M, i.e. the SIM (GRU + 2-layer output MLP) is replaced by a 2-layer M
 """
 from __future__ import annotations
 
-from typing import Any
-
 import flax.linen as nn
 
 from ilvm_jax.heads.base import Mlp, masked
 from ilvm_jax.model.latent import TRAJ_SCALE_M
+from ilvm_jax.model.specs import LatentSpec
 
 
 class MlpDecoder(nn.Module):
@@ -22,7 +21,7 @@ class MlpDecoder(nn.Module):
 
   z may carry extra leading sample axes: x (B, N, D), z (S, B, N, L) -> (S, B, N, T, 2).
   """
-  config: Any
+  config: LatentSpec   # specs.LatentSpec of config.model
   num_future: int = 10
 
   @nn.compact

@@ -12,13 +12,12 @@ with widths `model.sim_hidden`, the future embedding `latent.FutureEmbed`
 """
 from __future__ import annotations
 
-from typing import Any
-
 import flax.linen as nn
 import jax.numpy as jnp
 
 from ilvm_jax.heads.base import Mlp, masked
 from ilvm_jax.model.latent import FutureEmbed, positive_sigma
+from ilvm_jax.model.specs import LatentSpec
 
 
 class _GaussianMlps(nn.Module):
@@ -35,7 +34,7 @@ class _GaussianMlps(nn.Module):
 
 class MlpPrior(nn.Module):
   """p(z_n | x_n) per actor. Same call signature as `latent.Prior` (poses unused)."""
-  config: Any
+  config: LatentSpec   # specs.LatentSpec of config.model
 
   @nn.compact
   def __call__(self, x, xy_m, yaw_rad, valid):
@@ -47,7 +46,7 @@ class MlpPrior(nn.Module):
 
 class MlpEncoder(nn.Module):
   """q(z_n | x_n, y_n) per actor. Same call signature as `latent.Encoder` (poses unused)."""
-  config: Any
+  config: LatentSpec   # specs.LatentSpec of config.model
 
   @nn.compact
   def __call__(self, x, future_m, future_valid, xy_m, yaw_rad, valid):

@@ -19,6 +19,7 @@ from ilvm_jax.heads import gaussian
 from ilvm_jax.heads.base import (HeadBase, Mlp, actor_mean, base_metrics, masked,
                                  sanitize_inputs, sanitize_target, waypoint_sum)
 from ilvm_jax.model.latent import TRAJ_SCALE_M, sim_graph
+from ilvm_jax.model.specs import LatentSpec
 from ilvm_jax.model.sim import SIM
 
 
@@ -30,7 +31,7 @@ class SpagnnHead(HeadBase):
     if rounds < 1:
       raise ValueError(f"config key 'model.heads.spagnn_rounds': {rounds}, want >= 1")
     self.h0 = Mlp((m.sim_hidden, m.sim_hidden))
-    g = sim_graph(m)
+    g = sim_graph(LatentSpec.from_config(m))
     self.sims = [SIM(m.sim_hidden, m.sim_hidden, **g) for _ in range(rounds - 1)] + [
         SIM(m.sim_hidden, 5 * int(self.num_future), **g)]
 

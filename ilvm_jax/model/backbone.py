@@ -52,6 +52,7 @@ import jax
 import jax.numpy as jnp
 
 from ilvm_jax.geometry import BevGrid
+from ilvm_jax.model.specs import BackboneSpec
 
 # Down-sampling of the backbone's output with respect to its input grid (paper: 4x).
 FEATURE_STRIDE = 4
@@ -238,16 +239,16 @@ class Backbone(nn.Module):
   """The shared perception backbone.
 
   Attributes:
-    config: the model ConfigDict (`config.model`, or a FrozenConfigDict of it); uses
-      lidar_layers, lidar_filters, map_layers, map_filters, strides, input_patch, header_kernels,
-      header_filters, groups, det_stride, det_neck_filters, det_neck_kernel.
+    config: `specs.BackboneSpec` (lidar_layers, lidar_filters, map_layers, map_filters,
+      strides, input_patch, header_kernels, header_filters, groups, det_stride,
+      det_neck_filters, det_neck_kernel).
 
   __call__(lidar (B, nx, ny, C_lidar) f32, map (B, nx, ny, C_map) f32)
     -> (features (B, nx / 4, ny / 4, header_filters) f32 on `feature_grid(grid)`,
         det_features (B, nx / d, ny / d, C) on `detection_grid(grid, d)`, d = det_stride:
         the features themselves when d = 4, else the neck's output).
   """
-  config: object
+  config: BackboneSpec
 
   @nn.compact
   def __call__(self, lidar, map):  # noqa: A002 (the paper's name for the input)

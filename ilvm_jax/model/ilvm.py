@@ -33,6 +33,7 @@ from ilvm_jax.model import backbone as backbone_lib
 from ilvm_jax.model.detection import DetectionHead
 from ilvm_jax.model.latent import Decoder, Encoder, Prior, ego_to_actor, sample_diag_gaussian
 from ilvm_jax.model.motion import MotionFeatures
+from ilvm_jax.model.specs import BackboneSpec, LatentSpec
 from ilvm_jax.model.roi import ActorCNN, LocalFeatures, rotated_roi_align
 from ilvm_jax.types import ForecastGraph
 
@@ -77,7 +78,7 @@ class ILVM(nn.Module):
 
   def setup(self):
     m = self.model_config
-    self.backbone = backbone_lib.Backbone(m)
+    self.backbone = backbone_lib.Backbone(BackboneSpec.from_config(m))
     self.det_head = DetectionHead(int(m.det_hidden), int(m.groups), int(m.det_head_kernel))
     self.actor_cnn = ActorCNN(tuple(m.actor_cnn_filters), int(m.actor_feature_dim),
                               int(m.groups))
@@ -85,9 +86,10 @@ class ILVM(nn.Module):
       self.local_features = LocalFeatures(int(m.actor_feature_dim))
     if int(m.motion_roi_size) > 0:
       self.motion_features = MotionFeatures(int(m.actor_feature_dim))
-    self.prior_net = Prior(m)
-    self.encoder = Encoder(m)
-    self.decoder = Decoder(m, int(self.data_config.num_future))
+    lat = LatentSpec.from_config(m)
+    self.prior_net = Prior(lat)
+    self.encoder = Encoder(lat)
+    self.decoder = Decoder(lat, int(self.data_config.num_future))
 
   def feature_grid(self) -> BevGrid:
     """The grid of the backbone features (what the RoIs read)."""

@@ -22,14 +22,13 @@ Choices where the paper is silent:
 """
 from __future__ import annotations
 
-from typing import Any
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from ilvm_jax import geometry
 from ilvm_jax.model.sim import SIM
+from ilvm_jax.model.specs import LatentSpec
 
 SIGMA_MIN = 1e-4
 POS_SCALE_M = 10.0
@@ -90,7 +89,7 @@ class _Mlp2(nn.Module):
 
 
 def sim_graph(config) -> dict:
-  """The SIM graph keys of a model config (`sim_neighbours`, `sim_radius_m`) as SIM
+  """The SIM graph fields of a `LatentSpec` (`sim_neighbours`, `sim_radius_m`) as SIM
   attributes."""
   return {"neighbours": int(config.sim_neighbours), "radius_m": float(config.sim_radius_m)}
 
@@ -115,9 +114,9 @@ class Prior(nn.Module):
   """p(Z | X): H0 = MLP_2(x_n) (actor_feature_dim -> sim_hidden), two SIMs -> mu, sigma.
 
   Attributes:
-    config: model config (`sim_hidden`, `latent_dim`).
+    config: `specs.LatentSpec` (sim_hidden, latent_dim, the SIM graph).
   """
-  config: Any
+  config: LatentSpec
 
   @nn.compact
   def __call__(self, x, xy_m, yaw_rad, valid):
@@ -161,9 +160,10 @@ class Encoder(nn.Module):
   """q(Z | X, Y): H0 = MLP_2(x_n (+) embed(y_n)) -> sim_hidden, two SIMs -> mu, sigma.
 
   Attributes:
-    config: model config (`sim_hidden`, `latent_dim`, `future_embed`, `future_embed_dim`).
+    config: `specs.LatentSpec` (sim_hidden, latent_dim, future_embed, future_embed_dim, the
+      SIM graph).
   """
-  config: Any
+  config: LatentSpec
 
   @nn.compact
   def __call__(self, x, future_m, future_valid, xy_m, yaw_rad, valid):
@@ -188,10 +188,10 @@ class Decoder(nn.Module):
   """Deterministic decoder Y = f(X, Z): H0 = MLP_2(x_n (+) z_n), one SIM -> 2T per actor.
 
   Attributes:
-    config: model config (`sim_hidden`).
+    config: `specs.LatentSpec` (sim_hidden, the SIM graph).
     num_future: T waypoints (data config `num_future`).
   """
-  config: Any
+  config: LatentSpec
   num_future: int = 10
 
   @nn.compact

@@ -1,0 +1,56 @@
+"""The typed fields each network reads from `config.model`, one frozen dataclass per family.
+
+`build_model` (model/ilvm.py) and `heads.make_head` turn the config into these once; the
+networks take them as fields, so what each one reads is visible in its signature, and they
+hash and compare by value (static jit arguments). Field names are the config keys
+(documented in configs/default.py).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+
+def _from_config(cls, model_config):
+  """`cls` with every field read from `model_config` by name (sequences -> tuples)."""
+  values = {}
+  for f in dataclasses.fields(cls):
+    v = model_config[f.name]
+    values[f.name] = tuple(v) if isinstance(v, (list, tuple)) else v
+  return cls(**values)
+
+
+@dataclasses.dataclass(frozen=True)
+class BackboneSpec:
+  """What `backbone.Backbone` reads: the two streams, the header and the detection neck."""
+  lidar_layers: tuple[int, ...]
+  lidar_filters: tuple[int, ...]
+  map_layers: tuple[int, ...]
+  map_filters: tuple[int, ...]
+  strides: tuple[int, ...]
+  groups: int
+  input_patch: int
+  header_filters: int
+  header_kernels: tuple[int, ...]
+  det_stride: int
+  det_neck_filters: int
+  det_neck_kernel: int
+
+  @classmethod
+  def from_config(cls, model_config) -> "BackboneSpec":
+    return _from_config(cls, model_config)
+
+
+@dataclasses.dataclass(frozen=True)
+class LatentSpec:
+  """What the latent networks read (latent.Prior / Encoder / Decoder and the heads' MLP and
+  explicit variants): SIM width and graph, latent size, the encoder's future embedding."""
+  sim_hidden: int
+  latent_dim: int
+  sim_neighbours: int
+  sim_radius_m: float
+  future_embed: str
+  future_embed_dim: int
+
+  @classmethod
+  def from_config(cls, model_config) -> "LatentSpec":
+    return _from_config(cls, model_config)
