@@ -10,17 +10,21 @@ from __future__ import annotations
 import dataclasses
 
 
-def _from_config(cls, model_config):
-  """`cls` with every field read from `model_config` by name (sequences -> tuples)."""
-  values = {}
-  for f in dataclasses.fields(cls):
-    v = model_config[f.name]
-    values[f.name] = tuple(v) if isinstance(v, (list, tuple)) else v
-  return cls(**values)
+class _Spec:
+  """Base of the specs: `from_config` reads every field from `config.model` by name."""
+
+  @classmethod
+  def from_config(cls, model_config):
+    """The spec of `model_config` (sequences -> tuples, so it hashes)."""
+    values = {}
+    for f in dataclasses.fields(cls):
+      v = model_config[f.name]
+      values[f.name] = tuple(v) if isinstance(v, (list, tuple)) else v
+    return cls(**values)
 
 
 @dataclasses.dataclass(frozen=True)
-class BackboneSpec:
+class BackboneSpec(_Spec):
   """What `backbone.Backbone` reads: the two streams, the header and the detection neck."""
   lidar_layers: tuple[int, ...]
   lidar_filters: tuple[int, ...]
@@ -35,13 +39,9 @@ class BackboneSpec:
   det_neck_filters: int
   det_neck_kernel: int
 
-  @classmethod
-  def from_config(cls, model_config) -> "BackboneSpec":
-    return _from_config(cls, model_config)
-
 
 @dataclasses.dataclass(frozen=True)
-class LatentSpec:
+class LatentSpec(_Spec):
   """What the latent networks read (latent.Prior / Encoder / Decoder and the heads' MLP and
   explicit variants): SIM width and graph, latent size, the encoder's future embedding."""
   sim_hidden: int
@@ -50,7 +50,3 @@ class LatentSpec:
   sim_radius_m: float
   future_embed: str
   future_embed_dim: int
-
-  @classmethod
-  def from_config(cls, model_config) -> "LatentSpec":
-    return _from_config(cls, model_config)
