@@ -25,22 +25,25 @@ def tag(key: str) -> str:
 class MetricWriter:
   """Appends records to metrics.jsonl and, with `tensorboard`, to TensorBoard events.
 
-  Only process 0 of a multi-process job should hold one (`train_lib` creates it there).
+  Files are created by the first record, so a run that fails before logging anything (a
+  bad checkpoint, say) leaves its workdir as it was. Only process 0 of a multi-process job
+  should hold one (`train_loop` creates it there).
   """
 
   def __init__(self, workdir: str, tensorboard: bool = True):
     self.jsonl_path = os.path.join(workdir, "metrics.jsonl")
+    self._tb_dir = os.path.join(workdir, "tensorboard") if tensorboard else None
     self._tb = None
-    if tensorboard:
-      from tensorboardX import SummaryWriter
-      self._tb = SummaryWriter(os.path.join(workdir, "tensorboard"), flush_secs=30)
 
   def write(self, record: dict) -> None:
     """One record: a JSON line, and every finite number as a scalar at record['step']."""
     with open(self.jsonl_path, "a") as f:
       f.write(json.dumps(record) + "\n")
-    if self._tb is None:
+    if self._tb_dir is None:
       return
+    if self._tb is None:
+      from tensorboardX import SummaryWriter
+      self._tb = SummaryWriter(self._tb_dir, flush_secs=30)
     step = int(record["step"])
     for key, value in record.items():
       if key == "step" or isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -56,6 +59,7 @@ class MetricWriter:
     if self._tb is not None:
       self._tb.close()
       self._tb = None
+    self._tb_dir = None
 
 
 def read_scalars(logdir: str) -> dict[str, list[tuple[int, float]]]:
