@@ -157,7 +157,8 @@ def get_config() -> ml_collections.ConfigDict:
   t.val_eval_every = 500       # validation (AP, minSFDE, SCR vs CV) logged every this many steps (0: off)
   t.val_eval_scenes = 24       # ... and at the end, on the first this many val scenes
   t.tensorboard = True         # also write WORKDIR/tensorboard event files (tensorboardX)
-  # Persistent XLA compilation cache ("" disables); speeds up restarts and test runs.
+  # Persistent XLA compilation cache ("" disables), turned on by the entry points (train.py,
+  # evaluate.py, python -m tools; not by library calls); speeds up restarts.
   t.compilation_cache_dir = "~/.cache/ilvm_jax/jax_cache"
   t.threefry_partitionable = False  # jax's default True compiles random numbers ~3x slower
                                     # on XLA:CPU; both deterministic (train_lib.setup_prng)
