@@ -1,7 +1,8 @@
-"""The training loop: `train_and_evaluate(config, workdir)` around `train_lib.train_step`.
+"""The training loop: `fit` (the model and every head) and `train_and_evaluate(config, workdir)`,
+the main job (data + `fit` of the model + validation), around `train_lib.train_step`.
 
-Loop (`train_and_evaluate`)
----------------------------
+Loop (`fit`, with the model's data and validation in `train_and_evaluate`)
+-------------------------------------------------------------------------
 * Data: the SUMO dataset at `config.data.data_dir` is generated once (`ensure_dataset`) unless
   the directory already holds scenes. Batches are `SceneDataset.batch(step)`, a pure function
   of (seed, step), so a resumed run sees exactly the batches it would have seen.
