@@ -23,13 +23,12 @@ PANELS = (("detection AP (val)", (("det_ap_iou05", "AP@0.5", "-"), ("det_ap_iou0
 
 def records_from_jsonl(workdir: str) -> list[dict]:
   """The validation records of WORKDIR/metrics.jsonl: [{'step', key without 'val_': value}]."""
+  from ilvm_jax import metric_writer
   out = []
-  with open(os.path.join(workdir, "metrics.jsonl")) as f:
-    for line in f:
-      r = json.loads(line)
-      vals = {k[4:]: v for k, v in r.items() if k.startswith("val_")}
-      if vals:
-        out.append({"step": int(r["step"]), **vals})
+  for r in metric_writer.read_records(workdir):
+    vals = {k[4:]: v for k, v in r.items() if k.startswith("val_")}
+    if vals:
+      out.append({"step": int(r["step"]), **vals})
   return out
 
 

@@ -62,6 +62,17 @@ class MetricWriter:
     self._tb_dir = None
 
 
+def read_records(workdir: str) -> list[dict]:
+  """The records of WORKDIR/metrics.jsonl by step, the last one of each step kept (a resumed
+  run logs some steps twice; a step's train and validation records are merged)."""
+  by_step: dict[int, dict] = {}
+  with open(os.path.join(workdir, "metrics.jsonl")) as f:
+    for line in f:
+      r = json.loads(line)
+      by_step.setdefault(int(r["step"]), {}).update(r)
+  return [by_step[k] for k in sorted(by_step)]
+
+
 def read_scalars(logdir: str) -> dict[str, list[tuple[int, float]]]:
   """{tag: [(step, value), ...]} from every event file under `logdir` (in file order).
 

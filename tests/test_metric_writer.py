@@ -30,3 +30,15 @@ def test_without_tensorboard_only_the_jsonl(tmp_path):
 def test_tags():
   assert metric_writer.tag("val_min_sfde") == "val/min_sfde"
   assert metric_writer.tag("loss") == "train/loss"
+
+
+def test_no_file_before_the_first_record_and_read_records_merges_steps(tmp_path):
+  w = metric_writer.MetricWriter(str(tmp_path))
+  assert list(tmp_path.iterdir()) == []                 # nothing until a record is written
+  w.write({"step": 5, "loss": 2.0})
+  w.write({"step": 5, "val_min_sfde": 7.0})            # the same step's validation
+  w.write({"step": 3, "loss": 4.0})
+  w.write({"step": 5, "loss": 1.5})                    # a resumed run re-logs step 5
+  w.close()
+  assert metric_writer.read_records(str(tmp_path)) == [
+      {"step": 3, "loss": 4.0}, {"step": 5, "loss": 1.5, "val_min_sfde": 7.0}]

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import os
 import time
 from typing import Any, Callable
@@ -23,7 +22,7 @@ import numpy as np
 from flax import serialization
 
 from ilvm_jax import heads as heads_lib
-from ilvm_jax import train_lib, train_loop
+from ilvm_jax import metric_writer, train_lib, train_loop
 from ilvm_jax.experiments.cache import ActorFeatureCache, load_cache
 from ilvm_jax.experiments.records import log, read_json, write_json
 from ilvm_jax.model.latent import actor_to_ego
@@ -93,16 +92,6 @@ def head_fit_config(config, beta: float) -> ml_collections.ConfigDict:
       tensorboard=False)})
 
 
-def _read_log(path: str) -> list[dict]:
-  """The records of a metrics.jsonl, the last one of each step kept (a resumed run)."""
-  by_step: dict[int, dict] = {}
-  with open(path) as f:
-    for line in f:
-      r = json.loads(line)
-      by_step[int(r["step"])] = r
-  return [by_step[k] for k in sorted(by_step)]
-
-
 def train_head(config, head, cache: ActorFeatureCache, beta: float,
                run: str, workdir: str) -> tuple[Any, dict]:
   """Trains one head on the train cache with `train_loop.fit` in WORKDIR/heads/RUN
@@ -130,7 +119,7 @@ def train_head(config, head, cache: ActorFeatureCache, beta: float,
         HeadLoss(head), batch_fn, fit_config, run_dir, progress=False)
   except train_lib.NonFiniteError as err:
     raise train_lib.NonFiniteError(f"head run {run!r}: {err}") from None
-  records = [r for r in _read_log(os.path.join(run_dir, "metrics.jsonl")) if "loss" in r]
+  records = [r for r in metric_writer.read_records(run_dir) if "loss" in r]
   return jax.device_get(state.params), dict(
       run=run, steps=int(fit_config.train.num_steps), batch_size=bs, beta=float(beta),
       wall_s=time.perf_counter() - t0, log=records)

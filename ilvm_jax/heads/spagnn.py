@@ -30,10 +30,11 @@ class SpagnnHead(HeadBase):
     m, rounds = self.model_config, int(self.hc.spagnn_rounds)
     if rounds < 1:
       raise ValueError(f"config key 'model.heads.spagnn_rounds': {rounds}, want >= 1")
-    self.h0 = Mlp((m.sim_hidden, m.sim_hidden))
-    g = sim_graph(LatentSpec.from_config(m))
-    self.sims = [SIM(m.sim_hidden, m.sim_hidden, **g) for _ in range(rounds - 1)] + [
-        SIM(m.sim_hidden, 5 * int(self.num_future), **g)]
+    lat = LatentSpec.from_config(m)
+    self.h0 = Mlp((lat.sim_hidden, lat.sim_hidden))
+    g = sim_graph(lat)
+    self.sims = [SIM(lat.sim_hidden, lat.sim_hidden, **g) for _ in range(rounds - 1)] + [
+        SIM(lat.sim_hidden, 5 * int(self.num_future), **g)]
 
   def distribution(self, x, xy_m, yaw_rad, valid):
     """-> mu (B, N, T, 2) m, sigma (B, N, T, 2) m, rho (B, N, T) per waypoint."""

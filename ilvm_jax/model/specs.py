@@ -1,7 +1,7 @@
 """The typed fields each network reads from `config.model`, one frozen dataclass per family.
 
-`build_model` (model/ilvm.py) and `heads.make_head` turn the config into these once; the
-networks take them as fields, so what each one reads is visible in its signature, and they
+`ILVM.setup` (the module `build_model` returns) and the heads' `setup` build them from
+`config.model`; the networks take them as fields, so what each one reads is visible in its signature, and they
 hash and compare by value (static jit arguments). Field names are the config keys
 (documented in configs/default.py).
 """
