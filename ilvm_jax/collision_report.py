@@ -15,7 +15,8 @@ For the first --scenes scenes of a split, forecasting from the visible ground-tr
   the same way (heading difference < 30 deg), their distance at t;
 * motion: the 5 s displacement forecast for standing actors, and for moving ones the final
   error of the samples, of their mean, of constant velocity from the model's own velocity
-  estimate and from the ground-truth velocity.
+  estimate and from the ground-truth velocity, and the same ends' signed error along the
+  actor's heading at t (negative: the forecast falls short of the true end).
 """
 from __future__ import annotations
 
@@ -81,6 +82,7 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
   counts = {f"{kind}_{rule}": [0, 0] for kind in ("samples", "mean", "cv") for rule in rules}
   pairs, standing_disp, mover = [], [], {k: [] for k in (
       "samples", "sample_mean", "cv_estimated_velocity", "cv_true_velocity", "speed_error")}
+  along = {k: [] for k in ("samples", "sample_mean", "cv_estimated_velocity", "cv_true_velocity")}
   dt = float(config.data.future_dt_s)
   base_key = jax.random.PRNGKey(int(config.seed) + 2)   # evaluate.py's sample keys
   t = dt * np.arange(1, int(config.data.num_future) + 1)
@@ -123,10 +125,13 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
       c_, s_ = np.cos(yaw), np.sin(yaw)
       v_ego = np.stack([c_ * va[:, 0] - s_ * va[:, 1], s_ * va[:, 0] + c_ * va[:, 1]], -1)
       err = lambda end: np.linalg.norm(end - fut[:, -1], axis=-1)
-      mover["samples"] += list(err(samples[:, :, -1])[:, mov].ravel())
-      mover["sample_mean"] += list(err(samples[:, :, -1].mean(0))[mov])
-      mover["cv_estimated_velocity"] += list(err(xy + v_ego * t[-1])[mov])
-      mover["cv_true_velocity"] += list(err(cv[0, :, -1])[mov])
+      heading = np.stack([c_, s_], -1)
+      ahead = lambda end: np.sum((end - fut[:, -1]) * heading, -1)
+      ends = {"samples": samples[:, :, -1], "sample_mean": samples[:, :, -1].mean(0),
+              "cv_estimated_velocity": xy + v_ego * t[-1], "cv_true_velocity": cv[0, :, -1]}
+      for k, end in ends.items():
+        mover[k] += list(err(end)[..., mov].ravel())
+        along[k] += list(ahead(end)[..., mov].ravel())
       mover["speed_error"] += list(np.linalg.norm(v_ego - vel, axis=-1)[mov])
   scr = {k: 100.0 * c / max(n, 1) for k, (c, n) in counts.items()}
   sd = np.asarray(standing_disp)
@@ -146,6 +151,8 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
                            share_over_2m=float(np.mean(sd > 2.0)) if sd.size else None),
              moving_fde_median_m={k: float(np.median(v)) if v else None
                                   for k, v in mover.items() if k != "speed_error"},
+             moving_along_error_median_m={k: float(np.median(v)) if v else None
+                                          for k, v in along.items()},
              moving_velocity_error_median_mps=(float(np.median(mover["speed_error"]))
                                                if mover["speed_error"] else None))
   return out

@@ -268,6 +268,11 @@ def test_collision_report_agrees_with_evaluate_in_oracle_mode(setup):
       m["rows"]["constant_velocity"]["scr_5s"], abs=1e-6)
   assert all(0.0 <= v <= 100.0 for v in r["scr_5s_percent"].values())
   assert r["mean_forecast_pairs"]["count"] >= 0
+  # The signed error along the heading is a part of the final error: |median| <= its median.
+  for k, along in r["moving_along_error_median_m"].items():
+    fde = r["moving_fde_median_m"][k]
+    assert (along is None) == (fde is None)
+    assert along is None or abs(along) <= fde + 1e-9, (k, along, fde)
 
 
 def test_missing_checkpoint(setup, tmp_path):

@@ -31,7 +31,8 @@ from ilvm_jax import kinematics
 from ilvm_jax.geometry import BevGrid
 from ilvm_jax.model import backbone as backbone_lib
 from ilvm_jax.model.detection import DetectionHead
-from ilvm_jax.model.latent import Decoder, Encoder, Prior, ego_to_actor, sample_diag_gaussian
+from ilvm_jax.model.latent import (VELOCITY_BASE_SCALE_MPS, Decoder, Encoder, Prior,
+                                   ego_to_actor, sample_diag_gaussian)
 from ilvm_jax.model.motion import MotionFeatures
 from ilvm_jax.model.specs import BackboneSpec, LatentSpec
 from ilvm_jax.model.roi import ActorCNN, LocalFeatures, rotated_roi_align
@@ -89,7 +90,16 @@ class ILVM(nn.Module):
     lat = LatentSpec.from_config(m)
     self.prior_net = Prior(lat)
     self.encoder = Encoder(lat)
-    self.decoder = Decoder(lat, int(self.data_config.num_future))
+    if self.velocity_base and not (int(m.motion_roi_size) > 0 or int(m.local_roi_size) > 0):
+      raise ValueError("config key 'model.decoder_velocity_base' needs a velocity estimate: "
+                       "model.motion_roi_size or model.local_roi_size > 0")
+    self.decoder = Decoder(lat, int(self.data_config.num_future), self.velocity_base,
+                           float(self.data_config.future_dt_s))
+
+  @property
+  def velocity_base(self) -> bool:
+    """model.decoder_velocity_base: x ends with the velocity estimate, decoded as a base."""
+    return bool(self.model_config.decoder_velocity_base)
 
   def feature_grid(self) -> BevGrid:
     """The grid of the backbone features (what the RoIs read)."""
@@ -147,7 +157,9 @@ class ILVM(nn.Module):
         (ego frame); valid (B, N) bool.
       return_velocity: also return the velocity estimate (motion stream, else local features).
     Returns:
-      (B, N, actor_feature_dim), 0 for padded actors; with return_velocity a pair
+      (B, N, actor_feature_dim), 0 for padded actors (+ 2 channels with
+      model.decoder_velocity_base: the stop-gradient velocity estimate /
+      VELOCITY_BASE_SCALE_MPS, the decoder's base); with return_velocity a pair
       (x, velocity_mps (B, N, 2) in each actor's frame, or None without local or motion
       features).
     """
@@ -177,6 +189,8 @@ class ILVM(nn.Module):
       x = x + x_motion
     if v is not None:
       v = jnp.where(valid[..., None], v, 0.0)
+    if self.velocity_base:
+      x = jnp.concatenate([x, jax.lax.stop_gradient(v) / VELOCITY_BASE_SCALE_MPS], -1)
     x = jnp.where(valid[..., None], x, 0.0)
     return (x, v) if return_velocity else x
 
@@ -231,12 +245,17 @@ class ILVM(nn.Module):
     prior_mu, prior_sigma = self.prior(x, xy, yaw, graph_valid)
     post_mu, post_sigma = self.encode(x, target, target_valid, xy, yaw, graph_valid)
     z = sample_diag_gaussian(self.make_rng("latent"), post_mu, post_sigma)
-    traj = self.decode(x, z, xy, yaw, graph_valid)
+    if vel is not None:
+      v_target, v_valid = past_velocity(a, _past_dt_s(self.data_config), yaw_rad=yaw)
+    x_dec = x
+    if self.velocity_base:  # teacher forcing: the decoder's base is the labelled velocity
+      base = jnp.where(v_valid[..., None], v_target, jax.lax.stop_gradient(vel))
+      x_dec = jnp.concatenate([x[..., :-2], base / VELOCITY_BASE_SCALE_MPS], -1)
+    traj = self.decode(x_dec, z, xy, yaw, graph_valid)
     out = {"det_logits": logits, "det_box_params": box, "traj": traj, "target": target,
            "target_valid": target_valid, "prior_mu": prior_mu, "prior_sigma": prior_sigma,
            "post_mu": post_mu, "post_sigma": post_sigma, "actor_valid": valid}
     if vel is not None:
-      v_target, v_valid = past_velocity(a, _past_dt_s(self.data_config), yaw_rad=yaw)
       out.update(velocity_mps=vel, velocity_target_mps=v_target,
                  velocity_valid=v_valid & valid)
     return out

@@ -33,6 +33,7 @@ from ilvm_jax.model.specs import LatentSpec
 SIGMA_MIN = 1e-4
 POS_SCALE_M = 10.0
 TRAJ_SCALE_M = 10.0
+VELOCITY_BASE_SCALE_MPS = 10.0  # x's velocity channels hold v / this (Decoder.velocity_base)
 
 
 # ---------------------------------------------------------------- helpers
@@ -187,12 +188,22 @@ class Encoder(nn.Module):
 class Decoder(nn.Module):
   """Deterministic decoder Y = f(X, Z): H0 = MLP_2(x_n (+) z_n), one SIM -> 2T per actor.
 
+  With `velocity_base` (ours, beyond the paper; config `model.decoder_velocity_base`) the
+  last two channels of x are a velocity (actor frame, / VELOCITY_BASE_SCALE_MPS) and the
+  SIM's output is a residual on its constant-velocity path: waypoint_k = v (k + 1) dt +
+  residual_k. The displacement is then linear in the velocity by construction, where the
+  plain decoder has to learn that mapping and falls short of it on faster traffic than it
+  was trained on (docs/results.md, "The decoder falls short of its own velocity").
+
   Attributes:
     config: `specs.LatentSpec` (sim_hidden, the SIM graph).
     num_future: T waypoints (data config `num_future`).
+    velocity_base: see above. future_dt_s: the waypoints' spacing (data `future_dt_s`).
   """
   config: LatentSpec
   num_future: int = 10
+  velocity_base: bool = False
+  future_dt_s: float = 0.5
 
   @nn.compact
   def __call__(self, x, z, xy_m, yaw_rad, valid):
@@ -203,4 +214,9 @@ class Decoder(nn.Module):
     h0 = _Mlp2(c.sim_hidden, c.sim_hidden, name="h0")(x, z)
     o = SIM(c.sim_hidden, 2 * self.num_future, name="sim", **sim_graph(c))(h0, xy_m, yaw_rad,
                                                                            valid)
-    return o.reshape(o.shape[:-1] + (self.num_future, 2)) * TRAJ_SCALE_M
+    traj = o.reshape(o.shape[:-1] + (self.num_future, 2)) * TRAJ_SCALE_M
+    if self.velocity_base:
+      v = x[..., -2:] * VELOCITY_BASE_SCALE_MPS                             # (..., N, 2)
+      t = self.future_dt_s * jnp.arange(1, self.num_future + 1, dtype=traj.dtype)
+      traj = traj + v[..., None, :] * t[:, None]
+    return traj
