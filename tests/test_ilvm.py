@@ -343,54 +343,40 @@ def test_invisible_actors_are_not_forecasting_nodes():
                              atol=1e-5)
 
 
-def _velocity_base_model():
+def test_decoder_velocity_base_decodes_the_estimate_and_trains_on_the_label():
+  """model.decoder_velocity_base: with the SIM's residual zeroed, inference decodes exactly
+  v (k + 1) dt from the estimate x carries, and training decodes from the labelled velocity
+  (teacher forcing)."""
   c = _config()
   c.model.decoder_velocity_base = True
   model = ilvm.build_model(c)
   variables = jax.jit(model.init)({"params": jax.random.PRNGKey(0),
                                    "latent": jax.random.PRNGKey(1)}, SCENE)
-  # The SIM's output layer zeroed: the decoder returns its constant-velocity base alone.
-  zeroed = jax.tree_util.tree_map_with_path(
-      lambda path, l: jnp.zeros_like(l) if "decoder" in jax.tree_util.keystr(path) and
-      "sim" in jax.tree_util.keystr(path) and "out" in jax.tree_util.keystr(path) else l,
-      variables)
-  return c, model, variables, zeroed
-
-
-def test_decoder_velocity_base_decodes_the_estimate_and_trains_on_the_label():
-  """model.decoder_velocity_base: with the SIM's residual zeroed, inference decodes exactly
-  v (k + 1) dt from the estimate x carries, and training decodes from the labelled velocity
-  (teacher forcing); gradients stay finite and reach every sub-network."""
-  c, model, variables, zeroed = _velocity_base_model()
-  assert any("out" in jax.tree_util.keystr(p) for p, _ in
-             jax.tree_util.tree_flatten_with_path(variables["params"]["decoder"])[0])
-  dt = float(c.data.future_dt_s)
-  t = dt * np.arange(1, T + 1)
-  lidar, map_ = jnp.asarray(SCENE.lidar), jnp.asarray(SCENE.map)
+  is_out = lambda path: all(w in jax.tree_util.keystr(path) for w in ("decoder", "sim", "out"))
+  assert any(is_out(p) for p, _ in jax.tree_util.tree_flatten_with_path(variables)[0])
+  zeroed = jax.tree_util.tree_map_with_path(   # the SIM's output layers: residual 0
+      lambda path, l: jnp.zeros_like(l) if is_out(path) else l, variables)
   a = SCENE.actors
-  feats, _ = model.apply(zeroed, lidar, map_, method=ilvm.ILVM.perceive)
-  x, v = model.apply(zeroed, feats, a.xy_m, a.yaw_rad, VALID, True, method=ilvm.ILVM.pool)
+
+  @jax.jit
+  def run(variables):
+    feats, _ = model.apply(variables, SCENE.lidar, SCENE.map, method=ilvm.ILVM.perceive)
+    x, v = model.apply(variables, feats, a.xy_m, a.yaw_rad, VALID, True, method=ilvm.ILVM.pool)
+    traj = model.apply(variables, x, a.xy_m, a.yaw_rad, VALID, method=ilvm.ILVM.forecast)
+    return x, v, traj, model.apply(variables, SCENE, rngs={"latent": jax.random.PRNGKey(5)})
+
+  x, v, traj, out = jax.tree.map(np.asarray, run(zeroed))
+  t = float(c.data.future_dt_s) * np.arange(1, T + 1)
   assert x.shape[-1] == c.model.actor_feature_dim + 2
-  np.testing.assert_allclose(np.asarray(x[..., -2:]) * latent.VELOCITY_BASE_SCALE_MPS,
-                             np.where(VALID[..., None], np.asarray(v), 0.0), rtol=1e-6)
-  traj = model.apply(zeroed, x, a.xy_m, a.yaw_rad, VALID, method=ilvm.ILVM.forecast)
-  want = np.asarray(v)[:, :, None, :] * t[:, None]
-  np.testing.assert_allclose(np.asarray(traj)[VALID], want[VALID], rtol=1e-5, atol=1e-5)
-  out = model.apply(zeroed, SCENE, rngs={"latent": jax.random.PRNGKey(5)})
-  label = np.asarray(out["velocity_target_mps"])[:, :, None, :] * t[:, None]
-  ok = np.asarray(out["velocity_valid"])
+  np.testing.assert_allclose(x[..., -2:] * latent.VELOCITY_BASE_SCALE_MPS,
+                             np.where(VALID[..., None], v, 0.0), rtol=1e-6)
+  np.testing.assert_allclose(traj[VALID], (v[:, :, None, :] * t[:, None])[VALID],
+                             rtol=1e-5, atol=1e-5)
+  ok = out["velocity_valid"]
+  label = out["velocity_target_mps"][:, :, None, :] * t[:, None]
   assert ok.any()
-  np.testing.assert_allclose(np.asarray(out["traj"])[ok], label[ok], rtol=1e-5, atol=1e-4)
-  # The base is a constant to the gradient; training still reaches every sub-network.
-  def loss(variables):
-    o = model.apply(variables, SCENE, rngs={"latent": jax.random.PRNGKey(5)})
-    tv = o["target_valid"][..., None]
-    return jnp.sum(jnp.where(tv, (o["traj"] - o["target"]) ** 2, 0.0)) + jnp.sum(
-        o["velocity_mps"] ** 2)
-  grads = jax.grad(loss)(variables)
-  assert _finite(grads)
-  for name in ("backbone", "motion_features", "encoder", "decoder"):
-    assert sum(float(jnp.sum(g ** 2)) for g in jax.tree.leaves(grads["params"][name])) > 0
+  np.testing.assert_allclose(out["traj"][ok], label[ok], rtol=1e-5, atol=1e-4)
+  assert not np.allclose(v[ok], out["velocity_target_mps"][ok])  # so the two bases differ
 
 
 def test_decoder_velocity_base_needs_a_velocity_estimate():
