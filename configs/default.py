@@ -98,7 +98,8 @@ def get_config() -> ml_collections.ConfigDict:
   m.motion_roi_ahead_m = 8.0
   m.motion_roi_side_m = 3.0
   m.decoder_velocity_base = False  # decode residuals on the velocity estimate's constant-velocity
-                               # path (latent.Decoder; training: the labelled velocity)
+                               # path (latent.Decoder; training: the labelled velocity). Off:
+                               # worse minSFDE on test and val (docs/results.md)
   m.pose_noise_xy_m = 0.3      # training-time noise on the forecasting poses (augment.perturb_poses)
   m.pose_noise_yaw_deg = 5.0
   m.graph_drop_prob = 0.2      # training-time actor-set noise (augment.perturb_actor_set)
