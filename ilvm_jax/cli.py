@@ -216,9 +216,10 @@ def _load_config_files(argv) -> None:
             f"flag {given[-1]}" if given else f"flag --{name}")
 
 
-def load_config(spec: str, flag: str = "--config"):
+def load_config(spec: str, flag: str = "--config", overrides=()):
   """The ConfigDict of a config file: `configs/<spec>.py` for a bare name, else the file at
-  `spec`; 'FILE:ARG' calls get_config(ARG) (as ml_collections' config_flags do).
+  `spec`; 'FILE:ARG' calls get_config(ARG) (as ml_collections' config_flags do); then the
+  `--config.KEY=VALUE` overrides (`apply_overrides`).
 
   Raises:
     FileNotFoundError naming the file and the flag when there is no such file.
@@ -236,7 +237,44 @@ def load_config(spec: str, flag: str = "--config"):
   mod_spec = importlib.util.spec_from_file_location(f"ilvm_config_{abs(hash(path))}", path)
   mod = importlib.util.module_from_spec(mod_spec)
   mod_spec.loader.exec_module(mod)
-  return mod.get_config() if arg is None else mod.get_config(arg)
+  return apply_overrides(mod.get_config() if arg is None else mod.get_config(arg), overrides)
+
+
+def apply_overrides(config, overrides):
+  """Sets each `--config.KEY=VALUE` flag of `overrides` on `config` (as evaluate.py's absl
+  config flags do): VALUE is parsed as a Python literal for non-string keys ('true' /
+  'false' too) and must keep the key's type (an int is accepted for a float key).
+
+  Raises:
+    ValueError naming the flag for an unknown key or a value of the wrong type.
+  """
+  import ast
+  for flag in overrides:
+    key, _, raw = flag[len("--config."):].partition("=")
+    *parents, leaf = key.split(".")
+    node = config
+    for name in parents:
+      node = node.get(name) if hasattr(node, "get") else None
+    if not hasattr(node, "get") or leaf not in node:
+      raise ValueError(f"unknown config key {key!r} (flag {flag})")
+    old = node[leaf]
+    if isinstance(old, str):
+      value = raw
+    else:
+      text = {"true": "True", "false": "False"}.get(raw.lower(), raw)
+      try:
+        value = ast.literal_eval(text)
+      except (ValueError, SyntaxError):
+        raise ValueError(f"config key '{key}': cannot parse {raw!r} (flag {flag})") from None
+      if isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+      if isinstance(old, (list, tuple)) and isinstance(value, (list, tuple)):
+        value = type(old)(value)
+      if type(value) is not type(old) and old is not None:
+        raise ValueError(f"config key '{key}': want type {type(old).__name__}, got {raw!r} "
+                         f"(flag {flag})")
+    node[leaf] = value
+  return config
 
 
 def absl_main(main, prog_name: str):
@@ -272,13 +310,23 @@ class ArgumentParser(argparse.ArgumentParser):
     _exit(f"{message} (see --help)", "command line")
 
 
-def argparse_main(prog_name: str, parser: argparse.ArgumentParser, argv, body):
-  """Parses `argv` with `parser` and returns `body(args)` under `run` (debug: --verbosity)."""
+def argparse_main(prog_name: str, parser: argparse.ArgumentParser, argv, body, *,
+                  config_overrides: bool = False):
+  """Parses `argv` with `parser` and returns `body(args)` under `run` (debug: --verbosity).
+
+  config_overrides: the command takes `--config.KEY=VALUE` flags (for `load_config`) in
+  `args.config_overrides`; without it such a flag is an unrecognised argument."""
   previous = _prog
   set_prog(prog_name)
   try:
     parser.prog = prog_name
+    argv = list(sys.argv[1:] if argv is None else argv)
+    overrides = []
+    if config_overrides:
+      overrides = [a for a in argv if a.startswith("--config.")]
+      argv = [a for a in argv if not a.startswith("--config.")]
     args = parser.parse_args(argv)
+    args.config_overrides = overrides
     return run(lambda: body(args), debug=args.verbosity >= 1)
   finally:
     set_prog(previous)

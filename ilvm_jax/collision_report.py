@@ -162,20 +162,21 @@ def main(argv=None) -> int:
   from ilvm_jax import cli
   p = cli.ArgumentParser(prog="ilvm_jax.collision_report",
                          description=__doc__.split("\n\n")[0])
-  p.add_argument("--config", default="configs/default.py")
+  p.add_argument("--config", default="configs/default.py",
+                 help="the training config; --config.KEY=VALUE overrides it, as in evaluate.py")
   p.add_argument("--workdir", required=True)
   p.add_argument("--split", default="val")
   p.add_argument("--scenes", type=int, default=60, help="first this many scenes (-1: all)")
   p.add_argument("--samples", type=int, default=15)
 
   def run(args) -> int:
-    config = cli.load_config(args.config)
+    config = cli.load_config(args.config, overrides=args.config_overrides)
     from ilvm_jax import train_lib
     train_lib.setup_compilation_cache(config.train.compilation_cache_dir)
     print(json.dumps(report(config, args.workdir, args.split, args.scenes, args.samples),
                      indent=1), flush=True)
     return 0
-  return cli.argparse_main("ilvm_jax.collision_report", p, argv, run)
+  return cli.argparse_main("ilvm_jax.collision_report", p, argv, run, config_overrides=True)
 
 
 if __name__ == "__main__":

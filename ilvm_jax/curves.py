@@ -97,14 +97,16 @@ def main(argv=None) -> int:
   from ilvm_jax import cli
   p = cli.ArgumentParser(prog="ilvm_jax.curves", description=__doc__.split("\n\n")[0])
   p.add_argument("workdirs", nargs="+", help="training workdirs (one curve each)")
-  p.add_argument("--config", default="configs/default.py")
+  p.add_argument("--config", default="configs/default.py",
+                 help="the training config (--from_checkpoints); --config.KEY=VALUE overrides it")
   p.add_argument("--out", required=True, help="PNG path")
   p.add_argument("--from_checkpoints", action="store_true")
   p.add_argument("--scenes", type=int, default=-1, help="val scenes per point (-1: all)")
   p.add_argument("--json", default="", help="also write the records here")
 
   def run(args) -> int:
-    config = cli.load_config(args.config) if args.from_checkpoints else None
+    config = (cli.load_config(args.config, overrides=args.config_overrides)
+              if args.from_checkpoints else None)
     if config is not None:
       from ilvm_jax import train_lib
       train_lib.setup_compilation_cache(config.train.compilation_cache_dir)
@@ -119,7 +121,7 @@ def main(argv=None) -> int:
         json.dump(runs, f, indent=1)
     print(format_table(runs), flush=True)
     return 0
-  return cli.argparse_main("ilvm_jax.curves", p, argv, run)
+  return cli.argparse_main("ilvm_jax.curves", p, argv, run, config_overrides=True)
 
 
 if __name__ == "__main__":

@@ -57,3 +57,34 @@ def test_load_config_by_name_path_and_argument(tmp_path, monkeypatch):
   assert cli.load_config(f"{f}:y").arg == "y"
   with pytest.raises(FileNotFoundError, match="no such config file"):
     cli.load_config("no_such_config")
+
+
+def test_config_overrides_keep_the_key_types(monkeypatch):
+  monkeypatch.chdir(REPO)
+  c = cli.load_config("test", overrides=[
+      "--config.seed=3", "--config.model.decoder_velocity_base=true",
+      "--config.train.learning_rate=1", "--config.model.lidar_filters=(8, 8)",
+      "--config.data.data_dir=/x/y"])
+  assert c.seed == 3 and c.model.decoder_velocity_base is True
+  assert c.train.learning_rate == 1.0 and isinstance(c.train.learning_rate, float)
+  assert tuple(c.model.lidar_filters) == (8, 8) and c.data.data_dir == "/x/y"
+  for flag, words in (("--config.model.nope=1", "unknown config key 'model.nope'"),
+                      ("--config.seed=abc", "cannot parse 'abc'"),
+                      ("--config.seed=1.5", "want type int")):
+    with pytest.raises(ValueError, match=words):
+      cli.load_config("test", overrides=[flag])
+
+
+def test_collision_report_names_a_bad_override_in_one_line(tmp_path):
+  """The checkpoint tools take evaluate.py's --config.KEY=VALUE flags; a bad one is one
+  line naming the flag; a tool without them refuses the flag as before."""
+  res = subprocess.run([sys.executable, "-m", "ilvm_jax.collision_report", "--config=test",
+                        "--config.model.nope=1", "--workdir", str(tmp_path)], cwd=REPO,
+                       capture_output=True, text=True)
+  lines = res.stderr.strip().splitlines()
+  assert res.returncode == 2 and len(lines) == 1, res.stderr[-2000:]
+  assert "model.nope" in lines[0] and "--config.model.nope=1" in lines[0]
+  assert not (tmp_path / "eval").exists()
+  res = subprocess.run([sys.executable, "-m", "ilvm_jax.data.stats", str(tmp_path),
+                        "--config.seed=1"], cwd=REPO, capture_output=True, text=True)
+  assert res.returncode == 2 and "unrecognized arguments" in res.stderr
