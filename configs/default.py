@@ -138,6 +138,9 @@ def get_config() -> ml_collections.ConfigDict:
   t.lr_decay_steps = -1        # cosine decay ends here; -1: train.num_steps; 0: constant rate
   t.lr_final_fraction = 0.05
   t.grad_clip_norm = 5.0
+  t.perception_lr_scale = 1.0  # backbone + detection head learn at this x the schedule's rate
+  t.ema_decay = 0.0            # > 0: keep an exponential moving average of the parameters
+                               # (train_lib.update_ema); evaluation reads it (eval.use_ema)
   t.alpha = 1.0                # box regression weight (paper: 0.1 with its loss sums)
   t.det_cls_loss = "focal"     # bce (hard negative mining, the paper) | focal (heat map)
   t.det_reg_min_heat = 0.5     # focal: boxes regressed where heat >= this (0: all box cells)
@@ -179,6 +182,7 @@ def get_config() -> ml_collections.ConfigDict:
   e.recall_point = 0.9
   e.collision_iou = 1e-3
   e.max_scenes = -1            # -1: every scene of the split
+  e.use_ema = True             # evaluate the EMA parameters when the run kept them (train.ema_decay)
   e.use_gt_boxes = False       # oracle: forecast from ground-truth boxes (all actors TP)
   e.detection_only = False     # only the detection metrics of the split (no forecasting)
   e.score_threshold = -1.0     # >= 0: use it instead of calibrating at recall_point

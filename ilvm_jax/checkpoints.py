@@ -239,9 +239,11 @@ def restore_or_init(mngr, state):
       "afresh", os.fspath(mngr.directory))
 
 
-def load_params(workdir: str, train_config, step: int | None = None):
+def load_params(workdir: str, train_config, step: int | None = None, *, ema: bool = False):
   """Parameters of checkpoint `step` (latest when None) of WORKDIR/checkpoints, restored on
   this process's first device whatever the devices that wrote it (a reader: nothing is moved).
+  ema: the moving average of the parameters instead, when the checkpoint holds one
+  (train.ema_decay > 0); the raw parameters otherwise.
 
   Raises:
     FileNotFoundError when there is no checkpoint; CheckpointError when it cannot be read.
@@ -263,6 +265,8 @@ def load_params(workdir: str, train_config, step: int | None = None):
           "moves it aside and resumes from the newest intact one", step_path(mngr, step)) from err
   finally:
     mngr.close()
+  if ema and restored.get("ema_params") is not None:
+    return restored["ema_params"]
   return restored["params"]
 
 
@@ -295,7 +299,8 @@ def checkpoint_dir(workdir: str) -> str:
 
 
 def restore_params(model, config, workdir: str, example_batch):
-  """The latest checkpoint's params, checked against `model.init` on `example_batch`.
+  """The latest checkpoint's params (their moving average when it holds one and
+  eval.use_ema is True), checked against `model.init` on `example_batch`.
 
   Raises:
     FileNotFoundError naming WORKDIR/checkpoints when there is no checkpoint;
@@ -312,7 +317,7 @@ def restore_params(model, config, workdir: str, example_batch):
   mngr.close()
   if step is None:
     raise FileNotFoundError(f"no checkpoint under {ckpt} (the directory holds no step)")
-  params = load_params(workdir, config.train, step)
+  params = load_params(workdir, config.train, step, ema=bool(config.eval.use_ema))
   key = jax.random.PRNGKey(0)
   abstract = jax.eval_shape(lambda b: model.init({"params": key, "latent": key}, b),
                             example_batch)["params"]

@@ -52,7 +52,8 @@ def records_from_checkpoints(config, workdir: str, max_scenes: int) -> list[dict
   checkpoints.restore_params(model, config, workdir, eval_lib.batch_of_one(first))  # shape check
   out = []
   for step in steps:
-    params = jax.tree.map(jnp.asarray, checkpoints.load_params(workdir, config.train, step))
+    params = jax.tree.map(jnp.asarray, checkpoints.load_params(
+        workdir, config.train, step, ema=bool(config.eval.use_ema)))
     out.append({"step": int(step), **validation.validation_summary(
         model, params, config, config.data.data_dir, max_scenes)})
   return out

@@ -43,11 +43,14 @@ class TrainState:
     params: the model's 'params' collection.
     opt_state: the optax state of `make_optimizer`.
     rng: (2,) uint32 base key; step s uses `jax.random.fold_in(rng, s)`.
+    ema_params: exponential moving average of `params` (`update_ema`), or None when
+      train.ema_decay is 0 (then the state and its checkpoints are the plain ones).
   """
   step: jax.Array
   params: Any
   opt_state: Any
   rng: jax.Array
+  ema_params: Any = None
 
 
 PERCEPTION_MODULES = ("backbone", "det_head")
@@ -80,6 +83,30 @@ def make_optimizer(train_config) -> optax.GradientTransformation:
       {"perception": optax.clip_by_global_norm(clip), "forecast": optax.clip_by_global_norm(clip)},
       clip_group)
   return optax.chain(clipping, optax.inject_hyperparams(optax.adam)(learning_rate=lr))
+
+
+def scale_perception_updates(updates, scale: float):
+  """`updates` with the perception group's (`clip_group`) multiplied by `scale`: with Adam,
+  the same as a learning rate `scale` times the schedule's for the backbone and detection
+  head (config key train.perception_lr_scale; 1: one rate for all)."""
+  if scale == 1.0:
+    return updates
+  return {k: jax.tree.map(lambda u: u * scale, v) if k in PERCEPTION_MODULES else v
+          for k, v in updates.items()}
+
+
+def ema_decay_at(step, decay: float):
+  """The EMA decay used after optimiser step `step` (0-based): min(decay, (1 + step) /
+  (10 + step)), the usual warm-up (TensorFlow's ExponentialMovingAverage with num_updates)
+  so that the average is not dominated by the random initialisation in a short run."""
+  step = jnp.asarray(step, jnp.float32)
+  return jnp.minimum(decay, (1.0 + step) / (10.0 + step))
+
+
+def update_ema(ema_params, params, step, decay: float):
+  """One EMA update: decay_at(step) x ema + (1 - decay_at(step)) x params (f32 leaves)."""
+  d = ema_decay_at(step, decay)
+  return jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, ema_params, params)
 
 
 def set_learning_rate(opt_state, learning_rate: float):
@@ -152,18 +179,23 @@ def train_step(state: TrainState, batch, *, loss_fn, config):
   tx = make_optimizer(config.train)
   lr = schedules.make_lr_schedule(config.train)(state.step)
   updates, opt_state = tx.update(grads, set_learning_rate(state.opt_state, lr), state.params)
+  updates = scale_perception_updates(updates, float(config.train.perception_lr_scale))
   params = optax.apply_updates(state.params, updates)
+  ema = state.ema_params
+  if float(config.train.ema_decay) > 0:
+    ema = update_ema(ema, params, state.step, float(config.train.ema_decay))
   grad_norm = optax.tree.norm(grads)
   metrics = dict(terms)
   metrics.update(beta=beta, learning_rate=lr, grad_norm=grad_norm,
                  param_norm=optax.tree.norm(params), update_norm=optax.tree.norm(updates),
                  finite=(jnp.isfinite(loss) & jnp.isfinite(grad_norm)).astype(jnp.float32))
-  new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
+  new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state,
+                            ema_params=ema)
   return new_state, metrics
 
 
 # Train-config keys the optimiser reads (make_optimizer).
-OPTIMIZER_TRAIN_KEYS = ("learning_rate", "grad_clip_norm")
+OPTIMIZER_TRAIN_KEYS = ("learning_rate", "grad_clip_norm", "perception_lr_scale", "ema_decay")
 # Every train-config key a step reads, each declared next to the code that reads it; the
 # rest only steer the loop.
 STEP_TRAIN_KEYS = tuple(sorted(set(schedules.TRAIN_KEYS + OPTIMIZER_TRAIN_KEYS
@@ -297,9 +329,20 @@ def init_params(model, config, example_batch):
 
 
 def new_state(params, rng, train_config) -> TrainState:
-  """TrainState at step 0: `params`, a fresh `make_optimizer` state, base key `rng`."""
+  """TrainState at step 0: `params`, a fresh `make_optimizer` state, base key `rng`, and
+  the EMA starting at `params` when train.ema_decay > 0."""
+  ema = (jax.tree.map(jnp.array, params) if float(train_config.ema_decay) > 0 else None)
   return TrainState(step=jnp.asarray(0, jnp.int32), params=params,
-                    opt_state=make_optimizer(train_config).init(params), rng=rng)
+                    opt_state=make_optimizer(train_config).init(params), rng=rng,
+                    ema_params=ema)
+
+
+def eval_params(state: TrainState, config):
+  """The parameters evaluation reads from a state: the EMA when it exists and
+  eval.use_ema is True, else the raw ones."""
+  if state.ema_params is not None and bool(config.eval.use_ema):
+    return state.ema_params
+  return state.params
 
 
 def init_state(model, config, example_batch) -> TrainState:

@@ -269,7 +269,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
 
   def on_step(done: int, state):
     if val_every > 0 and done % val_every == 0 and done != num_steps:
-      return {f"val_{k}": v for k, v in validate(state.params).items()}
+      return {f"val_{k}": v for k, v in validate(train_lib.eval_params(state, config)).items()}
     return None
 
   # Initialised from the host batch (one device), so init compiles the same for any mesh.
@@ -281,16 +281,17 @@ def train_and_evaluate(config, workdir: str) -> dict:
 
   final_step = int(jax.device_get(state.step))
   beta = float(schedules.make_beta_schedule(config.train)(final_step))
-  val = evaluate_split(model, config, state.params, data_dir, "val", mesh, beta)
+  params = train_lib.eval_params(state, config)
+  val = evaluate_split(model, config, params, data_dir, "val", mesh, beta)
   if val and is_main:   # process 0 alone, on a host copy of the parameters
-    summary = validate(state.params)
+    summary = validate(params)
     if records:   # the curves' last point; not logged again by a finished run's rerun
       writer.write({"step": final_step, **{f"val_{k}": v for k, v in summary.items()}})
     for k in ("min_sfde", "scr_5s", "cv_min_sfde", "cv_scr_5s"):
       if k in summary:
         val[f"{k}_first{int(config.train.val_eval_scenes)}"] = summary[k]
     val.update(validation.validation_detection(   # detection AP on every val scene
-        model, config, distributed.host_local(state.params), data_dir, -1))
+        model, config, distributed.host_local(params), data_dir, -1))
   if is_main:
     writer.close()
     summary = ", ".join(f"{k}={v:.4g}" for k, v in val.items()

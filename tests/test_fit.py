@@ -41,7 +41,8 @@ def toy_init():
 
 def toy_config(num_steps: int) -> ml_collections.ConfigDict:
   return ml_collections.ConfigDict({"train": dict(
-      learning_rate=0.2, grad_clip_norm=5.0, lr_warmup_steps=2, lr_decay_steps=-1,
+      learning_rate=0.2, grad_clip_norm=5.0, perception_lr_scale=1.0, ema_decay=0.0,
+      lr_warmup_steps=2, lr_decay_steps=-1,
       lr_final_fraction=0.1, beta=1.0, beta_cycle_steps=4, beta_warmup_steps=8,
       beta_ramp_fraction=0.5, num_steps=num_steps, log_every=5, checkpoint_every=3,
       keep_checkpoints=2, tensorboard=False)})
@@ -73,6 +74,75 @@ def test_fit_trains_logs_and_resumes_bitwise(tmp_path):
                                     progress=False)
   assert int(resumed.step) == 12 and records[0]["step"] == 10
   np.testing.assert_array_equal(np.asarray(resumed.params["w"]), w)
+
+
+def test_fit_keeps_an_ema_that_checkpoints_resume_and_readers_choose(tmp_path):
+  """train.ema_decay > 0: the state carries the moving average of every step's parameters
+  (with the (1 + s) / (10 + s) warm-up), checkpointed and resumed bitwise; load_params
+  returns it with ema=True and the raw parameters otherwise."""
+  from ilvm_jax import checkpoints
+  cfg = toy_config(8)
+  cfg.train.ema_decay = 0.5
+  cfg.train.lr_decay_steps = 8
+  whole, _ = train_loop.fit(toy_init, ToyLoss(), toy_batch, cfg, str(tmp_path / "whole"),
+                            progress=False)
+  # Replay the raw trajectory step by step and average it by hand.
+  plain = toy_config(8)
+  plain.train.lr_decay_steps = 8
+  state = train_lib.new_state(*toy_init(), plain.train)
+  assert state.ema_params is None
+  step_fn = train_lib.make_step(ToyLoss(), train_lib.optimizer_config(plain.train))
+  ema = np.zeros(3, np.float32)
+  for s in range(8):
+    state, _ = step_fn(state, toy_batch(s))
+    d = min(0.5, (1.0 + s) / (10.0 + s))
+    ema = d * ema + (1 - d) * np.asarray(state.params["w"])
+  np.testing.assert_array_equal(np.asarray(whole.params["w"]), np.asarray(state.params["w"]))
+  np.testing.assert_allclose(np.asarray(whole.ema_params["w"]), ema, rtol=1e-6)
+  assert not np.allclose(ema, np.asarray(state.params["w"]))
+  # Stopped at 3 (checkpoint), resumed to 8: the same average, bitwise.
+  part = toy_config(3)
+  part.train.ema_decay, part.train.lr_decay_steps = 0.5, 8
+  train_loop.fit(toy_init, ToyLoss(), toy_batch, part, str(tmp_path / "part"), progress=False)
+  resumed, _ = train_loop.fit(toy_init, ToyLoss(), toy_batch, cfg, str(tmp_path / "part"),
+                              progress=False)
+  np.testing.assert_array_equal(np.asarray(resumed.ema_params["w"]),
+                                np.asarray(whole.ema_params["w"]))
+  got_ema = checkpoints.load_params(str(tmp_path / "whole"), cfg.train, ema=True)
+  got_raw = checkpoints.load_params(str(tmp_path / "whole"), cfg.train, ema=False)
+  np.testing.assert_array_equal(np.asarray(got_ema["w"]), np.asarray(whole.ema_params["w"]))
+  np.testing.assert_array_equal(np.asarray(got_raw["w"]), np.asarray(whole.params["w"]))
+  # A run without an EMA: ema=True falls back to the raw parameters.
+  no_ema, _ = train_loop.fit(toy_init, ToyLoss(), toy_batch, toy_config(3),
+                             str(tmp_path / "plain"), progress=False)
+  got = checkpoints.load_params(str(tmp_path / "plain"), cfg.train, ema=True)
+  np.testing.assert_array_equal(np.asarray(got["w"]), np.asarray(no_ema.params["w"]))
+
+
+@dataclasses.dataclass(frozen=True)
+class TwoGroupLoss:
+  """Least squares on a 'backbone' (perception group) and a 'decoder' (forecast) weight."""
+
+  def __call__(self, params, batch, key, beta):
+    w = params["backbone"]["w"] + params["decoder"]["w"]
+    loss = jnp.mean((batch["x"] @ w - batch["y"]) ** 2)
+    return loss, {"loss": loss}
+
+
+def test_perception_lr_scale_multiplies_only_the_perception_updates():
+  updates = {}
+  for scale in (1.0, 3.0):
+    params = {"backbone": {"w": jnp.zeros(3)}, "decoder": {"w": jnp.zeros(3)}}  # donated
+    cfg = toy_config(4)
+    cfg.train.perception_lr_scale = scale
+    state = train_lib.new_state(params, jax.random.PRNGKey(0), cfg.train)
+    step_fn = train_lib.make_step(TwoGroupLoss(), train_lib.optimizer_config(cfg.train))
+    new, _ = step_fn(state, toy_batch(0))
+    updates[scale] = jax.tree.map(np.asarray, new.params)
+  np.testing.assert_allclose(updates[3.0]["backbone"]["w"], 3.0 * updates[1.0]["backbone"]["w"],
+                             rtol=1e-6)
+  np.testing.assert_array_equal(updates[3.0]["decoder"]["w"], updates[1.0]["decoder"]["w"])
+  assert np.all(np.abs(updates[1.0]["backbone"]["w"]) > 0)
 
 
 def test_fit_stops_on_a_non_finite_loss_naming_the_step(tmp_path):

@@ -84,6 +84,7 @@ def head_fit_config(config, beta: float) -> ml_collections.ConfigDict:
   e, t = config.experiments, config.train
   return ml_collections.ConfigDict({"train": dict(
       learning_rate=float(e.head_learning_rate), grad_clip_norm=float(t.grad_clip_norm),
+      perception_lr_scale=1.0, ema_decay=0.0,
       lr_warmup_steps=0, lr_decay_steps=0, lr_final_fraction=1.0, beta=float(beta),
       beta_cycle_steps=int(e.head_beta_cycle_steps),
       beta_warmup_steps=int(e.head_beta_warmup_steps),
