@@ -42,6 +42,8 @@ def get_config() -> ml_collections.ConfigDict:
 
   t = c.train
   t.learning_rate = 1.25e-5
+  t.perception_lr_scale = 1.0  # the paper: one learning rate, no parameter average
+  t.ema_decay = 0.0
   t.lr_warmup_steps = 0
   t.lr_decay_steps = 0         # constant, as the paper
   t.num_steps = 100_000

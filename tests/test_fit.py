@@ -119,6 +119,15 @@ def test_fit_keeps_an_ema_that_checkpoints_resume_and_readers_choose(tmp_path):
   np.testing.assert_array_equal(np.asarray(got["w"]), np.asarray(no_ema.params["w"]))
 
 
+def test_resuming_a_run_without_ema_with_ema_on_names_the_mismatch(tmp_path):
+  from ilvm_jax import checkpoints
+  train_loop.fit(toy_init, ToyLoss(), toy_batch, toy_config(3), str(tmp_path), progress=False)
+  cfg = toy_config(6)
+  cfg.train.ema_decay = 0.5
+  with pytest.raises(checkpoints.CheckpointError, match=r"ema_params"):
+    train_loop.fit(toy_init, ToyLoss(), toy_batch, cfg, str(tmp_path), progress=False)
+
+
 @dataclasses.dataclass(frozen=True)
 class TwoGroupLoss:
   """Least squares on a 'backbone' (perception group) and a 'decoder' (forecast) weight."""
