@@ -139,7 +139,7 @@ def get_config() -> ml_collections.ConfigDict:
   t.lr_final_fraction = 0.05
   t.grad_clip_norm = 5.0
   t.perception_lr_scale = 2.0  # backbone + detection head learn at this x the schedule's rate
-                               # (1: test AP@0.7 0.416 -> 0.468 with 2, seed 0; docs/results.md)
+                               # (2 detects better than 1 and 3; docs/results.md)
   t.ema_decay = 0.998          # > 0: keep an exponential moving average of the parameters
                                # (train_lib.update_ema, warm-up (1+s)/(10+s)); evaluation reads
                                # it (eval.use_ema); 0: off
