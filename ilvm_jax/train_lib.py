@@ -360,6 +360,11 @@ def validate_train_config(config) -> None:
     v = t[key]
     if not isinstance(v, int) or isinstance(v, bool) or v < 0:
       raise ValueError(f"config key 'train.{key}' must be an int >= 0, got {v!r}")
+  if not 0.0 <= float(t.ema_decay) < 1.0:
+    raise ValueError(f"config key 'train.ema_decay' must be in [0, 1) (0: off), got {t.ema_decay!r}")
+  if not float(t.perception_lr_scale) > 0:
+    raise ValueError("config key 'train.perception_lr_scale' must be positive, got "
+                     f"{t.perception_lr_scale!r}")
   if t.det_cls_loss not in ("bce", "focal"):
     raise ValueError(f"config key 'train.det_cls_loss': {t.det_cls_loss!r}, want 'bce' or "
                      "'focal'")

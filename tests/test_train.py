@@ -271,7 +271,8 @@ def test_two_devices_match_one(synth_dir, cache_dir):
 
 @pytest.mark.parametrize("flag, key", [("--config.train.bogus=1", "train.bogus"),
                                        ("--config.trian.batch_size=2", "trian"),
-                                       ("--config.train.batch_size=abc", "batch_size")])
+                                       ("--config.train.batch_size=abc", "batch_size"),
+                                       ("--config.train.ema_decay=1.5", "train.ema_decay")])
 def test_train_py_refuses_bad_config(flag, key, tmp_path):
   res = subprocess.run([sys.executable, "train.py", "--config=configs/test.py", flag,
                         f"--workdir={tmp_path}"], cwd=REPO, env=_env(), capture_output=True,
@@ -279,6 +280,17 @@ def test_train_py_refuses_bad_config(flag, key, tmp_path):
   assert res.returncode != 0
   assert key in res.stderr, res.stderr[-2000:]
   assert not os.path.exists(tmp_path / "checkpoints")
+
+
+@pytest.mark.parametrize("key, value", [("ema_decay", 1.0), ("ema_decay", -0.1),
+                                        ("perception_lr_scale", 0.0)])
+def test_validate_train_config_names_the_optimiser_key(key, value):
+  from configs import test as test_config
+  config = test_config.get_config()
+  train_lib.validate_train_config(config)   # the test config itself passes
+  config.train[key] = value
+  with pytest.raises(ValueError, match=rf"'train\.{key}'"):
+    train_lib.validate_train_config(config)
 
 
 def test_projection_line_projects_the_remaining_steps(monkeypatch):
