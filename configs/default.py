@@ -113,7 +113,8 @@ def get_config() -> ml_collections.ConfigDict:
   m.latent_dim = 64
   m.future_embed = "mlp"       # mlp | gru  (encoder's ground-truth future embedding)
   m.future_embed_dim = 64      # paper: 64
-  m.nms_iou = 0.1
+  m.nms_iou = 0.5              # paper: 0.1, too strict here: it drops well-placed boxes
+                               # (docs/results.md, "NMS at IoU 0.5")
   m.det_vote_iou = 0.5         # box voting over candidates with IoU > this (0: off; detection.py)
   m.max_detections = 64
   m.sample_chunk = 0           # S decoded in chunks of this many samples; 0: auto (ilvm.auto_chunk)
