@@ -5,8 +5,8 @@ box per location of the 4x down-sampled feature map, with PIXOR's parameterisati
 IoU 0.1, then a score threshold chosen for a common recall. Ours (config `model.det_stride`,
 `train.det_cls_loss`): the head may read a finer map (a neck, model/backbone.py), and the
 score may be trained on a CenterPoint-style heat map with a focal loss (`detection_targets`);
-NMS runs at `model.nms_iou` (0.5 by default: at 0.1 a higher-scoring box that misses a car
-removes the well-placed ones that overlap it).
+NMS runs at `model.nms_iou` (0.5 by default: at 0.1 well-placed boxes were dropped for
+overlapping higher-scoring ones that miss the car; docs/results.md).
 
 Box parameterisation (per feature cell, 6 numbers, PIXOR-style):
 
