@@ -407,3 +407,32 @@ def test_detection_head_shapes():
   params = init_module(head, x)
   logits, box = jax.jit(head.apply)(params, x)
   assert logits.shape == (2, 9, 5) and box.shape == (2, 9, 5, 6)
+
+
+def test_sensor_coordinates_geometry():
+  """Mirror-symmetric about the ego at the grid centre, one scale on both axes, unit bearing."""
+  c = np.asarray(det.sensor_coordinates(8, 4))
+  assert c.shape == (8, 4, 4)
+  np.testing.assert_allclose(c[::-1, :, 0], -c[:, :, 0], atol=1e-6)   # x flips with i
+  np.testing.assert_allclose(c[:, ::-1, 1], -c[:, :, 1], atol=1e-6)   # y flips with j
+  np.testing.assert_allclose(c[1, 0, 0] - c[0, 0, 0], c[0, 1, 1] - c[0, 0, 1], atol=1e-6)
+  np.testing.assert_allclose(np.hypot(c[..., 2], c[..., 3]), 1.0, atol=1e-6)
+  np.testing.assert_allclose(np.arctan2(c[..., 3], c[..., 2]),
+                             np.arctan2(c[..., 1], c[..., 0]), atol=1e-6)
+
+
+@pytest.mark.parametrize("coords", [False, True])
+def test_detection_head_translation(coords):
+  """Without the sensor coordinates the head is translation equivariant (a feature pattern
+  moved by a few cells moves its outputs); with them the same pattern elsewhere reads out
+  differently, which is what lets the box depend on the viewing direction."""
+  head = det.DetectionHead(8, 4, 3, coords)
+  rng = np.random.default_rng(0)
+  x = np.zeros((1, 16, 12, 5), np.float32)
+  x[0, 3:6, 3:6] = rng.normal(size=(3, 3, 5))
+  moved = np.roll(x, (7, 4), axis=(1, 2))
+  params = init_module(head, jnp.asarray(x))
+  (l0, b0), (l1, b1) = (head.apply(params, jnp.asarray(v)) for v in (x, moved))
+  same = np.allclose(np.asarray(l0)[0, 2:7, 2:7], np.asarray(l1)[0, 9:14, 6:11], atol=1e-5) and \
+      np.allclose(np.asarray(b0)[0, 2:7, 2:7], np.asarray(b1)[0, 9:14, 6:11], atol=1e-5)
+  assert same != coords

@@ -51,19 +51,30 @@ class DetectionHead(nn.Module):
   (the logit, then the 6 box parameters; biases start at the prior probability and the prior
   box size).
 
+  With `coords` the first conv also reads where each cell lies relative to the ego (the
+  sensor): `sensor_coordinates`. A convolution is blind to that, yet it decides which end of
+  a car the LiDAR sees (the near one), hence where the unseen centre lies along the car.
+
   Attributes:
     hidden: hidden width (config.model.det_hidden).
     groups: GroupNorm groups (config.model.groups).
     kernel: the first conv's kernel size (config.model.det_head_kernel).
+    coords: append `sensor_coordinates` to the input (config.model.det_coord_features).
 
   __call__(features (B, fx, fy, C)) -> (logits (B, fx, fy), box_params (B, fx, fy, 6)).
   """
   hidden: int
   groups: int = 8
   kernel: int = 3
+  coords: bool = False
 
   @nn.compact
   def __call__(self, features):
+    if self.coords:
+      c = sensor_coordinates(features.shape[1], features.shape[2])
+      features = jnp.concatenate(
+          [features, jnp.broadcast_to(c, features.shape[:3] + c.shape[-1:]).astype(features.dtype)],
+          -1)
     x = conv(self.hidden, self.kernel)(features)
     x = nn.relu(nn.GroupNorm(num_groups=num_groups(self.groups, self.hidden))(x))
     bias0 = float(-np.log((1 - PRIOR_PROBABILITY) / PRIOR_PROBABILITY))
@@ -75,6 +86,18 @@ class DetectionHead(nn.Module):
 
     out = nn.Conv(7, (1, 1), bias_init=bias_init, name="out")(x)
     return out[..., 0], out[..., 1:]
+
+
+def sensor_coordinates(fx: int, fy: int):
+  """(fx, fy, 4) per-cell position relative to the ego at the grid's centre: x / r, y / r
+  (r half the longer side, so both axes share one scale) and the cos, sin of the bearing
+  atan2(y, x)."""
+  r = max(fx, fy) / 2.0
+  x = (np.arange(fx) + 0.5 - fx / 2.0) / r
+  y = (np.arange(fy) + 0.5 - fy / 2.0) / r
+  xx, yy = np.meshgrid(x, y, indexing="ij")
+  b = np.arctan2(yy, xx)
+  return jnp.asarray(np.stack([xx, yy, np.cos(b), np.sin(b)], -1), jnp.float32)
 
 
 # ------------------------------------------------------------------------------- box coding

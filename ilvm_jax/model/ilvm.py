@@ -80,7 +80,8 @@ class ILVM(nn.Module):
   def setup(self):
     m = self.model_config
     self.backbone = backbone_lib.Backbone(BackboneSpec.from_config(m))
-    self.det_head = DetectionHead(int(m.det_hidden), int(m.groups), int(m.det_head_kernel))
+    self.det_head = DetectionHead(int(m.det_hidden), int(m.groups), int(m.det_head_kernel),
+                                  bool(m.det_coord_features))
     self.actor_cnn = ActorCNN(tuple(m.actor_cnn_filters), int(m.actor_feature_dim),
                               int(m.groups))
     if int(m.local_roi_size) > 0:
