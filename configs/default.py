@@ -83,7 +83,9 @@ def get_config() -> ml_collections.ConfigDict:
   m.det_neck_filters = 64      # 2 or 1: a neck up-samples to it (model/backbone.py)
   m.det_neck_kernel = 3
   m.det_head_kernel = 3        # the detection head's first conv (model/detection.py)
-  m.det_coord_features = False # the head also reads each cell's position relative to the ego
+  m.det_coord_features = True  # the head also reads each cell's position and bearing from the
+                               # ego (detection.sensor_coordinates); better val AP, test level
+                               # (docs/results.md, "Where the sensor is")
   m.roi_behind_m = 10.0
   m.roi_ahead_m = 70.0
   m.roi_side_m = 40.0

@@ -29,6 +29,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.det_hidden = 256
   m.roi_size = 40
   m.nms_iou = 0.1              # the paper's NMS threshold
+  m.det_coord_features = False # the paper's head reads the backbone features only
   m.local_roi_size = 0         # 0: off (the paper's actor features)
   m.motion_roi_size = 0        # 0: off (the paper's actor features)
   m.pose_noise_xy_m = 0.0      # the paper trains forecasting on clean ground-truth boxes
