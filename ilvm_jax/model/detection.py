@@ -92,12 +92,9 @@ def sensor_coordinates(fx: int, fy: int):
   """(fx, fy, 4) per-cell position relative to the ego at the grid's centre: x / r, y / r
   (r half the longer side, so both axes share one scale) and the cos, sin of the bearing
   atan2(y, x)."""
-  r = max(fx, fy) / 2.0
-  x = (np.arange(fx) + 0.5 - fx / 2.0) / r
-  y = (np.arange(fy) + 0.5 - fy / 2.0) / r
-  xx, yy = np.meshgrid(x, y, indexing="ij")
-  b = np.arctan2(yy, xx)
-  return jnp.asarray(np.stack([xx, yy, np.cos(b), np.sin(b)], -1), jnp.float32)
+  xy = BevGrid(float(fx), float(fy), 1.0).cell_centres() / (max(fx, fy) / 2.0)  # the grid convention
+  b = np.arctan2(xy[..., 1], xy[..., 0])
+  return jnp.asarray(np.concatenate([xy, np.stack([np.cos(b), np.sin(b)], -1)], -1), jnp.float32)
 
 
 # ------------------------------------------------------------------------------- box coding
