@@ -376,3 +376,6 @@ def validate_train_config(config) -> None:
   v = config.model.motion_roi_size
   if isinstance(v, bool) or not isinstance(v, int) or v < 0:
     raise ValueError(f"config key 'model.motion_roi_size' must be an int >= 0 (0: off), got {v!r}")
+  if config.model.motion_corr and (v == 0 or int(config.data.lidar.num_sweeps) < 2):
+    raise ValueError("config key 'model.motion_corr' needs the motion stream "
+                     "(model.motion_roi_size > 0) and data.lidar.num_sweeps >= 2")

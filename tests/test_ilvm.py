@@ -325,6 +325,40 @@ def test_motion_stream_reads_the_raw_lidar_at_the_box():
   assert not np.allclose(np.asarray(v2), np.asarray(v0))
 
 
+def test_motion_stream_with_correlation_reads_the_older_sweeps():
+  """model.motion_corr: the velocity depends on the sweeps inside the fine RoI; the forward
+  pass trains (finite loss inputs), jit and no-jit agree, padded actors stay zero."""
+  c = _config()
+  c.model.motion_corr = True
+  model = ilvm.build_model(c)
+  scene = make_scene(0, cfg=c)
+  variables = jax.jit(model.init)({"params": jax.random.PRNGKey(0),
+                                   "latent": jax.random.PRNGKey(1)}, scene)
+  assert "correlation" in variables["params"]["motion_features"]
+  lidar, map_ = jnp.asarray(scene.lidar), jnp.asarray(scene.map)
+  feats, _ = model.apply(variables, lidar, map_, method=ilvm.ILVM.perceive)
+  b = lidar.shape[0]
+  xy = np.zeros((b, 2, 2), np.float32)
+  yaw = np.zeros((b, 2), np.float32)
+  valid = np.array([[True, False]] * b)
+  pool = lambda f: model.apply(variables, f, xy, yaw, valid, True, method=ilvm.ILVM.pool)
+  x0, v0 = pool(feats)
+  x0j, v0j = jax.jit(pool)(feats)
+  np.testing.assert_allclose(np.asarray(v0j), np.asarray(v0), rtol=1e-4, atol=1e-5)
+  assert np.all(np.asarray(x0)[:, 1] == 0) and np.all(np.asarray(v0)[:, 1] == 0)
+  # Sweep 0 (the oldest) of a strip 1-3 m behind the actor: only the fine RoI and the motion
+  # RoI see it; the velocity changes.
+  grid = ilvm.bev_grid(c.data)
+  i, j = grid.shape[0] // 2, grid.shape[1] // 2
+  hb = lidar.shape[-1] // c.data.lidar.num_sweeps
+  changed = np.asarray(lidar).copy()
+  changed[:, i - 3:i - 1, j - 1:j + 1, :hb] = 1.0 - changed[:, i - 3:i - 1, j - 1:j + 1, :hb]
+  _, v1 = pool(feats.replace(lidar=jnp.asarray(changed)))
+  assert not np.allclose(np.asarray(v1)[:, 0], np.asarray(v0)[:, 0])
+  out = model.apply(variables, scene, rngs={"latent": jax.random.PRNGKey(5)})
+  assert np.all(np.isfinite(np.asarray(out["velocity_mps"])))
+
+
 def test_invisible_actors_are_not_forecasting_nodes():
   """An actor without LiDAR returns (data.min_points = 1) leaves the forecasting graph and
   the losses: the outputs of the other actors equal those of the scene without it."""

@@ -327,6 +327,14 @@ def test_model_noise_keys_are_validated(key, value):
     train_lib.validate_train_config(c)
 
 
+def test_motion_corr_needs_the_motion_stream():
+  from ilvm_jax import train_lib
+  c = default_config.get_config()
+  c.model.motion_corr, c.model.motion_roi_size = True, 0
+  with pytest.raises(ValueError, match="model.motion_corr"):
+    train_lib.validate_train_config(c)
+
+
 def test_box_iou_loss_on_gathered_cells_equals_every_cell():
   """max_cells gathers the masked cells: the same loss and gradient as on every cell while
   they fit; beyond it only the first max_cells masked cells count."""

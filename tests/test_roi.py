@@ -98,3 +98,16 @@ def test_actor_cnn_shape():
   params = init_module(cnn, x)
   out = jax.jit(cnn.apply)(params, x)
   assert out.shape == (2, 3, m.actor_feature_dim) and bool(jnp.all(jnp.isfinite(out)))
+
+
+def test_roi_non_square_grid():
+  """size = (R_along, R_across): rows and columns get their own spacing."""
+  out = roi.rotated_roi_align(_coord_features(), FGRID, jnp.array([[[6.0, -4.0]]]),
+                              jnp.array([[0.0]]), behind_m=10, ahead_m=30, side_m=10,
+                              size=(4, 2))
+  assert out.shape == (1, 1, 4, 2, 3)
+  u = -10 + (np.arange(4) + 0.5) * 10.0
+  v = -10 + (np.arange(2) + 0.5) * 10.0
+  np.testing.assert_allclose(np.asarray(out[0, 0, ..., 0]), 6.0 + u[:, None] + 0 * v, atol=1e-4)
+  np.testing.assert_allclose(np.asarray(out[0, 0, ..., 1]), -4.0 + v[None] + 0 * u[:, None],
+                             atol=1e-4)

@@ -33,7 +33,7 @@ from ilvm_jax.model import backbone as backbone_lib
 from ilvm_jax.model.detection import DetectionHead
 from ilvm_jax.model.latent import (VELOCITY_BASE_SCALE_MPS, Decoder, Encoder, Prior,
                                    ego_to_actor, sample_diag_gaussian)
-from ilvm_jax.model.motion import MotionFeatures
+from ilvm_jax.model.motion import FINE_ROI, MotionFeatures, fine_sweeps
 from ilvm_jax.model.specs import BackboneSpec, LatentSpec
 from ilvm_jax.model.roi import ActorCNN, LocalFeatures, rotated_roi_align
 from ilvm_jax.types import ForecastGraph
@@ -87,7 +87,9 @@ class ILVM(nn.Module):
     if int(m.local_roi_size) > 0:
       self.local_features = LocalFeatures(int(m.actor_feature_dim))
     if int(m.motion_roi_size) > 0:
-      self.motion_features = MotionFeatures(int(m.actor_feature_dim))
+      self.motion_features = MotionFeatures(int(m.actor_feature_dim),
+                                            correlation=bool(m.motion_corr),
+                                            sweep_dt_s=_past_dt_s(self.data_config))
     lat = LatentSpec.from_config(m)
     self.prior_net = Prior(lat)
     self.encoder = Encoder(lat)
@@ -149,7 +151,9 @@ class ILVM(nn.Module):
                                                    backbone gets model.roi_grad_scale of
                                                    its gradient)
         + LocalFeatures(RRoI_local(feats, box_n))  (only if model.local_roi_size > 0)
-        + MotionFeatures(RRoI_motion(lidar, box_n)) (only if model.motion_roi_size > 0)
+        + MotionFeatures(RRoI_motion(lidar, box_n)) (only if model.motion_roi_size > 0;
+                                                   with model.motion_corr also the fine
+                                                   RoI of the height-summed sweeps)
 
     The velocity estimate is the motion stream's when it is on, else the local features'.
 
@@ -186,7 +190,12 @@ class ILVM(nn.Module):
                               yaw_rad, valid=valid, behind_m=float(m.motion_roi_behind_m),
                               ahead_m=float(m.motion_roi_ahead_m),
                               side_m=float(m.motion_roi_side_m), size=int(m.motion_roi_size))
-      x_motion, v = self.motion_features(raw)   # the supervised velocity is the motion one
+      fine = None
+      if bool(m.motion_corr):
+        fine = rotated_roi_align(
+            fine_sweeps(jax.lax.stop_gradient(lidar), int(self.data_config.lidar.num_sweeps)),
+            bev_grid(self.data_config), xy_m, yaw_rad, valid=valid, **FINE_ROI)
+      x_motion, v = self.motion_features(raw, fine)   # the supervised velocity is the motion one
       x = x + x_motion
     if v is not None:
       v = jnp.where(valid[..., None], v, 0.0)

@@ -30,18 +30,28 @@ from ilvm_jax.geometry import BevGrid
 from ilvm_jax.model.backbone import num_groups
 
 
+def roi_shape(size) -> tuple[int, int]:
+  """`size` R -> (R, R); a pair (rows along the heading, columns across) stays as it is."""
+  if isinstance(size, (tuple, list)):
+    return int(size[0]), int(size[1])
+  return int(size), int(size)
+
+
 def roi_sample_points(xy_m, yaw_rad, *, behind_m: float, ahead_m: float, side_m: float,
-                      size: int):
+                      size):
   """Sampling points of the RoI grids, in the frame of the feature map.
 
   Args:
     xy_m: (..., 2) actor centres, yaw_rad: (...) headings (ego frame).
+    size: R (an R x R grid) or (R_along, R_across).
   Returns:
-    (..., R, R, 2) points in metres; [r, c] is at `-behind + (r + 0.5) * (behind + ahead) / R`
-    along the heading and `-side + (c + 0.5) * 2 side / R` across it (towards the left).
+    (..., R_along, R_across, 2) points in metres; [r, c] is at
+    `-behind + (r + 0.5) * (behind + ahead) / R_along` along the heading and
+    `-side + (c + 0.5) * 2 side / R_across` across it (towards the left).
   """
-  u = -behind_m + (jnp.arange(size, dtype=jnp.float32) + 0.5) * (behind_m + ahead_m) / size
-  v = -side_m + (jnp.arange(size, dtype=jnp.float32) + 0.5) * (2 * side_m) / size
+  rows, cols = roi_shape(size)
+  u = -behind_m + (jnp.arange(rows, dtype=jnp.float32) + 0.5) * (behind_m + ahead_m) / rows
+  v = -side_m + (jnp.arange(cols, dtype=jnp.float32) + 0.5) * (2 * side_m) / cols
   uu, vv = jnp.meshgrid(u, v, indexing="ij")                                   # (R, R)
   c = jnp.cos(yaw_rad)[..., None, None]
   s = jnp.sin(yaw_rad)[..., None, None]
@@ -125,28 +135,29 @@ def _roi_align(gather, features, grid, xy_m, yaw_rad, valid, behind_m, ahead_m, 
     yaw_rad = jnp.where(valid, yaw_rad, 0.0)
   xy_m = jax.lax.stop_gradient(jnp.asarray(xy_m, jnp.float32))
   yaw_rad = jax.lax.stop_gradient(jnp.asarray(yaw_rad, jnp.float32))
+  rows, cols = roi_shape(size)
   pts = roi_sample_points(xy_m, yaw_rad, behind_m=behind_m, ahead_m=ahead_m, side_m=side_m,
                           size=size)                                          # (B, N, R, R, 2)
-  idx, w = _bilinear_corners(pts.reshape(b, n * size * size, 2), grid)
+  idx, w = _bilinear_corners(pts.reshape(b, n * rows * cols, 2), grid)
   if valid is not None:
-    w = w * jnp.repeat(valid.astype(w.dtype), size * size, axis=1)[..., None]
+    w = w * jnp.repeat(valid.astype(w.dtype), rows * cols, axis=1)[..., None]
   out = gather(features.reshape(b, fx * fy, c), idx, w)
-  return out.reshape(b, n, size, size, c)
+  return out.reshape(b, n, rows, cols, c)
 
 
 def rotated_roi_align(features, feature_grid: BevGrid, xy_m, yaw_rad, *, valid=None,
                       behind_m: float = 10.0, ahead_m: float = 70.0, side_m: float = 40.0,
-                      size: int = 40):
+                      size=40):
   """Bilinear rotated RoI Align in each actor's frame (custom VJP, see module docstring).
 
   Args:
     features: (B, fx, fy, C) on `feature_grid`.
     xy_m: (B, N, 2) actor centres, yaw_rad: (B, N) headings (ego frame); not differentiated.
     valid: optional (B, N) bool; padded actors get all-zero features (and may hold NaN).
-    behind_m, ahead_m, side_m, size (R): the region and resolution
-      (config.model.roi_behind_m / roi_ahead_m / roi_side_m / roi_size).
+    behind_m, ahead_m, side_m, size (R, or a pair (R_along, R_across)): the region and
+      resolution (config.model.roi_behind_m / roi_ahead_m / roi_side_m / roi_size).
   Returns:
-    (B, N, R, R, C): [b, n, r, c] is `features` at the r-th point along actor n's heading
+    (B, N, R, R, C) (or R_along, R_across): [b, n, r, c] is `features` at the r-th point along actor n's heading
     (from -behind to +ahead) and the c-th across (from -side, its right, to +side).
   """
   return _roi_align(_gather_custom, features, feature_grid, xy_m, yaw_rad, valid,
@@ -155,7 +166,7 @@ def rotated_roi_align(features, feature_grid: BevGrid, xy_m, yaw_rad, *, valid=N
 
 def rotated_roi_align_reference(features, feature_grid: BevGrid, xy_m, yaw_rad, *, valid=None,
                                 behind_m: float = 10.0, ahead_m: float = 70.0,
-                                side_m: float = 40.0, size: int = 40):
+                                side_m: float = 40.0, size=40):
   """`rotated_roi_align` differentiated by plain autodiff of the gather (for tests)."""
   return _roi_align(_gather, features, feature_grid, xy_m, yaw_rad, valid,
                     behind_m, ahead_m, side_m, size)
