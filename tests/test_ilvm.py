@@ -377,12 +377,14 @@ def test_invisible_actors_are_not_forecasting_nodes():
                              atol=1e-5)
 
 
-def test_decoder_velocity_base_decodes_the_estimate_and_trains_on_the_label():
+@pytest.mark.parametrize("teacher", [True, False])
+def test_decoder_velocity_base_decodes_the_estimate_and_trains_on_the_label(teacher):
   """model.decoder_velocity_base: with the SIM's residual zeroed, inference decodes exactly
   v (k + 1) dt from the estimate x carries, and training decodes from the labelled velocity
-  (teacher forcing)."""
+  (teacher forcing, model.decoder_base_teacher) or, without it, from the estimate."""
   c = _config()
   c.model.decoder_velocity_base = True
+  c.model.decoder_base_teacher = teacher
   model = ilvm.build_model(c)
   variables = jax.jit(model.init)({"params": jax.random.PRNGKey(0),
                                    "latent": jax.random.PRNGKey(1)}, SCENE)
@@ -407,9 +409,10 @@ def test_decoder_velocity_base_decodes_the_estimate_and_trains_on_the_label():
   np.testing.assert_allclose(traj[VALID], (v[:, :, None, :] * t[:, None])[VALID],
                              rtol=1e-5, atol=1e-5)
   ok = out["velocity_valid"]
-  label = out["velocity_target_mps"][:, :, None, :] * t[:, None]
+  base = out["velocity_target_mps"] if teacher else out["velocity_mps"]
   assert ok.any()
-  np.testing.assert_allclose(out["traj"][ok], label[ok], rtol=1e-5, atol=1e-4)
+  np.testing.assert_allclose(out["traj"][ok], (base[:, :, None, :] * t[:, None])[ok],
+                             rtol=1e-5, atol=1e-4)
   assert not np.allclose(v[ok], out["velocity_target_mps"][ok])  # so the two bases differ
 
 

@@ -258,7 +258,8 @@ class ILVM(nn.Module):
     if vel is not None:
       v_target, v_valid = past_velocity(a, _past_dt_s(self.data_config), yaw_rad=yaw)
     x_dec = x
-    if self.velocity_base:  # teacher forcing: the decoder's base is the labelled velocity
+    if self.velocity_base and bool(self.model_config.decoder_base_teacher):
+      # teacher forcing: the decoder's base is the labelled velocity (else x's estimate)
       base = jnp.where(v_valid[..., None], v_target, jax.lax.stop_gradient(vel))
       x_dec = jnp.concatenate([x[..., :-2], base / VELOCITY_BASE_SCALE_MPS], -1)
     traj = self.decode(x_dec, z, xy, yaw, graph_valid)
