@@ -100,8 +100,9 @@ def get_config() -> ml_collections.ConfigDict:
   m.motion_roi_behind_m = 16.0
   m.motion_roi_ahead_m = 8.0
   m.motion_roi_side_m = 3.0
-  m.motion_corr = False        # the motion stream also measures the speed along the heading by
+  m.motion_corr = True         # the motion stream also measures the speed along the heading by
                                # correlating the sweeps (motion.velocity_volume); needs the stream
+                               # and sweeps data.sim.step_s apart
   m.decoder_velocity_base = False  # decode residuals on the velocity estimate's constant-velocity
                                # path (latent.Decoder; training: the labelled velocity). Off:
                                # worse minSFDE on test and val (docs/results.md)

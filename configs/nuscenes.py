@@ -31,6 +31,8 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
   d.data_dir = "data_cache/nuscenes_v2/train"
   d.network = "nuscenes"       # not a SUMO family: train.py never simulates into data_dir
   d.lidar.num_sweeps = 10      # nuScenes: the previous 10 sweeps (0.5 s at 20 Hz)
+  c.model.motion_corr = False  # its velocity axis assumes sweeps data.sim.step_s (0.1 s)
+                               # apart; nuScenes' are 0.05 s apart (not adapted yet)
   d.num_past = 10              # labelled past: 1 s at data.sim.step_s, interpolated
   d.num_future = 10            # the 10 following 2 Hz keyframes (5 s)
   d.future_dt_s = 0.5

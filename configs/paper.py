@@ -32,6 +32,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.det_coord_features = False # the paper's head reads the backbone features only
   m.local_roi_size = 0         # 0: off (the paper's actor features)
   m.motion_roi_size = 0        # 0: off (the paper's actor features)
+  m.motion_corr = False        # (part of the motion stream)
   m.pose_noise_xy_m = 0.0      # the paper trains forecasting on clean ground-truth boxes
   m.pose_noise_yaw_deg = 0.0
   m.graph_drop_prob = 0.0
