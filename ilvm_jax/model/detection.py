@@ -92,7 +92,7 @@ def sensor_coordinates(fx: int, fy: int):
   """(fx, fy, 4) per-cell position relative to the ego at the grid's centre: x / r, y / r
   (r half the longer side, so both axes share one scale) and the cos, sin of the bearing
   atan2(y, x)."""
-  xy = BevGrid(float(fx), float(fy), 1.0).cell_centres() / (max(fx, fy) / 2.0)  # the grid convention
+  xy = BevGrid(float(fx), float(fy), 1.0).cell_centres() / (max(fx, fy) / 2.0)
   b = np.arctan2(xy[..., 1], xy[..., 0])
   return jnp.asarray(np.concatenate([xy, np.stack([np.cos(b), np.sin(b)], -1)], -1), jnp.float32)
 

@@ -45,7 +45,7 @@ from ilvm_jax.model.roi import VELOCITY_SCALE_MPS
 
 # The fine RoI of the correlation stream (kwargs of roi.rotated_roi_align): 0.25 m cells.
 FINE_ROI = dict(behind_m=20.0, ahead_m=4.0, side_m=1.5, size=(96, 12))
-FINE_CELL_M = 0.25
+FINE_CELL_M = (FINE_ROI["behind_m"] + FINE_ROI["ahead_m"]) / FINE_ROI["size"][0]
 TEMPLATE_HALF_M = 3.0          # the latest sweep's window: the box +-3 m along
 VGRID_MPS = np.arange(-4.0, 24.0, 0.25, dtype=np.float32)   # (V,) velocities scored
 

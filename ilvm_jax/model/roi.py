@@ -157,8 +157,9 @@ def rotated_roi_align(features, feature_grid: BevGrid, xy_m, yaw_rad, *, valid=N
     behind_m, ahead_m, side_m, size (R, or a pair (R_along, R_across)): the region and
       resolution (config.model.roi_behind_m / roi_ahead_m / roi_side_m / roi_size).
   Returns:
-    (B, N, R, R, C) (or R_along, R_across): [b, n, r, c] is `features` at the r-th point along actor n's heading
-    (from -behind to +ahead) and the c-th across (from -side, its right, to +side).
+    (B, N, R_along, R_across, C): [b, n, r, c] is `features` at the r-th point along actor
+    n's heading (from -behind to +ahead) and the c-th across (from -side, its right, to
+    +side).
   """
   return _roi_align(_gather_custom, features, feature_grid, xy_m, yaw_rad, valid,
                     behind_m, ahead_m, side_m, size)
