@@ -55,6 +55,17 @@ def jax_compile_cache():
   return train_lib.setup_compilation_cache(JAX_CACHE)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def release_executables():
+  """Frees every compiled executable after each test module. XLA:CPU maps each loaded
+  executable's code into memory (tens to thousands of mappings apiece); jit caches keep them
+  alive, so one process running the whole suite would pass Linux's vm.max_map_count (65 530)
+  and segfault inside the next compile or cache read."""
+  yield
+  from tests.helpers import release_executables as release
+  release()
+
+
 # The production RNG: the threefry variant of the configs' train.threefry_partitionable,
 # selected by the same function the entry points call (tests that build models in-process
 # never pass through train.py).

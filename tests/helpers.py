@@ -8,6 +8,21 @@ JAX_CACHE = os.path.expanduser(os.environ.get("ILVM_TEST_JAX_CACHE",
                                               "~/.cache/ilvm_jax/jax_cache_tests"))
 
 
+def release_executables() -> None:
+  """Drops every jit cache (and so the compiled executables only they hold) and collects."""
+  import gc
+
+  import jax
+  jax.clear_caches()
+  gc.collect()
+
+
+def memory_mappings() -> int:
+  """This process's number of memory mappings (Linux /proc/self/maps lines)."""
+  with open("/proc/self/maps") as f:
+    return sum(1 for _ in f)
+
+
 def shapely_polygons(boxes):
   """The test oracle of `ilvm_jax.geometry.boxes`: (..., 5) packed boxes -> (...) shapely
   Polygons of their float64 corners."""
