@@ -106,8 +106,9 @@ def get_config() -> ml_collections.ConfigDict:
   m.decoder_velocity_base = False  # decode residuals on the velocity estimate's constant-velocity
                                # path (latent.Decoder; training: the labelled velocity). Off:
                                # worse minSFDE on test and val (docs/results.md)
-  m.decoder_base_teacher = True  # with the base: train on the labelled velocity (teacher
-                               # forcing); False: on the stop-gradient estimate, as inference
+  m.decoder_base_teacher_prob = 1.0  # with the base: each actor's training base is the
+                               # labelled velocity (teacher forcing) with this probability,
+                               # else the stop-gradient estimate, as at inference
   m.pose_noise_xy_m = 0.3      # training-time noise on the forecasting poses (augment.perturb_poses)
   m.pose_noise_yaw_deg = 5.0
   m.graph_drop_prob = 0.2      # training-time actor-set noise (augment.perturb_actor_set)

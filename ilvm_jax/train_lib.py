@@ -376,6 +376,9 @@ def validate_train_config(config) -> None:
   v = config.model.motion_roi_size
   if isinstance(v, bool) or not isinstance(v, int) or v < 0:
     raise ValueError(f"config key 'model.motion_roi_size' must be an int >= 0 (0: off), got {v!r}")
+  if not 0.0 <= float(config.model.decoder_base_teacher_prob) <= 1.0:
+    raise ValueError("config key 'model.decoder_base_teacher_prob' must lie in [0, 1], got "
+                     f"{config.model.decoder_base_teacher_prob}")
   if config.model.motion_corr and (v == 0 or int(config.data.lidar.num_sweeps) < 2):
     raise ValueError("config key 'model.motion_corr' needs the motion stream "
                      "(model.motion_roi_size > 0) and data.lidar.num_sweeps >= 2")

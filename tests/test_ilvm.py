@@ -377,14 +377,15 @@ def test_invisible_actors_are_not_forecasting_nodes():
                              atol=1e-5)
 
 
-@pytest.mark.parametrize("teacher", [True, False])
+@pytest.mark.parametrize("teacher", [1.0, 0.5, 0.0])
 def test_decoder_velocity_base_decodes_the_estimate_and_trains_on_the_label(teacher):
   """model.decoder_velocity_base: with the SIM's residual zeroed, inference decodes exactly
-  v (k + 1) dt from the estimate x carries, and training decodes from the labelled velocity
-  (teacher forcing, model.decoder_base_teacher) or, without it, from the estimate."""
+  v (k + 1) dt from the estimate x carries, and training decodes each actor from the
+  labelled velocity (teacher forcing) with probability model.decoder_base_teacher_prob,
+  else from the estimate."""
   c = _config()
   c.model.decoder_velocity_base = True
-  c.model.decoder_base_teacher = teacher
+  c.model.decoder_base_teacher_prob = teacher
   model = ilvm.build_model(c)
   variables = jax.jit(model.init)({"params": jax.random.PRNGKey(0),
                                    "latent": jax.random.PRNGKey(1)}, SCENE)
@@ -395,13 +396,13 @@ def test_decoder_velocity_base_decodes_the_estimate_and_trains_on_the_label(teac
   a = SCENE.actors
 
   @jax.jit
-  def run(variables):
+  def run(variables, key):
     feats, _ = model.apply(variables, SCENE.lidar, SCENE.map, method=ilvm.ILVM.perceive)
     x, v = model.apply(variables, feats, a.xy_m, a.yaw_rad, VALID, True, method=ilvm.ILVM.pool)
     traj = model.apply(variables, x, a.xy_m, a.yaw_rad, VALID, method=ilvm.ILVM.forecast)
-    return x, v, traj, model.apply(variables, SCENE, rngs={"latent": jax.random.PRNGKey(5)})
+    return x, v, traj, model.apply(variables, SCENE, rngs={"latent": key})
 
-  x, v, traj, out = jax.tree.map(np.asarray, run(zeroed))
+  x, v, traj, out = jax.tree.map(np.asarray, run(zeroed, jax.random.PRNGKey(5)))
   t = float(c.data.future_dt_s) * np.arange(1, T + 1)
   assert x.shape[-1] == c.model.actor_feature_dim + 2
   np.testing.assert_allclose(x[..., -2:] * latent.VELOCITY_BASE_SCALE_MPS,
@@ -409,11 +410,23 @@ def test_decoder_velocity_base_decodes_the_estimate_and_trains_on_the_label(teac
   np.testing.assert_allclose(traj[VALID], (v[:, :, None, :] * t[:, None])[VALID],
                              rtol=1e-5, atol=1e-5)
   ok = out["velocity_valid"]
-  base = out["velocity_target_mps"] if teacher else out["velocity_mps"]
   assert ok.any()
-  np.testing.assert_allclose(out["traj"][ok], (base[:, :, None, :] * t[:, None])[ok],
-                             rtol=1e-5, atol=1e-4)
   assert not np.allclose(v[ok], out["velocity_target_mps"][ok])  # so the two bases differ
+
+  def bases(out):
+    """Per actor: decoded from the label's path, from the estimate's path."""
+    close = lambda k: np.all(np.abs(out["traj"] - out[k][:, :, None, :] * t[:, None])
+                             <= 1e-4 + 1e-5 * np.abs(out["traj"]), axis=(-2, -1))
+    label, estimate = close("velocity_target_mps"), close("velocity_mps")
+    assert np.all((label ^ estimate)[ok])      # each actor's base is exactly one of the two
+    return label[ok]
+
+  if teacher in (0.0, 1.0):
+    assert np.all(bases(out) == bool(teacher))
+  else:                                        # a draw per actor and step: both occur
+    taught = np.concatenate([bases(jax.tree.map(np.asarray, run(zeroed, k)[3]))
+                             for k in jax.random.split(jax.random.PRNGKey(6), 6)])
+    assert taught.any() and not taught.all()
 
 
 def test_decoder_velocity_base_needs_a_velocity_estimate():

@@ -335,6 +335,15 @@ def test_motion_corr_needs_the_motion_stream():
     train_lib.validate_train_config(c)
 
 
+@pytest.mark.parametrize("p", [-0.1, 1.5])
+def test_decoder_base_teacher_prob_is_a_probability(p):
+  from ilvm_jax import train_lib
+  c = default_config.get_config()
+  c.model.decoder_base_teacher_prob = p
+  with pytest.raises(ValueError, match="model.decoder_base_teacher_prob"):
+    train_lib.validate_train_config(c)
+
+
 def test_box_iou_loss_on_gathered_cells_equals_every_cell():
   """max_cells gathers the masked cells: the same loss and gradient as on every cell while
   they fit; beyond it only the first max_cells masked cells count."""

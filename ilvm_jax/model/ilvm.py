@@ -258,9 +258,14 @@ class ILVM(nn.Module):
     if vel is not None:
       v_target, v_valid = past_velocity(a, _past_dt_s(self.data_config), yaw_rad=yaw)
     x_dec = x
-    if self.velocity_base and bool(self.model_config.decoder_base_teacher):
-      # teacher forcing: the decoder's base is the labelled velocity (else x's estimate)
-      base = jnp.where(v_valid[..., None], v_target, jax.lax.stop_gradient(vel))
+    p_teacher = float(self.model_config.decoder_base_teacher_prob)
+    if self.velocity_base and p_teacher > 0.0:
+      # teacher forcing: the decoder's base is the labelled velocity (else x's estimate),
+      # for each actor with probability p_teacher
+      teach = v_valid
+      if p_teacher < 1.0:
+        teach = teach & jax.random.bernoulli(self.make_rng("latent"), p_teacher, valid.shape)
+      base = jnp.where(teach[..., None], v_target, jax.lax.stop_gradient(vel))
       x_dec = jnp.concatenate([x[..., :-2], base / VELOCITY_BASE_SCALE_MPS], -1)
     traj = self.decode(x_dec, z, xy, yaw, graph_valid)
     out = {"det_logits": logits, "det_box_params": box, "traj": traj, "target": target,
