@@ -16,7 +16,9 @@ For the first --scenes scenes of a split, forecasting from the visible ground-tr
 * motion: the 5 s displacement forecast for standing actors, and for moving ones the final
   error of the samples, of their mean, of constant velocity from the model's own velocity
   estimate and from the ground-truth velocity, and the same ends' signed error along the
-  actor's heading at t (negative: the forecast falls short of the true end).
+  actor's heading at t (negative: the forecast falls short of the true end), overall and
+  by the actor's true speed at t (`SPEED_BANDS_MPS`): a shortfall that grows with the speed
+  on every split is the decoder not extrapolating beyond the training split's speeds.
 """
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ import sys
 import numpy as np
 
 STANDING_M = 1.0   # ground-truth 5 s displacement below this: a standing actor
+SPEED_BANDS_MPS = (0.0, 5.0, 10.0, 15.0, np.inf)   # movers' true speed at t, band edges
 
 
 def _scr(traj, xy, yaw, length, width, valid, rule):
@@ -83,6 +86,7 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
   pairs, standing_disp, mover = [], [], {k: [] for k in (
       "samples", "sample_mean", "cv_estimated_velocity", "cv_true_velocity", "speed_error")}
   along = {k: [] for k in ("samples", "sample_mean", "cv_estimated_velocity", "cv_true_velocity")}
+  mover_speed = []   # true speed at t of each mover, in the order of along[k != "samples"]
   dt = float(config.data.future_dt_s)
   base_key = jax.random.PRNGKey(int(config.seed) + 2)   # evaluate.py's sample keys
   t = dt * np.arange(1, int(config.data.num_future) + 1)
@@ -133,6 +137,7 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
         mover[k] += list(err(end)[..., mov].ravel())
         along[k] += list(ahead(end)[..., mov].ravel())
       mover["speed_error"] += list(np.linalg.norm(v_ego - vel, axis=-1)[mov])
+      mover_speed += list(np.linalg.norm(vel, axis=-1)[mov])
   scr = {k: 100.0 * c / max(n, 1) for k, (c, n) in counts.items()}
   sd = np.asarray(standing_disp)
   out = dict(split=split, scenes=len(ds), checkpoint_step=step, num_samples=num_samples,
@@ -154,7 +159,22 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
              moving_along_error_median_m={k: float(np.median(v)) if v else None
                                           for k, v in along.items()},
              moving_velocity_error_median_mps=(float(np.median(mover["speed_error"]))
-                                               if mover["speed_error"] else None))
+                                               if mover["speed_error"] else None),
+             moving_along_error_median_by_speed_m=_by_speed(mover_speed, along))
+  return out
+
+
+def _by_speed(speed_mps, along) -> dict:
+  """Per band of SPEED_BANDS_MPS ('lo-hi' m/s): the movers' count and the median signed
+  error along the heading of each per-actor end in `along` (the S samples excluded)."""
+  speed, out = np.asarray(speed_mps), {}
+  for lo, hi in zip(SPEED_BANDS_MPS[:-1], SPEED_BANDS_MPS[1:]):
+    sel = (speed >= lo) & (speed < hi)
+    band = {"count": int(sel.sum())}
+    for k, v in along.items():
+      if k != "samples":
+        band[k] = float(np.median(np.asarray(v)[sel])) if sel.any() else None
+    out[f"{lo:g}-{hi:g}"] = band
   return out
 
 

@@ -273,6 +273,13 @@ def test_collision_report_agrees_with_evaluate_in_oracle_mode(setup):
     fde = r["moving_fde_median_m"][k]
     assert (along is None) == (fde is None)
     assert along is None or abs(along) <= fde + 1e-9, (k, along, fde)
+  # The speed bands partition the movers: their counts add up, and a band's medians exist
+  # exactly when it holds movers.
+  bands = r["moving_along_error_median_by_speed_m"]
+  assert list(bands) == ["0-5", "5-10", "10-15", "15-inf"]
+  movers = sum(b["count"] for b in bands.values())
+  assert (movers > 0) == (r["moving_along_error_median_m"]["sample_mean"] is not None)
+  assert all((b["count"] > 0) == (b["sample_mean"] is not None) for b in bands.values())
 
 
 def test_missing_checkpoint(setup, tmp_path):
