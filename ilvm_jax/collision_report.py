@@ -14,8 +14,9 @@ For the first --scenes scenes of a split, forecasting from the visible ground-tr
   overlap, both / one / neither actor standing (ground-truth 5 s displacement < 1 m), moving
   the same way (heading difference < 30 deg), their distance at t;
 * motion: the 5 s displacement forecast for standing actors, and for moving ones the final
-  error of the samples, of their mean, of constant velocity from the model's own velocity
-  estimate and from the ground-truth velocity, and the same ends' signed error along the
+  error of the samples, of their mean, of the posterior mean's reconstruction (the decoder
+  given the encoder's z = mu for the true future: what training fits), of constant velocity
+  from the model's own velocity estimate and from the ground-truth velocity, and the same ends' signed error along the
   actor's heading at t (negative: the forecast falls short of the true end), overall and
   by the actor's true speed at t (`SPEED_BANDS_MPS`): a shortfall that grows with the speed
   on every split is the decoder not extrapolating beyond the training split's speeds.
@@ -73,7 +74,7 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
   from ilvm_jax.data import loader
   from ilvm_jax.eval_detection import gt_record
   from ilvm_jax.model.ilvm import ILVM, build_model
-  from ilvm_jax.model.latent import actor_to_ego
+  from ilvm_jax.model.latent import actor_to_ego, ego_to_actor
   train_lib.setup_prng(config.train)
   paths = loader.scenes_for_split(config.data.data_dir, split, config.data)
   paths = paths[:max_scenes] if max_scenes >= 0 else paths
@@ -84,8 +85,10 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
   rules = ("kinematic", "finite_differences", "held")
   counts = {f"{kind}_{rule}": [0, 0] for kind in ("samples", "mean", "cv") for rule in rules}
   pairs, standing_disp, mover = [], [], {k: [] for k in (
-      "samples", "sample_mean", "cv_estimated_velocity", "cv_true_velocity", "speed_error")}
-  along = {k: [] for k in ("samples", "sample_mean", "cv_estimated_velocity", "cv_true_velocity")}
+      "samples", "sample_mean", "posterior_mean", "cv_estimated_velocity", "cv_true_velocity",
+      "speed_error")}
+  along = {k: [] for k in ("samples", "sample_mean", "posterior_mean", "cv_estimated_velocity",
+                           "cv_true_velocity")}
   mover_speed = []   # true speed at t of each mover, in the order of along[k != "samples"]
   dt = float(config.data.future_dt_s)
   base_key = jax.random.PRNGKey(int(config.seed) + 2)   # evaluate.py's sample keys
@@ -118,6 +121,14 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
         counts[f"{kind}_{rule}"][0] += c
         counts[f"{kind}_{rule}"][1] += n
     fut, fv = np.asarray(a.future_xy_m, np.float64), np.asarray(a.future_valid)
+    fv_vis = jnp.asarray((fv.astype(bool) & vis[:, None])[None])
+    fut_actor = jnp.where(fv_vis[..., None], ego_to_actor(
+        jnp.asarray(np.where(fv[..., None], fut, 0.0)[None], jnp.float32), xy32, yaw32), 0.0)
+    vis32 = jnp.asarray(vis[None])
+    post_mu, _ = model.apply(variables, x, fut_actor, fv_vis, xy32, yaw32, vis32,
+                             method=ILVM.encode)
+    posterior = np.asarray(actor_to_ego(model.apply(variables, x, post_mu, xy32, yaw32, vis32,
+                                                    method=ILVM.decode), xy32, yaw32))[0]
     ok = vis & fv[:, -1]
     disp = np.linalg.norm(fut[:, -1] - xy, axis=-1)
     standing = ok & (disp < STANDING_M)
@@ -132,6 +143,7 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
       heading = np.stack([c_, s_], -1)
       ahead = lambda end: np.sum((end - fut[:, -1]) * heading, -1)
       ends = {"samples": samples[:, :, -1], "sample_mean": samples[:, :, -1].mean(0),
+              "posterior_mean": posterior[:, -1].astype(np.float64),
               "cv_estimated_velocity": xy + v_ego * t[-1], "cv_true_velocity": cv[0, :, -1]}
       for k, end in ends.items():
         mover[k] += list(err(end)[..., mov].ravel())
