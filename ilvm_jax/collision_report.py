@@ -16,10 +16,10 @@ For the first --scenes scenes of a split, forecasting from the visible ground-tr
 * motion: the 5 s displacement forecast for standing actors, and for moving ones the final
   error of the samples, of their mean, of the posterior mean's reconstruction (the decoder
   given the encoder's z = mu for the true future: what training fits), of constant velocity
-  from the model's own velocity estimate and from the ground-truth velocity, and the same ends' signed error along the
-  actor's heading at t (negative: the forecast falls short of the true end), overall and
-  by the actor's true speed at t (`SPEED_BANDS_MPS`): a shortfall that grows with the speed
-  on every split is the decoder not extrapolating beyond the training split's speeds.
+  from the model's own velocity estimate and from the ground-truth velocity, and the same
+  ends' signed error along the actor's heading at t (negative: the forecast falls short of
+  the true end), overall and by the actor's true speed at t (`SPEED_BANDS_MPS`). Samples
+  short where the posterior mean is not point at the prior, not the decoder.
 """
 from __future__ import annotations
 
@@ -102,13 +102,13 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
     sc = ds.scene(i)
     xy, yaw = np.asarray(a.xy_m, np.float64), np.asarray(a.yaw_rad, np.float64)
     xy32, yaw32 = jnp.asarray(xy[None], jnp.float32), jnp.asarray(yaw[None], jnp.float32)
+    vis32 = jnp.asarray(vis[None])
     _, feats = inference.perceive(model, variables, sc.lidar[None], sc.map[None])
-    x, v = model.apply(variables, feats, xy32, yaw32, jnp.asarray(vis[None]), True,
-                       method=ILVM.pool)
+    x, v = model.apply(variables, feats, xy32, yaw32, vis32, True, method=ILVM.pool)
     samples = np.asarray(inference.sample_ego_trajectories(
         model, variables, x, xy32, yaw32, vis[None], jax.random.fold_in(base_key, i), num_samples,
         int(config.model.sample_chunk)))[:, 0].astype(np.float64)
-    mean = np.asarray(actor_to_ego(model.apply(variables, x, xy32, yaw32, jnp.asarray(vis[None]),
+    mean = np.asarray(actor_to_ego(model.apply(variables, x, xy32, yaw32, vis32,
                                                method=ILVM.forecast), xy32, yaw32))
     mean = mean.astype(np.float64)                                          # (1, N, T, 2)
     vel, _ = kinematics.last_step_velocity(a.past_xy_m, a.past_valid,
@@ -124,7 +124,6 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
     fv_vis = jnp.asarray((fv.astype(bool) & vis[:, None])[None])
     fut_actor = jnp.where(fv_vis[..., None], ego_to_actor(
         jnp.asarray(np.where(fv[..., None], fut, 0.0)[None], jnp.float32), xy32, yaw32), 0.0)
-    vis32 = jnp.asarray(vis[None])
     post_mu, _ = model.apply(variables, x, fut_actor, fv_vis, xy32, yaw32, vis32,
                              method=ILVM.encode)
     posterior = np.asarray(actor_to_ego(model.apply(variables, x, post_mu, xy32, yaw32, vis32,
