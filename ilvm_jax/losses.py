@@ -222,8 +222,13 @@ def gaussian_kl(mu_q, sigma_q, mu_p, sigma_p):
 
 
 def forecast_loss(traj, target, target_valid, actor_valid, prior_mu, prior_sigma, post_mu,
-                  post_sigma, *, beta, huber_delta: float):
+                  post_sigma, *, beta, huber_delta: float, prior_kl_weight: float = -1.0):
   """Forecasting loss: Huber reconstruction + beta KL(q || p).
+
+  With `prior_kl_weight` >= 0 the KL is balanced (Hafner et al. 2021, DreamerV2): the
+  posterior's side, KL(q || sg(p)), keeps the annealed weight beta (cyclic annealing exists to
+  keep q informative), and the prior's side, KL(sg(q) || p), has this constant weight, so the
+  prior and the actor features it reads learn to match q at every step of the schedule.
 
   Args:
     traj: (B, N, T, 2) predicted waypoints (actor frame, metres), decoded from a posterior
@@ -234,8 +239,10 @@ def forecast_loss(traj, target, target_valid, actor_valid, prior_mu, prior_sigma
     prior_mu, prior_sigma, post_mu, post_sigma: (B, N, D) diagonal Gaussians.
     beta: () KL weight (from the cyclic schedule).
     huber_delta: Huber threshold, metres.
+    prior_kl_weight: < 0: plain KL (weight beta on both sides); >= 0: the prior's side weight.
   Returns:
-    (loss, terms): loss = huber + beta * kl; terms 'huber', 'kl', 'num_actors'.
+    (loss, terms): loss = huber + beta * kl (or the balanced KL); terms 'huber', 'kl' (the
+    value is the same either way), 'num_actors'.
   """
   actor_valid = actor_valid.astype(bool)
   mask = target_valid.astype(bool) & actor_valid[..., None]  # (B, N, T)
@@ -248,11 +255,20 @@ def forecast_loss(traj, target, target_valid, actor_valid, prior_mu, prior_sigma
   huber = jnp.sum(jnp.where(actor_valid, per_actor, 0.0)) / denom
 
   v = actor_valid[..., None]
-  kl_actor = gaussian_kl(jnp.where(v, post_mu, 0.0), jnp.where(v, post_sigma, 1.0),
-                         jnp.where(v, prior_mu, 0.0), jnp.where(v, prior_sigma, 1.0))
-  kl = jnp.sum(jnp.where(actor_valid, kl_actor, 0.0)) / denom
+  q = (jnp.where(v, post_mu, 0.0), jnp.where(v, post_sigma, 1.0))
+  p = (jnp.where(v, prior_mu, 0.0), jnp.where(v, prior_sigma, 1.0))
+
+  def mean_kl(q, p):
+    return jnp.sum(jnp.where(actor_valid, gaussian_kl(*q, *p), 0.0)) / denom
+
+  kl = mean_kl(q, p)
   terms = {"huber": huber, "kl": kl, "num_actors": num_actors.astype(jnp.float32)}
-  return huber + beta * kl, terms
+  if prior_kl_weight < 0:
+    return huber + beta * kl, terms
+  sg = jax.lax.stop_gradient
+  kl_term = (beta * mean_kl(q, jax.tree.map(sg, p))
+             + prior_kl_weight * mean_kl(jax.tree.map(sg, q), p))
+  return huber + kl_term, terms
 
 
 def velocity_loss(velocity_mps, target_mps, valid):
@@ -269,7 +285,7 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
               huber_delta: float, neg_ratio: int = 3, min_negatives: int = 32,
               velocity_weight: float = 1.0, det_cls_loss: str = "bce",
               det_reg_min_heat: float = 0.0, det_iou_weight: float = 0.0,
-              det_cell_m: float = 1.0):
+              det_cell_m: float = 1.0, prior_kl_weight: float = -1.0):
   """The full objective L = L_det + lambda * L_forecast.
 
   Args:
@@ -278,8 +294,8 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
       'post_sigma'; shapes in `detection_loss` / `forecast_loss`).
     cls_target, box_target, positive, ignore: detection targets on the feature grid
       (`model.detection.detection_targets`; ignore may be None).
-    beta, alpha, lam, huber_delta, neg_ratio, min_negatives, velocity_weight: weights (see
-      above); the velocity term is used when `outputs` has 'velocity_mps'.
+    beta, alpha, lam, huber_delta, neg_ratio, min_negatives, velocity_weight, prior_kl_weight:
+      weights (see above); the velocity term is used when `outputs` has 'velocity_mps'.
   Returns:
     (loss, terms): terms holds 'loss', 'det', 'det_cls', 'det_reg', 'forecast', 'huber',
     'kl', 'beta', ('velocity') and the counts 'num_positives', 'num_negatives', 'num_actors'.
@@ -292,7 +308,8 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
   fc, fc_terms = forecast_loss(outputs["traj"], outputs["target"], outputs["target_valid"],
                                outputs["actor_valid"], outputs["prior_mu"],
                                outputs["prior_sigma"], outputs["post_mu"], outputs["post_sigma"],
-                               beta=beta, huber_delta=huber_delta)
+                               beta=beta, huber_delta=huber_delta,
+                               prior_kl_weight=prior_kl_weight)
   loss = det + lam * fc
   terms = {"det": det, "forecast": fc, "beta": jnp.asarray(beta, jnp.float32),
            **det_terms, **fc_terms}
@@ -313,7 +330,8 @@ LOSS_ARGS = {"alpha": ("alpha", float), "lam": ("lam", float),
              "velocity_weight": ("velocity_weight", float),
              "det_cls_loss": ("det_cls_loss", str),
              "det_reg_min_heat": ("det_reg_min_heat", float),
-             "det_iou_weight": ("det_iou_weight", float)}
+             "det_iou_weight": ("det_iou_weight", float),
+             "prior_kl_weight": ("kl_prior_weight", float)}
 TRAIN_KEYS = tuple(key for key, _ in LOSS_ARGS.values())
 
 

@@ -86,6 +86,33 @@ def test_forecast_kl_weighted_by_beta_and_masked():
   np.testing.assert_allclose(loss, 0.5 * (2 - math.log(2)), rtol=1e-6)
 
 
+def test_balanced_kl_weights_each_side_on_its_own():
+  """prior_kl_weight >= 0: same KL value; q's gradient scaled by beta, p's by the weight."""
+  traj, target, tv, av, pm, ps, qm, qs = _fc_inputs(b=1, n=2, t=2, d=3)
+  qm = qm.at[0, 0].set(jnp.array([1.0, -0.5, 0.2]))
+  qs = qs.at[0, 0].set(jnp.array([0.5, 2.0, 1.5]))
+  pm = pm.at[0, 1].set(jnp.array([0.3, 0.1, -1.0]))
+
+  def f(qm, pm, beta, w):
+    return losses.forecast_loss(traj, target, tv, av, pm, ps, qm, qs, beta=beta,
+                                huber_delta=1.0, prior_kl_weight=w)
+
+  (l_plain, t_plain), (gq1, gp1) = jax.value_and_grad(
+      lambda qm, pm: f(qm, pm, 1.0, -1.0), argnums=(0, 1), has_aux=True)(qm, pm)
+  (l_bal, t_bal), (gq, gp) = jax.value_and_grad(
+      lambda qm, pm: f(qm, pm, 0.05, 2.0), argnums=(0, 1), has_aux=True)(qm, pm)
+  np.testing.assert_allclose(t_bal["kl"], t_plain["kl"], rtol=1e-6)
+  np.testing.assert_allclose(l_bal, (0.05 + 2.0) * t_plain["kl"], rtol=1e-6)
+  np.testing.assert_allclose(gq, 0.05 * gq1, rtol=1e-5, atol=1e-8)
+  np.testing.assert_allclose(gp, 2.0 * gp1, rtol=1e-5, atol=1e-8)
+  assert np.abs(np.asarray(gp1)).max() > 0 and np.abs(np.asarray(gq1)).max() > 0
+  # A negative weight is the plain KL, bit for bit.
+  l_neg, _ = f(qm, pm, 0.05, -1.0)
+  l_ref, _ = losses.forecast_loss(traj, target, tv, av, pm, ps, qm, qs, beta=0.05,
+                                  huber_delta=1.0)
+  assert float(l_neg) == float(l_ref)
+
+
 def test_padding_never_reaches_gradients_and_zero_actors_is_finite():
   traj, target, tv, av, pm, ps, qm, qs = _fc_inputs(b=1, n=2, t=2)
   target = target.at[0, 1].set(jnp.nan)
