@@ -11,6 +11,7 @@ import pytest
 
 from configs import paper as paper_config
 from configs import test as test_config
+from ilvm_jax import losses
 from ilvm_jax.data import hdmap
 from ilvm_jax.data import lidar_voxels
 from ilvm_jax.model import ilvm, latent, sampling
@@ -75,8 +76,8 @@ def _loss(variables, scene, rng):
   out = MODEL.apply(variables, scene, rngs={"latent": rng})
   tv = out["target_valid"][..., None]
   rec = jnp.sum(jnp.where(tv, (out["traj"] - out["target"]) ** 2, 0.0))
-  kl = jnp.sum(latent.kl_diag_gaussians(out["post_mu"], out["post_sigma"],
-                                        out["prior_mu"], out["prior_sigma"]))
+  kl = jnp.sum(losses.gaussian_kl(out["post_mu"], out["post_sigma"],
+                                 out["prior_mu"], out["prior_sigma"]))
   det = jnp.mean(out["det_logits"] ** 2) + jnp.mean(out["det_box_params"] ** 2)
   return rec + kl + det, out
 

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from configs import test as test_config
-from ilvm_jax import geometry
+from ilvm_jax import geometry, losses
 from ilvm_jax.model import graph, latent, sim
 from ilvm_jax.model.specs import LatentSpec
 
@@ -207,7 +207,7 @@ def test_no_or_single_valid_actor_is_finite_with_finite_gradients(nv):
     mu, sig = PRIOR.apply(pp, s["x"], s["xy"], s["yaw"], s["valid"])
     qm, qs = ENC.apply(pe, s["x"], s["fut"], s["fv"], s["xy"], s["yaw"], s["valid"])
     y = DEC.apply(pd, s["x"], qm + qs, s["xy"], s["yaw"], s["valid"])
-    kl = latent.kl_diag_gaussians(qm, qs, mu, sig)
+    kl = losses.gaussian_kl(qm, qs, mu, sig)
     return jnp.sum(y ** 2) + jnp.sum(kl) + jnp.sum(jnp.log(sig))
 
   val, grads = jax.value_and_grad(loss, argnums=(0, 1, 2))(PRIOR_P, ENC_P, DEC_P)
@@ -265,8 +265,8 @@ def test_gaussian_helpers():
       jax.random.split(jax.random.PRNGKey(0), 20000))
   np.testing.assert_allclose(np.asarray(zs.mean(0)), mu, atol=0.05)
   np.testing.assert_allclose(np.asarray(zs.std(0)), sig, rtol=0.03)
-  assert float(latent.kl_diag_gaussians(mu, sig, mu, sig)) == pytest.approx(0.0, abs=1e-6)
-  kl = float(latent.kl_diag_gaussians(jnp.zeros(1), jnp.ones(1), jnp.ones(1), 2 * jnp.ones(1)))
+  assert float(losses.gaussian_kl(mu, sig, mu, sig)) == pytest.approx(0.0, abs=1e-6)
+  kl = float(losses.gaussian_kl(jnp.zeros(1), jnp.ones(1), jnp.ones(1), 2 * jnp.ones(1)))
   assert kl == pytest.approx(math.log(2) + 2 / 8 - 0.5, rel=1e-5)
   assert float(latent.positive_sigma(jnp.float32(-100.0))) > 0
 

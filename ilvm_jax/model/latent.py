@@ -59,13 +59,6 @@ def sample_diag_gaussian(rng, mu, sigma):
   return mu + sigma * jax.random.normal(rng, mu.shape, mu.dtype)
 
 
-def kl_diag_gaussians(mu_q, sigma_q, mu_p, sigma_p):
-  """KL(N(mu_q, sigma_q^2) || N(mu_p, sigma_p^2)) summed over the last axis: (..., D) -> (...)."""
-  var_q, var_p = sigma_q ** 2, sigma_p ** 2
-  kl = jnp.log(sigma_p / sigma_q) + (var_q + (mu_q - mu_p) ** 2) / (2 * var_p) - 0.5
-  return jnp.sum(kl, -1)
-
-
 def positive_sigma(raw):
   """Unconstrained -> sigma > 0: softplus(raw) + SIGMA_MIN."""
   return jax.nn.softplus(raw) + SIGMA_MIN
