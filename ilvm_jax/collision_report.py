@@ -14,12 +14,16 @@ For the first --scenes scenes of a split, forecasting from the visible ground-tr
   overlap, both / one / neither actor standing (ground-truth 5 s displacement < 1 m), moving
   the same way (heading difference < 30 deg), their distance at t;
 * motion: the 5 s displacement forecast for standing actors, and for moving ones the final
-  error of the samples, of their mean, of the posterior mean's reconstruction (the decoder
-  given the encoder's z = mu for the true future: what training fits), of constant velocity
-  from the model's own velocity estimate and from the ground-truth velocity, and the same
+  error of the samples, of their mean, of the prior mean (z = mu_p), of the posterior mean's
+  reconstruction (the decoder given the encoder's z = mu for the true future: what training
+  fits), of constant velocity from the model's own velocity estimate and from the
+  ground-truth velocity, and the same
   ends' signed error along the actor's heading at t (negative: the forecast falls short of
   the true end), overall and by the actor's true speed at t (`SPEED_BANDS_MPS`). Samples
-  short where the posterior mean is not point at the prior, not the decoder.
+  short where the posterior mean is not point at the prior, not the decoder;
+* the latents of the visible actors with a full future: median KL(q || p) per actor (nats),
+  the prior's and the posterior's median sigma, and the median gap |mu_q - mu_p| / sigma_p
+  per dimension: how far the prior is from the codes the decoder was trained on.
 """
 from __future__ import annotations
 
@@ -70,7 +74,7 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
   import jax
   import jax.numpy as jnp
 
-  from ilvm_jax import checkpoints, eval_lib, inference, kinematics, train_lib
+  from ilvm_jax import checkpoints, eval_lib, inference, kinematics, losses, train_lib
   from ilvm_jax.data import loader
   from ilvm_jax.eval_detection import gt_record
   from ilvm_jax.model.ilvm import ILVM, build_model
@@ -87,8 +91,10 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
   pairs, standing_disp, mover = [], [], {k: [] for k in (
       "samples", "sample_mean", "posterior_mean", "cv_estimated_velocity", "cv_true_velocity",
       "speed_error")}
-  along = {k: [] for k in ("samples", "sample_mean", "posterior_mean", "cv_estimated_velocity",
-                           "cv_true_velocity")}
+  along = {k: [] for k in ("samples", "sample_mean", "prior_mean", "posterior_mean",
+                           "cv_estimated_velocity", "cv_true_velocity")}
+  mover["prior_mean"] = []
+  lat = {k: [] for k in ("kl_nats", "prior_sigma", "posterior_sigma", "mean_gap_prior_sigmas")}
   mover_speed = []   # true speed at t of each mover, in the order of along[k != "samples"]
   dt = float(config.data.future_dt_s)
   base_key = jax.random.PRNGKey(int(config.seed) + 2)   # evaluate.py's sample keys
@@ -124,11 +130,19 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
     fv_vis = jnp.asarray((fv.astype(bool) & vis[:, None])[None])
     fut_actor = jnp.where(fv_vis[..., None], ego_to_actor(
         jnp.asarray(np.where(fv[..., None], fut, 0.0)[None], jnp.float32), xy32, yaw32), 0.0)
-    post_mu, _ = model.apply(variables, x, fut_actor, fv_vis, xy32, yaw32, vis32,
-                             method=ILVM.encode)
+    post_mu, post_sigma = model.apply(variables, x, fut_actor, fv_vis, xy32, yaw32, vis32,
+                                      method=ILVM.encode)
+    prior_mu, prior_sigma = model.apply(variables, x, xy32, yaw32, vis32, method=ILVM.prior)
     posterior = np.asarray(actor_to_ego(model.apply(variables, x, post_mu, xy32, yaw32, vis32,
                                                     method=ILVM.decode), xy32, yaw32))[0]
     ok = vis & fv[:, -1]
+    kl = np.asarray(losses.gaussian_kl(post_mu, post_sigma, prior_mu, prior_sigma))[0]
+    pm, ps = np.asarray(prior_mu)[0], np.asarray(prior_sigma)[0]
+    qm, qs = np.asarray(post_mu)[0], np.asarray(post_sigma)[0]
+    lat["kl_nats"] += list(kl[ok])
+    lat["prior_sigma"] += list(ps[ok].ravel())
+    lat["posterior_sigma"] += list(qs[ok].ravel())
+    lat["mean_gap_prior_sigmas"] += list((np.abs(qm - pm) / ps)[ok].ravel())
     disp = np.linalg.norm(fut[:, -1] - xy, axis=-1)
     standing = ok & (disp < STANDING_M)
     pairs += _pairs(mean[0], xy, yaw, length, width, vis, standing)
@@ -142,6 +156,7 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
       heading = np.stack([c_, s_], -1)
       ahead = lambda end: np.sum((end - fut[:, -1]) * heading, -1)
       ends = {"samples": samples[:, :, -1], "sample_mean": samples[:, :, -1].mean(0),
+              "prior_mean": mean[0, :, -1],
               "posterior_mean": posterior[:, -1].astype(np.float64),
               "cv_estimated_velocity": xy + v_ego * t[-1], "cv_true_velocity": cv[0, :, -1]}
       for k, end in ends.items():
@@ -171,7 +186,8 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
                                           for k, v in along.items()},
              moving_velocity_error_median_mps=(float(np.median(mover["speed_error"]))
                                                if mover["speed_error"] else None),
-             moving_along_error_median_by_speed_m=_by_speed(mover_speed, along))
+             moving_along_error_median_by_speed_m=_by_speed(mover_speed, along),
+             latent_median={k: float(np.median(v)) if v else None for k, v in lat.items()})
   return out
 
 

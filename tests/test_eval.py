@@ -280,6 +280,9 @@ def test_collision_report_agrees_with_evaluate_in_oracle_mode(setup):
   movers = sum(b["count"] for b in bands.values())
   assert (movers > 0) == (r["moving_along_error_median_m"]["sample_mean"] is not None)
   assert all((b["count"] > 0) == (b["sample_mean"] is not None) for b in bands.values())
+  lat = r["latent_median"]
+  assert lat["kl_nats"] >= 0.0 and lat["mean_gap_prior_sigmas"] >= 0.0
+  assert lat["prior_sigma"] > 0.0 and lat["posterior_sigma"] > 0.0
 
 
 def test_missing_checkpoint(setup, tmp_path):
