@@ -166,6 +166,7 @@ def get_config() -> ml_collections.ConfigDict:
   t.beta_warmup_steps = 1200   # paper: 40k steps of cyclic warmup
   t.kl_prior_weight = -1.0     # >= 0: balanced KL, the prior's side KL(sg(q) || p) at this
                                # constant weight, the posterior's at beta; < 0: plain KL
+                               # (0.5, two seeds: test better, val worse; docs/results.md)
   t.huber_delta = 1.0
   t.log_every = 50
   t.checkpoint_every = 500

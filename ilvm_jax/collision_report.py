@@ -19,8 +19,9 @@ For the first --scenes scenes of a split, forecasting from the visible ground-tr
   fits), of constant velocity from the model's own velocity estimate and from the
   ground-truth velocity, and the same
   ends' signed error along the actor's heading at t (negative: the forecast falls short of
-  the true end), overall and by the actor's true speed at t (`SPEED_BANDS_MPS`). Samples
-  short where the posterior mean is not point at the prior, not the decoder;
+  the true end), overall and by the actor's true speed at t (`SPEED_BANDS_MPS`), with how
+  well the prior mean's progress beyond constant velocity tracks the truth's (correlation).
+  Samples short where the posterior mean is not point at the prior, not the decoder;
 * the latents of the visible actors with a full future: median KL(q || p) per actor (nats),
   the prior's and the posterior's median sigma, and the median gap |mu_q - mu_p| / sigma_p
   per dimension: how far the prior is from the codes the decoder was trained on.
@@ -192,17 +193,30 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
 
 
 def _by_speed(speed_mps, along) -> dict:
-  """Per band of SPEED_BANDS_MPS ('lo-hi' m/s): the movers' count and the median signed
-  error along the heading of each per-actor end in `along` (the S samples excluded)."""
+  """Per band of SPEED_BANDS_MPS ('lo-hi' m/s): the movers' count, the median signed error
+  along the heading of each per-actor end in `along` (the S samples excluded), and
+  `prior_mean_tracks_truth`: the correlation, over the band's movers, of the prior mean's
+  progress beyond constant velocity (true velocity) with the truth's (None below 3 movers
+  or without spread). Near 0: the prior's speeding up / braking ignores the scene."""
   speed, out = np.asarray(speed_mps), {}
+  prior_dev = np.asarray(along["prior_mean"]) - np.asarray(along["cv_true_velocity"])
+  truth_dev = -np.asarray(along["cv_true_velocity"])
   for lo, hi in zip(SPEED_BANDS_MPS[:-1], SPEED_BANDS_MPS[1:]):
     sel = (speed >= lo) & (speed < hi)
     band = {"count": int(sel.sum())}
     for k, v in along.items():
       if k != "samples":
         band[k] = float(np.median(np.asarray(v)[sel])) if sel.any() else None
+    band["prior_mean_tracks_truth"] = _corr(prior_dev[sel], truth_dev[sel])
     out[f"{lo:g}-{hi:g}"] = band
   return out
+
+
+def _corr(a, b):
+  """Pearson correlation of two (K,) arrays; None when K < 3 or either has no spread."""
+  if a.size < 3 or np.std(a) == 0 or np.std(b) == 0:
+    return None
+  return float(np.corrcoef(a, b)[0, 1])
 
 
 def main(argv=None) -> int:

@@ -280,9 +280,28 @@ def test_collision_report_agrees_with_evaluate_in_oracle_mode(setup):
   movers = sum(b["count"] for b in bands.values())
   assert (movers > 0) == (r["moving_along_error_median_m"]["sample_mean"] is not None)
   assert all((b["count"] > 0) == (b["sample_mean"] is not None) for b in bands.values())
+  assert all(b["prior_mean_tracks_truth"] is None or -1.0 <= b["prior_mean_tracks_truth"] <= 1.0
+             for b in bands.values())
   lat = r["latent_median"]
   assert lat["kl_nats"] >= 0.0 and lat["mean_gap_prior_sigmas"] >= 0.0
   assert lat["prior_sigma"] > 0.0 and lat["posterior_sigma"] > 0.0
+
+
+def test_collision_report_prior_tracking_correlation():
+  """The per-band correlation is +1 when the prior mean's progress beyond constant velocity
+  is the truth's scaled, -1 when mirrored, None for fewer than three movers."""
+  from ilvm_jax import collision_report
+  speed = [11.0, 12.0, 13.0, 14.0, 2.0, 3.0]
+  cv_along = np.array([-4.0, 1.0, 3.0, -2.0, 0.5, 1.0])        # CV end - truth end
+  ends = {k: list(np.zeros(6)) for k in ("samples", "sample_mean", "posterior_mean",
+                                         "cv_estimated_velocity")}
+  for sign, want in ((2.0, 1.0), (-1.0, -1.0)):
+    prior_along = cv_along - sign * cv_along           # prior - CV = sign * (truth - CV)
+    bands = collision_report._by_speed(speed, {**ends, "prior_mean": list(prior_along),
+                                              "cv_true_velocity": list(cv_along)})
+    assert bands["10-15"]["prior_mean_tracks_truth"] == pytest.approx(want)
+    assert bands["0-5"]["count"] == 2 and bands["0-5"]["prior_mean_tracks_truth"] is None
+    assert bands["15-inf"]["prior_mean_tracks_truth"] is None
 
 
 def test_missing_checkpoint(setup, tmp_path):
