@@ -194,10 +194,11 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
 
 def _by_speed(speed_mps, along) -> dict:
   """Per band of SPEED_BANDS_MPS ('lo-hi' m/s): the movers' count, the median signed error
-  along the heading of each per-actor end in `along` (the S samples excluded), and
-  `prior_mean_tracks_truth`: the correlation, over the band's movers, of the prior mean's
-  progress beyond constant velocity (true velocity) with the truth's (None below 3 movers
-  or without spread). Near 0: the prior's speeding up / braking ignores the scene."""
+  along the heading of each per-actor end in `along` (the S samples excluded), the medians
+  of the truth's and the prior mean's progress beyond constant velocity (true velocity;
+  negative: slower), and `prior_mean_tracks_truth`: the correlation of the two over the
+  band's movers (None below 3 movers or without spread). Near 0: the prior's speeding up /
+  braking ignores the scene."""
   speed, out = np.asarray(speed_mps), {}
   prior_dev = np.asarray(along["prior_mean"]) - np.asarray(along["cv_true_velocity"])
   truth_dev = -np.asarray(along["cv_true_velocity"])
@@ -207,6 +208,9 @@ def _by_speed(speed_mps, along) -> dict:
     for k, v in along.items():
       if k != "samples":
         band[k] = float(np.median(np.asarray(v)[sel])) if sel.any() else None
+    band["truth_beyond_cv_median_m"] = float(np.median(truth_dev[sel])) if sel.any() else None
+    band["prior_mean_beyond_cv_median_m"] = (float(np.median(prior_dev[sel])) if sel.any()
+                                             else None)
     band["prior_mean_tracks_truth"] = _corr(prior_dev[sel], truth_dev[sel])
     out[f"{lo:g}-{hi:g}"] = band
   return out

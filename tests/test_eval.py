@@ -300,6 +300,9 @@ def test_collision_report_prior_tracking_correlation():
     bands = collision_report._by_speed(speed, {**ends, "prior_mean": list(prior_along),
                                               "cv_true_velocity": list(cv_along)})
     assert bands["10-15"]["prior_mean_tracks_truth"] == pytest.approx(want)
+    assert bands["10-15"]["truth_beyond_cv_median_m"] == pytest.approx(-np.median(cv_along[:4]))
+    assert bands["10-15"]["prior_mean_beyond_cv_median_m"] == pytest.approx(
+        -sign * np.median(cv_along[:4]))
     assert bands["0-5"]["count"] == 2 and bands["0-5"]["prior_mean_tracks_truth"] is None
     assert bands["15-inf"]["prior_mean_tracks_truth"] is None
 
