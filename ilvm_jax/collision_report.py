@@ -17,14 +17,15 @@ For the first --scenes scenes of a split, forecasting from the visible ground-tr
   error of the samples, of their mean, of the prior mean (z = mu_p), of the posterior mean's
   reconstruction (the decoder given the encoder's z = mu for the true future: what training
   fits), of constant velocity from the model's own velocity estimate and from the
-  ground-truth velocity, and the same
-  ends' signed error along the actor's heading at t (negative: the forecast falls short of
-  the true end), overall and by the actor's true speed at t (`SPEED_BANDS_MPS`), with how
-  well the prior mean's progress beyond constant velocity tracks the truth's (correlation).
-  Samples short where the posterior mean is not point at the prior, not the decoder;
-* the latents of the visible actors with a full future: median KL(q || p) per actor (nats),
-  the prior's and the posterior's median sigma, and the median gap |mu_q - mu_p| / sigma_p
-  per dimension: how far the prior is from the codes the decoder was trained on.
+  ground-truth velocity, and the same ends' signed error along the actor's heading at t
+  (negative: the forecast falls short of the true end), overall and by the actor's true
+  speed at t (`SPEED_BANDS_MPS`), with how well the prior mean's progress beyond constant
+  velocity tracks the truth's (correlation). Samples short where the posterior mean is not
+  point at the prior, not the decoder;
+* the latents of the visible actors with a final waypoint: median KL(q || p) per actor
+  (nats), the prior's and the posterior's median sigma, and the median gap
+  |mu_q - mu_p| / sigma_p per dimension: how far the prior is from the codes the decoder
+  was trained on.
 """
 from __future__ import annotations
 
@@ -89,12 +90,11 @@ def report(config, workdir: str, split: str, max_scenes: int, num_samples: int =
   variables = {"params": params}
   rules = ("kinematic", "finite_differences", "held")
   counts = {f"{kind}_{rule}": [0, 0] for kind in ("samples", "mean", "cv") for rule in rules}
-  pairs, standing_disp, mover = [], [], {k: [] for k in (
-      "samples", "sample_mean", "posterior_mean", "cv_estimated_velocity", "cv_true_velocity",
-      "speed_error")}
-  along = {k: [] for k in ("samples", "sample_mean", "prior_mean", "posterior_mean",
-                           "cv_estimated_velocity", "cv_true_velocity")}
-  mover["prior_mean"] = []
+  ends_kinds = ("samples", "sample_mean", "prior_mean", "posterior_mean",
+                "cv_estimated_velocity", "cv_true_velocity")
+  pairs, standing_disp = [], []
+  mover = {k: [] for k in ends_kinds + ("speed_error",)}
+  along = {k: [] for k in ends_kinds}
   lat = {k: [] for k in ("kl_nats", "prior_sigma", "posterior_sigma", "mean_gap_prior_sigmas")}
   mover_speed = []   # true speed at t of each mover, in the order of along[k != "samples"]
   dt = float(config.data.future_dt_s)
@@ -205,12 +205,12 @@ def _by_speed(speed_mps, along) -> dict:
   for lo, hi in zip(SPEED_BANDS_MPS[:-1], SPEED_BANDS_MPS[1:]):
     sel = (speed >= lo) & (speed < hi)
     band = {"count": int(sel.sum())}
+    median = lambda a: float(np.median(np.asarray(a)[sel])) if sel.any() else None
     for k, v in along.items():
       if k != "samples":
-        band[k] = float(np.median(np.asarray(v)[sel])) if sel.any() else None
-    band["truth_beyond_cv_median_m"] = float(np.median(truth_dev[sel])) if sel.any() else None
-    band["prior_mean_beyond_cv_median_m"] = (float(np.median(prior_dev[sel])) if sel.any()
-                                             else None)
+        band[k] = median(v)
+    band["truth_beyond_cv_median_m"] = median(truth_dev)
+    band["prior_mean_beyond_cv_median_m"] = median(prior_dev)
     band["prior_mean_tracks_truth"] = _corr(prior_dev[sel], truth_dev[sel])
     out[f"{lo:g}-{hi:g}"] = band
   return out
