@@ -30,6 +30,7 @@ from flax import struct
 from ilvm_jax import kinematics
 from ilvm_jax.geometry import BevGrid
 from ilvm_jax.model import backbone as backbone_lib
+from ilvm_jax.model.ahead import AheadFeatures, ahead_context
 from ilvm_jax.model.detection import DetectionHead
 from ilvm_jax.model.latent import (VELOCITY_BASE_SCALE_MPS, Decoder, Encoder, Prior,
                                    ego_to_actor, sample_diag_gaussian)
@@ -47,9 +48,12 @@ class PerceptionFeatures:
     bev: (B, fx, fy, F) backbone features on `ILVM.feature_grid()`.
     lidar: (B, nx, ny, C_lidar) the input LiDAR, read by the motion stream
       (model.motion_roi_size > 0); None without it.
+    map: (B, nx, ny, C_map) the input map, read by the look-ahead numbers
+      (model.ahead_context); None without them.
   """
   bev: jax.Array
   lidar: jax.Array | None = None
+  map: jax.Array | None = None  # noqa: A003
 
 
 def bev_grid(data_config) -> BevGrid:
@@ -90,6 +94,11 @@ class ILVM(nn.Module):
       self.motion_features = MotionFeatures(int(m.actor_feature_dim),
                                             correlation=bool(m.motion_corr),
                                             sweep_dt_s=_past_dt_s(self.data_config))
+    if bool(m.ahead_context):
+      if not (int(m.motion_roi_size) > 0 or int(m.local_roi_size) > 0):
+        raise ValueError("config key 'model.ahead_context' needs a velocity estimate: "
+                         "model.motion_roi_size or model.local_roi_size > 0")
+      self.ahead_features = AheadFeatures(int(m.actor_feature_dim))
     lat = LatentSpec.from_config(m)
     self.prior_net = Prior(lat)
     self.encoder = Encoder(lat)
@@ -138,10 +147,13 @@ class ILVM(nn.Module):
     """Backbone and detection head: (PerceptionFeatures, (det_logits, det_box_params) on
     `detection_grid()`)."""
     lidar = jnp.asarray(lidar, jnp.float32)
-    bev, det_bev = self.backbone(lidar, jnp.asarray(map, jnp.float32))
+    map = jnp.asarray(map, jnp.float32)  # noqa: A001
+    bev, det_bev = self.backbone(lidar, map)
     det = self.det_head(det_bev)
     motion = int(self.model_config.motion_roi_size) > 0
-    return PerceptionFeatures(bev=bev, lidar=lidar if motion else None), det
+    ahead = bool(self.model_config.ahead_context)
+    return PerceptionFeatures(bev=bev, lidar=lidar if motion else None,
+                              map=map if ahead else None), det
 
   def pool(self, feats: PerceptionFeatures, xy_m, yaw_rad, valid,
            return_velocity: bool = False):
@@ -154,6 +166,8 @@ class ILVM(nn.Module):
         + MotionFeatures(RRoI_motion(lidar, box_n)) (only if model.motion_roi_size > 0;
                                                    with model.motion_corr also the fine
                                                    RoI of the height-summed sweeps)
+        + AheadFeatures(ahead_context(map, boxes, v)) (only if model.ahead_context: the
+                                                   light, junction and leader ahead)
 
     The velocity estimate is the motion stream's when it is on, else the local features'.
 
@@ -170,7 +184,7 @@ class ILVM(nn.Module):
     """
     m = self.model_config
     grid = self.feature_grid()
-    feats, lidar = feats.bev, feats.lidar
+    feats, lidar, feats_map = feats.bev, feats.lidar, feats.map
     roi = rotated_roi_align(scale_gradient(feats, float(m.roi_grad_scale)), grid, xy_m,
                             yaw_rad, valid=valid, behind_m=float(m.roi_behind_m),
                             ahead_m=float(m.roi_ahead_m), side_m=float(m.roi_side_m),
@@ -199,6 +213,9 @@ class ILVM(nn.Module):
       x = x + x_motion
     if v is not None:
       v = jnp.where(valid[..., None], v, 0.0)
+    if bool(m.ahead_context):
+      ctx = ahead_context(feats_map, bev_grid(self.data_config), xy_m, yaw_rad, valid, v)
+      x = x + self.ahead_features(ctx)
     if self.velocity_base:
       x = jnp.concatenate([x, jax.lax.stop_gradient(v) / VELOCITY_BASE_SCALE_MPS], -1)
     x = jnp.where(valid[..., None], x, 0.0)
