@@ -103,9 +103,9 @@ def get_config() -> ml_collections.ConfigDict:
   m.motion_corr = True         # the motion stream also measures the speed along the heading by
                                # correlating the sweeps (motion.velocity_volume); needs the stream
                                # and sweeps data.sim.step_s apart
-  m.ahead_context = False      # the actor features also get a few numbers on what lies ahead:
+  m.ahead_context = True       # the actor features also get a few numbers on what lies ahead:
                                # own light, distance to the junction and its light, the leader's
-                               # gap and speed (model/ahead.py)
+                               # gap and speed (model/ahead.py; docs/results.md, "What lies ahead")
   m.decoder_velocity_base = False  # decode residuals on the velocity estimate's constant-velocity
                                # path (latent.Decoder; training: the labelled velocity). Off:
                                # worse minSFDE on test and val (docs/results.md)

@@ -33,6 +33,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.local_roi_size = 0         # 0: off (the paper's actor features)
   m.motion_roi_size = 0        # 0: off (the paper's actor features)
   m.motion_corr = False        # (part of the motion stream)
+  m.ahead_context = False      # the paper's actor features (and it needs the motion stream)
   m.pose_noise_xy_m = 0.0      # the paper trains forecasting on clean ground-truth boxes
   m.pose_noise_yaw_deg = 0.0
   m.graph_drop_prob = 0.0
