@@ -433,6 +433,7 @@ def test_decoder_velocity_base_decodes_the_estimate_and_trains_on_the_label(teac
 def test_decoder_velocity_base_needs_a_velocity_estimate():
   c = _config()
   c.model.decoder_velocity_base = True
+  c.model.ahead_context = False                # it needs the estimate too (tests/test_ahead.py)
   c.model.motion_roi_size, c.model.local_roi_size = 0, 0
   with pytest.raises(ValueError, match="model.decoder_velocity_base"):
     ilvm.build_model(c).init({"params": jax.random.PRNGKey(0),
