@@ -38,8 +38,8 @@ def test_hand_built_scene_gives_light_junction_and_leader():
   a0 = out[0, 0]
   np.testing.assert_allclose(a0[0], 9.0 / ahead.AHEAD_SPEED_SCALE_MPS)
   np.testing.assert_allclose(a0[1:4], [1.0, 0.0, 0.0])            # red under it
-  # the junction starts 20 m ahead: ray samples at 0.5, 1.5, ... m; the first one past 20 m
-  np.testing.assert_allclose(a0[4] * ahead.AHEAD_SAMPLES, 20.0, atol=1.0)
+  # the junction starts 20 m ahead: ray samples at 0.5, 1.5, ... m, the first in it is #20
+  np.testing.assert_allclose(a0[4] * ahead.AHEAD_SAMPLES, 20.0, atol=1e-5)
   np.testing.assert_allclose(a0[5:8], [1.0, 0.0, 0.0])            # red before the junction
   assert a0[8] == 1.0
   np.testing.assert_allclose(a0[9:12], [1.0, 12.0 / ahead.AHEAD_RANGE_M,

@@ -31,7 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ilvm_jax.data.hdmap import CH
-from ilvm_jax.geometry import BevGrid
+from ilvm_jax.geometry import BevGrid, frames
+from ilvm_jax.model import graph
 from ilvm_jax.model.roi import rotated_roi_align
 
 AHEAD_RANGE_M = 64.0
@@ -69,15 +70,11 @@ def ahead_context(map_, grid: BevGrid, xy_m, yaw_rad, valid, velocity_mps):
   before = jnp.where(has_junction[..., None], before, 0.0)
   dist = first.astype(jnp.float32) / AHEAD_SAMPLES
 
-  # leaders: pairwise offsets in each actor's frame
-  c, s = jnp.cos(yaw), jnp.sin(yaw)
-  rel = xy[..., None, :, :] - xy[..., :, None, :]                       # [b, k, j] = j - k
-  along = c[..., :, None] * rel[..., 0] + s[..., :, None] * rel[..., 1]
-  across = -s[..., :, None] * rel[..., 0] + c[..., :, None] * rel[..., 1]
-  dyaw = yaw[..., None, :] - yaw[..., :, None]
-  dyaw = jnp.arctan2(jnp.sin(dyaw), jnp.cos(dyaw))
-  n = xy.shape[-2]
-  cand = (valid[..., :, None] & valid[..., None, :] & ~jnp.eye(n, dtype=bool)
+  # leaders: [b, k, j] is actor j seen from actor k's frame
+  rel = frames.to_frame(xy[..., None, :, :], xy[..., :, None, :], yaw[..., :, None])
+  along, across = rel[..., 0], rel[..., 1]
+  dyaw = frames.wrap_angle(yaw[..., None, :] - yaw[..., :, None])
+  cand = (graph.edge_mask(valid)                 # symmetric: both valid, j != k
           & (along > 0.5) & (along < AHEAD_RANGE_M) & (jnp.abs(across) < LEADER_HALF_WIDTH_M)
           & (jnp.abs(dyaw) < LEADER_MAX_YAW_RAD))
   gap = jnp.where(cand, along, AHEAD_RANGE_M)

@@ -94,17 +94,17 @@ class ILVM(nn.Module):
       self.motion_features = MotionFeatures(int(m.actor_feature_dim),
                                             correlation=bool(m.motion_corr),
                                             sweep_dt_s=_past_dt_s(self.data_config))
-    if bool(m.ahead_context):
-      if not (int(m.motion_roi_size) > 0 or int(m.local_roi_size) > 0):
-        raise ValueError("config key 'model.ahead_context' needs a velocity estimate: "
+    has_velocity = int(m.motion_roi_size) > 0 or int(m.local_roi_size) > 0
+    for key, on in (("ahead_context", bool(m.ahead_context)),
+                    ("decoder_velocity_base", self.velocity_base)):
+      if on and not has_velocity:
+        raise ValueError(f"config key 'model.{key}' needs a velocity estimate: "
                          "model.motion_roi_size or model.local_roi_size > 0")
+    if bool(m.ahead_context):
       self.ahead_features = AheadFeatures(int(m.actor_feature_dim))
     lat = LatentSpec.from_config(m)
     self.prior_net = Prior(lat)
     self.encoder = Encoder(lat)
-    if self.velocity_base and not (int(m.motion_roi_size) > 0 or int(m.local_roi_size) > 0):
-      raise ValueError("config key 'model.decoder_velocity_base' needs a velocity estimate: "
-                       "model.motion_roi_size or model.local_roi_size > 0")
     self.decoder = Decoder(lat, int(self.data_config.num_future), self.velocity_base,
                            float(self.data_config.future_dt_s))
 
