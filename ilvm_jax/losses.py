@@ -31,7 +31,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ilvm_jax import geometry
 from ilvm_jax.geometry import box_iou
+from ilvm_jax.metrics import collision
 
 
 def smooth_l1(x, delta: float = 1.0):
@@ -280,13 +282,58 @@ def velocity_loss(velocity_mps, target_mps, valid):
   return jnp.sum(jnp.where(m, per, 0.0)) / jnp.maximum(jnp.sum(m), 1)
 
 
+def scene_collision_loss(traj_ego, xy_m, yaw_rad, length_m, width_m, valid, gt_xy_m,
+                         gt_yaw_rad, gt_valid):
+  """Overlap of the boxes of one decoded scene sample: what SCR counts, made a loss.
+
+  For every pair of actors (i != j) and future step t, relu(-gap) with gap the
+  separating-axis gap of their boxes (`geometry.separating_gap`; < 0 where they overlap, its
+  magnitude the penetration along the best axis). Box headings follow the waypoints within a
+  car's turning radius (`metrics.collision.future_headings`, as SCR; no gradient through
+  them). Only pairs whose labelled futures are both known and apart at t count, so the loss
+  never pushes apart what the ground truth itself overlaps.
+
+  Args:
+    traj_ego: (B, N, T, 2) decoded waypoints (a prior sample), ego frame, metres.
+    xy_m: (B, N, 2), yaw_rad: (B, N) boxes at t (the graph's); length_m, width_m: (B, N).
+    valid: (B, N) bool, actors in the loss.
+    gt_xy_m: (B, N, T, 2), gt_yaw_rad: (B, N, T) labelled future boxes, ego frame;
+      gt_valid: (B, N, T) bool.
+  Returns:
+    () the sum over pairs and steps of the overlap depth (m), per valid actor (each
+    colliding pair counts for both actors); 0 without actors.
+  """
+  valid = jnp.asarray(valid, bool)
+  gt_valid = jnp.asarray(gt_valid, bool) & valid[..., None]
+  sane = lambda a, m: jnp.where(m, a, 0.0)
+  traj = sane(traj_ego, valid[..., None, None])
+  xy0, yaw0 = sane(xy_m, valid[..., None]), sane(yaw_rad, valid)
+  size = [sane(jnp.maximum(a, 0.1), valid)[..., None] for a in (length_m, width_m)]
+  yaw = jax.lax.stop_gradient(collision.future_headings(traj, xy0, yaw0))
+
+  def gaps(p, h):   # (B, N, T, 2), (B, N, T) -> (B, N, N, T)
+    return geometry.separating_gap(p[:, :, None], h[:, :, None], size[0][:, :, None],
+                                   size[1][:, :, None], p[:, None], h[:, None],
+                                   size[0][:, None], size[1][:, None])
+
+  n = valid.shape[-1]
+  pair = gt_valid[:, :, None] & gt_valid[:, None] & ~jnp.eye(n, dtype=bool)[None, :, :, None]
+  gt_apart = gaps(sane(gt_xy_m, gt_valid[..., None]), sane(gt_yaw_rad, gt_valid)) > 0.0
+  depth = jnp.where(pair & gt_apart, jax.nn.relu(-gaps(traj, yaw)), 0.0)
+  return jnp.sum(depth) / jnp.maximum(jnp.sum(valid), 1)
+
+
 def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, alpha: float,
               lam: float,
               huber_delta: float, neg_ratio: int = 3, min_negatives: int = 32,
               velocity_weight: float = 1.0, det_cls_loss: str = "bce",
               det_reg_min_heat: float = 0.0, det_iou_weight: float = 0.0,
-              det_cell_m: float = 1.0, prior_kl_weight: float = -1.0):
-  """The full objective L = L_det + lambda * L_forecast.
+              det_cell_m: float = 1.0, prior_kl_weight: float = -1.0,
+              collision_weight: float = 0.0):
+  """The full objective L = L_det + lambda * (L_forecast + collision_weight * L_collision).
+
+  L_collision (`scene_collision_loss`) is the overlap of a decoded prior sample's boxes; it
+  needs the outputs of `ILVM.__call__(..., prior_sample=True)` and is off at weight 0.
 
   Args:
     outputs: the dict returned by `ILVM.apply` ('det_logits', 'det_box_params', 'traj',
@@ -294,12 +341,17 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
       'post_sigma'; shapes in `detection_loss` / `forecast_loss`).
     cls_target, box_target, positive, ignore: detection targets on the feature grid
       (`model.detection.detection_targets`; ignore may be None).
-    beta, alpha, lam, huber_delta, neg_ratio, min_negatives, velocity_weight, prior_kl_weight:
-      weights (see above); the velocity term is used when `outputs` has 'velocity_mps'.
+    beta, alpha, lam, huber_delta, neg_ratio, min_negatives, velocity_weight, prior_kl_weight,
+      collision_weight: weights (see above); the velocity term is used when `outputs` has
+      'velocity_mps'.
   Returns:
     (loss, terms): terms holds 'loss', 'det', 'det_cls', 'det_reg', 'forecast', 'huber',
-    'kl', 'beta', ('velocity') and the counts 'num_positives', 'num_negatives', 'num_actors'.
+    'kl', 'beta', ('velocity'), ('collision' with collision_weight > 0) and the counts
+    'num_positives', 'num_negatives', 'num_actors'.
   """
+  if collision_weight > 0 and "prior_traj_ego" not in outputs:
+    raise ValueError("config key 'train.collision_weight' > 0 needs the model's prior sample "
+                     "(ILVM.__call__ with prior_sample=True)")
   det, det_terms = detection_loss(outputs["det_logits"], outputs["det_box_params"], cls_target,
                                   box_target, positive, ignore, alpha=alpha,
                                   neg_ratio=neg_ratio, min_negatives=min_negatives,
@@ -310,9 +362,13 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
                                outputs["prior_sigma"], outputs["post_mu"], outputs["post_sigma"],
                                beta=beta, huber_delta=huber_delta,
                                prior_kl_weight=prior_kl_weight)
-  loss = det + lam * fc
   terms = {"det": det, "forecast": fc, "beta": jnp.asarray(beta, jnp.float32),
            **det_terms, **fc_terms}
+  if collision_weight > 0:
+    col = scene_collision_loss(outputs["prior_traj_ego"], *outputs["collision_boxes"])
+    fc = fc + collision_weight * col
+    terms["collision"] = col
+  loss = det + lam * fc
   if "velocity_mps" in outputs:
     vel = velocity_loss(outputs["velocity_mps"], outputs["velocity_target_mps"],
                         outputs["velocity_valid"])
@@ -331,7 +387,8 @@ LOSS_ARGS = {"alpha": ("alpha", float), "lam": ("lam", float),
              "det_cls_loss": ("det_cls_loss", str),
              "det_reg_min_heat": ("det_reg_min_heat", float),
              "det_iou_weight": ("det_iou_weight", float),
-             "prior_kl_weight": ("kl_prior_weight", float)}
+             "prior_kl_weight": ("kl_prior_weight", float),
+             "collision_weight": ("collision_weight", float)}
 TRAIN_KEYS = tuple(key for key, _ in LOSS_ARGS.values())
 
 

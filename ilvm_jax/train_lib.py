@@ -137,7 +137,9 @@ def compute_loss(params, batch, key, *, model, config, beta, noise: bool = True)
   graph = ilvm.labelled_graph(batch.actors, int(config.data.min_points))
   if noise:   # the identity when every noise key is 0
     graph = augment.training_graph(augment.noise_key(key), graph, config.model, config.data)
-  outputs = model.apply({"params": params}, batch, graph, rngs={"latent": key})
+  outputs = model.apply({"params": params}, batch, graph,
+                        prior_sample=float(config.train.collision_weight) > 0,
+                        rngs={"latent": key})
   grid = detection_grid(config)
   cls_t, box_t, pos, ignore = detection_targets(
       batch.actors, grid, int(config.data.min_points),
@@ -362,6 +364,9 @@ def validate_train_config(config) -> None:
       raise ValueError(f"config key 'train.{key}' must be an int >= 0, got {v!r}")
   if not 0.0 <= float(t.ema_decay) < 1.0:
     raise ValueError(f"config key 'train.ema_decay' must be in [0, 1) (0: off), got {t.ema_decay!r}")
+  if not float(t.collision_weight) >= 0:
+    raise ValueError("config key 'train.collision_weight' must be >= 0 (0: off), got "
+                     f"{t.collision_weight!r}")
   if not float(t.perception_lr_scale) > 0:
     raise ValueError("config key 'train.perception_lr_scale' must be positive, got "
                      f"{t.perception_lr_scale!r}")

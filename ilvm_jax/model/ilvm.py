@@ -33,7 +33,7 @@ from ilvm_jax.model import backbone as backbone_lib
 from ilvm_jax.model.ahead import AheadFeatures, ahead_context
 from ilvm_jax.model.detection import DetectionHead
 from ilvm_jax.model.latent import (VELOCITY_BASE_SCALE_MPS, Decoder, Encoder, Prior,
-                                   ego_to_actor, sample_diag_gaussian)
+                                   actor_to_ego, ego_to_actor, sample_diag_gaussian)
 from ilvm_jax.model.motion import FINE_ROI, MotionFeatures, fine_sweeps
 from ilvm_jax.model.specs import BackboneSpec, LatentSpec
 from ilvm_jax.model.roi import ActorCNN, LocalFeatures, rotated_roi_align
@@ -240,7 +240,7 @@ class ILVM(nn.Module):
     mu, _ = self.prior(x, xy_m, yaw_rad, valid)
     return self.decode(x, mu, xy_m, yaw_rad, valid)
 
-  def __call__(self, scene, graph: ForecastGraph | None = None):
+  def __call__(self, scene, graph: ForecastGraph | None = None, prior_sample: bool = False):
     """Training forward pass on a batched, padded `ilvm_jax.types.Scene`.
 
     Args:
@@ -248,6 +248,8 @@ class ILVM(nn.Module):
         clean labelled graph of the visible actors (`labelled_graph`), which is what
         inference, able to detect only what the sensor saw, forecasts. The train step passes
         a perturbed one (`augment.training_graph`).
+      prior_sample: also decode one reparameterised prior sample, as inference draws them,
+        for the scene-collision loss (`losses.scene_collision_loss`, train.collision_weight).
     Needs the 'latent' rng stream (`rngs={'latent': key}`) for the posterior sample.
 
     Returns:
@@ -258,7 +260,10 @@ class ILVM(nn.Module):
       prior_mu, prior_sigma, post_mu, post_sigma (B, N, latent_dim);
       actor_valid (B, N) bool (graph.loss_valid); with local features
       (model.local_roi_size > 0) also velocity_mps, velocity_target_mps (B, N, 2) in each
-      actor's frame, and velocity_valid (B, N) bool (`past_velocity`).
+      actor's frame, and velocity_valid (B, N) bool (`past_velocity`); with prior_sample
+      also prior_traj_ego (B, N, T, 2) the prior sample's waypoints in the ego frame and
+      collision_boxes, the rest of `scene_collision_loss`'s arguments (graph boxes at t,
+      labelled sizes, loss_valid, labelled future centres, headings and target_valid).
     """
     a = scene.actors
     if graph is None:
@@ -291,6 +296,13 @@ class ILVM(nn.Module):
     if vel is not None:
       out.update(velocity_mps=vel, velocity_target_mps=v_target,
                  velocity_valid=v_valid & valid)
+    if prior_sample:
+      z_prior = sample_diag_gaussian(self.make_rng("latent"), prior_mu, prior_sigma)
+      out["prior_traj_ego"] = actor_to_ego(self.decode(x, z_prior, xy, yaw, graph_valid), xy,
+                                           yaw)
+      out["collision_boxes"] = (xy, yaw, jnp.asarray(a.length_m, jnp.float32),
+                                jnp.asarray(a.width_m, jnp.float32), valid, fut,
+                                jnp.asarray(a.future_yaw_rad, jnp.float32), target_valid)
     return out
 
 
