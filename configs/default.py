@@ -171,7 +171,8 @@ def get_config() -> ml_collections.ConfigDict:
                                # constant weight, the posterior's at beta; < 0: plain KL
                                # (0.5, two seeds: test better, val worse; docs/results.md)
   t.collision_weight = 0.0     # > 0: + this x the overlap (m) of a decoded prior sample's
-                               # boxes, in the forecasting loss (losses.scene_collision_loss)
+                               # boxes, in the forecasting loss (losses.scene_collision_loss);
+                               # trains the prior only (docs/results.md, one seed)
   t.huber_delta = 1.0
   t.log_every = 50
   t.checkpoint_every = 500

@@ -94,7 +94,7 @@ def test_config_key_is_validated_and_needs_the_prior_sample():
                      collision_weight=1.0)
 
 
-def test_model_decodes_a_prior_sample_and_the_loss_trains_prior_and_decoder():
+def test_model_decodes_a_prior_sample_and_the_loss_trains_the_prior_not_the_decoder():
   from tests.test_ilvm import CFG, MODEL, SCENE, VARS
   from ilvm_jax.model import ilvm
   cfg = CFG.copy_and_resolve_references()
@@ -122,8 +122,9 @@ def test_model_decodes_a_prior_sample_and_the_loss_trains_prior_and_decoder():
                                        config=train_lib.step_config(cfg), beta=0.1,
                                        noise=False)
   assert float(terms["collision"]) > 0 and np.isfinite(float(loss))
-  for name in ("prior_net", "decoder"):   # the sample's overlap trains the prior and decoder
-    assert sum(float(jnp.sum(g ** 2)) for g in jax.tree.leaves(grads[name])) > 0, name
+  norm = lambda name: sum(float(jnp.sum(g ** 2)) for g in jax.tree.leaves(grads[name]))
+  assert norm("prior_net") > 0          # the sample's overlap moves the prior ...
+  assert norm("decoder") == 0.0         # ... and never the decoder, frozen for this sample
 
 
 def _finite(tree):

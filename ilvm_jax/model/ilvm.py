@@ -249,7 +249,8 @@ class ILVM(nn.Module):
         inference, able to detect only what the sensor saw, forecasts. The train step passes
         a perturbed one (`augment.training_graph`).
       prior_sample: also decode one reparameterised prior sample, as inference draws them,
-        for the scene-collision loss (`losses.scene_collision_loss`, train.collision_weight).
+        for the scene-collision loss (`losses.scene_collision_loss`, train.collision_weight);
+        its gradient reaches the prior (and what the prior reads), not the decoder.
     Needs the 'latent' rng stream (`rngs={'latent': key}`) for the posterior sample.
 
     Returns:
@@ -297,9 +298,15 @@ class ILVM(nn.Module):
       out.update(velocity_mps=vel, velocity_target_mps=v_target,
                  velocity_valid=v_valid & valid)
     if prior_sample:
+      # The decoder is frozen for this sample (its variables and its feature input under
+      # stop_gradient): trained through it, the decoder learns to stop whatever a prior-region
+      # latent decodes to while the posterior's still reconstructs the truth
+      # (docs/results.md, "A scene-collision loss"). So the loss moves the prior only.
       z_prior = sample_diag_gaussian(self.make_rng("latent"), prior_mu, prior_sigma)
-      out["prior_traj_ego"] = actor_to_ego(self.decode(x, z_prior, xy, yaw, graph_valid), xy,
-                                           yaw)
+      frozen = jax.tree.map(jax.lax.stop_gradient, self.decoder.variables)
+      traj_p = self.decoder.clone(parent=None).apply(frozen, jax.lax.stop_gradient(x), z_prior,
+                                                     xy, yaw, graph_valid)
+      out["prior_traj_ego"] = actor_to_ego(traj_p, xy, yaw)
       out["collision_boxes"] = (xy, yaw, jnp.asarray(a.length_m, jnp.float32),
                                 jnp.asarray(a.width_m, jnp.float32), valid, fut,
                                 jnp.asarray(a.future_yaw_rad, jnp.float32), target_valid)
