@@ -90,13 +90,8 @@ def test_model_reads_the_light_ahead_and_needs_a_velocity():
   """model.ahead_context: the pooled features change when the light ahead of an actor
   changes (backbone features held fixed), and the option without a velocity estimate is
   a named config error."""
-  from tests.test_ilvm import _config, make_scene
-  c = _config()
-  c.model.ahead_context = True
-  model = ilvm.build_model(c)
-  scene = make_scene(0, cfg=c)
-  variables = jax.jit(model.init)({"params": jax.random.PRNGKey(0),
-                                   "latent": jax.random.PRNGKey(1)}, scene)
+  from tests.test_ilvm import init_with
+  c, model, scene, variables = init_with(ahead_context=True)
   assert "ahead_features" in variables["params"]
   feats, _ = model.apply(variables, jnp.asarray(scene.lidar), jnp.asarray(scene.map),
                          method=ilvm.ILVM.perceive)

@@ -66,6 +66,19 @@ def make_scene(seed, valid=VALID, cfg=CFG):
   return Scene(lidar=lidar, map=raster, actors=actors, ego=ego).validate()
 
 
+def init_with(**model_keys):
+  """The small test config with these `model` keys set, its model, a scene and its
+  initialised variables: (config, model, scene, variables)."""
+  c = _config()
+  for key, value in model_keys.items():
+    setattr(c.model, key, value)
+  model = ilvm.build_model(c)
+  scene = make_scene(0, cfg=c)
+  variables = jax.jit(model.init)({"params": jax.random.PRNGKey(0),
+                                   "latent": jax.random.PRNGKey(1)}, scene)
+  return c, model, scene, variables
+
+
 MODEL = ilvm.build_model(CFG)
 SCENE = make_scene(0)
 VARS = jax.jit(MODEL.init)({"params": jax.random.PRNGKey(0),
@@ -329,12 +342,7 @@ def test_motion_stream_reads_the_raw_lidar_at_the_box():
 def test_motion_stream_with_correlation_reads_the_older_sweeps():
   """model.motion_corr: the velocity depends on the sweeps inside the fine RoI; the forward
   pass trains (finite loss inputs), jit and no-jit agree, padded actors stay zero."""
-  c = _config()
-  c.model.motion_corr = True
-  model = ilvm.build_model(c)
-  scene = make_scene(0, cfg=c)
-  variables = jax.jit(model.init)({"params": jax.random.PRNGKey(0),
-                                   "latent": jax.random.PRNGKey(1)}, scene)
+  c, model, scene, variables = init_with(motion_corr=True)
   assert "correlation" in variables["params"]["motion_features"]
   lidar, map_ = jnp.asarray(scene.lidar), jnp.asarray(scene.map)
   feats, _ = model.apply(variables, lidar, map_, method=ilvm.ILVM.perceive)
