@@ -95,7 +95,7 @@ def test_config_key_is_validated_and_needs_the_prior_sample():
 
 
 def test_model_decodes_a_prior_sample_and_the_loss_trains_the_prior_not_the_decoder():
-  from tests.test_ilvm import CFG, MODEL, SCENE, VARS
+  from tests.test_ilvm import CFG, MODEL, SCENE, VARS, _finite
   from ilvm_jax.model import ilvm
   cfg = CFG.copy_and_resolve_references()
   cfg.train.collision_weight = 1.0
@@ -125,7 +125,3 @@ def test_model_decodes_a_prior_sample_and_the_loss_trains_the_prior_not_the_deco
   norm = lambda name: sum(float(jnp.sum(g ** 2)) for g in jax.tree.leaves(grads[name]))
   assert norm("prior_net") > 0          # the sample's overlap moves the prior ...
   assert norm("decoder") == 0.0         # ... and never the decoder, frozen for this sample
-
-
-def _finite(tree):
-  return all(np.all(np.isfinite(np.asarray(l))) for l in jax.tree.leaves(tree))

@@ -298,10 +298,8 @@ class ILVM(nn.Module):
       out.update(velocity_mps=vel, velocity_target_mps=v_target,
                  velocity_valid=v_valid & valid)
     if prior_sample:
-      # The decoder is frozen for this sample (its variables and its feature input under
-      # stop_gradient): trained through it, the decoder learns to stop whatever a prior-region
-      # latent decodes to while the posterior's still reconstructs the truth
-      # (docs/results.md, "A scene-collision loss"). So the loss moves the prior only.
+      # The decoder is frozen for this sample (variables and feature input under
+      # stop_gradient), so only the reconstruction shapes it and the loss moves the prior.
       z_prior = sample_diag_gaussian(self.make_rng("latent"), prior_mu, prior_sigma)
       frozen = jax.tree.map(jax.lax.stop_gradient, self.decoder.variables)
       traj_p = self.decoder.clone(parent=None).apply(frozen, jax.lax.stop_gradient(x), z_prior,
