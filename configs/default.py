@@ -128,6 +128,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.nms_iou = 0.5              # paper: 0.1, too strict here: it drops well-placed boxes
                                # (docs/results.md, "NMS at IoU 0.5")
   m.det_vote_iou = 0.5         # box voting over candidates with IoU > this (0: off; detection.py)
+  m.det_flip_tta = False       # inference: detect on the scene and its mirror image, mean outputs
   m.max_detections = 64
   m.sample_chunk = 0           # S decoded in chunks of this many samples; 0: auto (ilvm.auto_chunk)
   # Forecasting heads on cached actor features (ilvm_jax/heads: ablations M1-M5, baselines).

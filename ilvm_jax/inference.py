@@ -55,11 +55,16 @@ def perceive(model: ILVM, params, lidar, map, score_threshold=0.0):  # noqa: A00
   Returns:
     det: dict of xy_m (B, D, 2), yaw_rad (B, D), length_m, width_m, score (B, D), valid
       (B, D) bool, D = model.max_detections, sorted by decreasing score (NMS at
-      model.nms_iou);
+      model.nms_iou; with model.det_flip_tta the head's outputs are the mean of the scene's
+      and its mirror image's, `detection.merge_mirrored`);
     feats: what `pool_actor_features` reads (`model.ilvm.PerceptionFeatures`).
   """
   m = model.model_config
   feats, logits, box = model.apply(params, lidar, map, method=_backbone_and_head)
+  if bool(m.det_flip_tta):
+    _, logits_f, box_f = model.apply(params, *det_lib.mirror_inputs(lidar, map),
+                                     method=_backbone_and_head)
+    logits, box = det_lib.merge_mirrored(logits, box, logits_f, box_f)
   det = det_lib.detect(logits, box, model.detection_grid(), max_detections=int(m.max_detections),
                        nms_iou=float(m.nms_iou), score_threshold=score_threshold,
                        vote_iou=float(m.det_vote_iou))

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ilvm_jax.data.hdmap import CH
 from ilvm_jax.geometry import BevGrid, box_iou_matrix, pack_boxes, unpack_boxes
 from ilvm_jax.model.backbone import conv, num_groups
 
@@ -211,6 +212,41 @@ def detection_targets(actors, feature_grid: BevGrid, min_points: int = 1,
   b = xy.shape[0]
   return (heat.reshape(b, fx, fy), box.reshape(b, fx, fy, 6), positive.reshape(b, fx, fy),
           ignore.reshape(b, fx, fy))
+
+
+# ------------------------------------------------------------------ mirror test-time aug
+
+
+def mirror_inputs(lidar, map):  # noqa: A002
+  """The scene mirrored across the ego's x axis (y -> -y): (B, nx, ny, C) rasters flipped
+  along ny, with the map's left- and right-turn lane channels swapped (a left-turn lane's
+  mirror image turns right). The LiDAR channels (sweep x height occupancy) carry no
+  direction."""
+  m = map[:, :, ::-1]
+  order = np.arange(m.shape[-1])
+  order[[CH["lane_left"], CH["lane_right"]]] = order[[CH["lane_right"], CH["lane_left"]]]
+  return lidar[:, :, ::-1], m[..., order]
+
+
+def merge_mirrored(logits, box_params, logits_m, box_params_m):
+  """Mean of the head's outputs on a scene and on its mirror image (`mirror_inputs`), the
+  mirrored ones mapped back: flipped along fy, the y offset and sin(yaw) negated. The grid
+  is symmetric about y = 0 (the ego at its centre), so cell j's mirror is cell fy - 1 - j.
+
+  Args:
+    logits, logits_m: (B, fx, fy); box_params, box_params_m: (B, fx, fy, 6).
+  Returns:
+    (logits (B, fx, fy), box_params (B, fx, fy, 6)): the mean logit and parameter vector
+    (the mean (cos, sin) decodes to the circular mean heading, the mirrored one taken in
+    the scene's own half-plane).
+  """
+  sign = jnp.asarray([1.0, -1.0, 1.0, 1.0, 1.0, -1.0], box_params.dtype)
+  back = box_params_m[:, :, ::-1] * sign
+  # Front and back from the scene itself: a reversed mirrored heading is turned round
+  # first, or the two would cancel (a parked car's direction comes from traffic's handedness).
+  agree = jnp.sum(box_params[..., 4:6] * back[..., 4:6], -1, keepdims=True) >= 0
+  back = jnp.concatenate([back[..., :4], jnp.where(agree, back[..., 4:6], -back[..., 4:6])], -1)
+  return 0.5 * (logits + logits_m[:, :, ::-1]), 0.5 * (box_params + back)
 
 
 # ---------------------------------------------------------------------------------- NMS
