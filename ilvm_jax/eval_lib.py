@@ -138,6 +138,9 @@ def validate_eval_config(config) -> None:
     raise ValueError(f"config key 'eval.split' {e.split!r}, want train | val | test | all")
   if int(config.model.sample_chunk) < 0:
     raise ValueError("config key 'model.sample_chunk' must be >= 1, or 0 for auto")
+  tau = config.model.sample_temperature
+  if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not 0 < tau < float("inf"):
+    raise ValueError(f"config key 'model.sample_temperature' must be a number > 0, got {tau!r}")
 
 
 def format_table(result: dict) -> str:

@@ -189,3 +189,22 @@ def test_sparse_model_samples():
   np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
   assert np.isfinite(a).all() and np.all(a[:, ~VALID] == 0)
   assert np.abs(a - _sample(6, 6))[:, VALID].max() > 1e-4    # another graph than dense
+
+
+def test_sample_temperature_scales_the_prior_noise():
+  """`model.sample_temperature` tau: Z = mu + tau sigma eps. Near 0 every sample decodes the
+  prior mean (`ILVM.forecast`'s deterministic path); the samples' spread grows with tau."""
+  def model_at(tau):
+    cfg = test_config.get_config()
+    cfg.model.sample_temperature = tau
+    return ilvm.build_model(cfg)
+
+  cold = _sample(4, model=model_at(1e-9))
+  x, xy, yaw, v = SCENE
+  mu, _ = MODEL.apply(VARS, x, xy, yaw, v, method=ilvm.ILVM.prior)
+  mean = np.asarray(MODEL.apply(VARS, x, mu, xy, yaw, v, method=ilvm.ILVM.decode))
+  np.testing.assert_allclose(cold[:, VALID], np.broadcast_to(mean[VALID], cold[:, VALID].shape),
+                             atol=1e-4)
+  spread = lambda a: float(np.std(a[:, VALID], axis=0).mean())
+  np.testing.assert_array_equal(_sample(4, model=model_at(1.0)), _sample(4))
+  assert spread(cold) < 1e-4 < spread(_sample(4)) < spread(_sample(4, model=model_at(2.0)))

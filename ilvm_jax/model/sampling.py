@@ -2,7 +2,8 @@
 outputs allow.
 
 `sample_scenes` starts from actor features (perception runs once, however large S is):
-the prior runs once, sample s draws Z^s = mu + sigma * eps_s with `sample_keys(rng, S)[s]`
+the prior runs once, sample s draws Z^s = mu + tau sigma eps_s with `sample_keys(rng, S)[s]`
+(tau the config key `model.sample_temperature`, 1 the prior itself)
 and the deterministic decoder maps it to trajectories, `vmap`ped over the samples of a
 chunk and `lax.map`ped over ceil(S / chunk) sequential chunks, so peak memory follows the
 chunk, not S. What keeps the work down:
@@ -159,6 +160,7 @@ def _sample(model, params, x, xy_m, yaw_rad, valid, perm, rng, num_samples: int,
   xk, xyk = _take(x, slots, -2), _take(xy_m, slots, -2)
   yawk, vk = _take(yaw_rad, slots, -1), _take(valid, slots, -1)
   mu, sigma = model.apply(params, xk, xyk, yawk, vk, method=ILVM.prior)
+  sigma = sigma * float(model.model_config.sample_temperature)
   noise_shape = valid.shape + mu.shape[-1:]          # the caller's slots: bucket-invariant
 
   def decode_one(key):
