@@ -117,6 +117,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.graph_drop_prob = 0.2      # training-time actor-set noise (augment.perturb_actor_set)
   m.graph_distractor_prob = 1.0
   m.graph_distractor_offset_m = 3.0
+  m.scene_mirror_prob = 0.0    # training: each scene mirrored across ego x (augment.mirror_batch)
   m.actor_cnn_filters = (32, 64, 64, 128)
   m.actor_feature_dim = 128    # paper: 512
   m.sim_hidden = 64

@@ -15,6 +15,10 @@ pools at, and the actor set it forecasts, are the labelled ones perturbed like d
 
 The noise has its own key (`noise_key`), folded from the step key, so switching it on or off
 leaves the posterior sample of the model's 'latent' stream unchanged.
+
+`mirror_batch` mirrors whole scenes (model.scene_mirror_prob): the rasters, every actor's
+and the ego's poses, past and future, across the ego's x axis, so the detector and the
+forecaster also see the mirror images of the training networks (left-hand traffic).
 """
 from __future__ import annotations
 
@@ -24,20 +28,47 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ilvm_jax.types import ForecastGraph
+from ilvm_jax.model.detection import mirror_inputs
+from ilvm_jax.types import ForecastGraph, Scene
 
 # config.model keys: probabilities in [0, 1] and scales >= 0 (`validate_config`).
-PROBABILITY_KEYS = ("graph_drop_prob", "graph_distractor_prob")
+PROBABILITY_KEYS = ("graph_drop_prob", "graph_distractor_prob", "scene_mirror_prob")
 SCALE_KEYS = ("pose_noise_xy_m", "pose_noise_yaw_deg", "graph_distractor_offset_m")
 KEYS = PROBABILITY_KEYS + SCALE_KEYS
 
 # fold_in constant of the noise key (any fixed value other than flax's own stream folds).
 _NOISE_STREAM = 0x6E6F6973
+_MIRROR_STREAM = 0x6D697272
 
 
 def noise_key(step_key: jax.Array) -> jax.Array:
   """The key of the training-time noise, independent of the model's rng streams."""
   return jax.random.fold_in(step_key, _NOISE_STREAM)
+
+
+def mirror_scene(scene: Scene) -> Scene:
+  """The batched scene (B, ...) mirrored across the ego's x axis: y -> -y, yaw -> -yaw for
+  every actor and the ego (at t, past and future), rasters by `detection.mirror_inputs`."""
+  flip_xy = lambda a: a * jnp.asarray([1.0, -1.0], a.dtype)
+  lidar, map_ = mirror_inputs(scene.lidar, scene.map)
+  a, e = scene.actors, scene.ego
+  actors = a.replace(xy_m=flip_xy(a.xy_m), yaw_rad=-a.yaw_rad, past_xy_m=flip_xy(a.past_xy_m),
+                     past_yaw_rad=-a.past_yaw_rad, future_xy_m=flip_xy(a.future_xy_m),
+                     future_yaw_rad=-a.future_yaw_rad)
+  ego = e.replace(past_xy_m=flip_xy(e.past_xy_m), past_yaw_rad=-e.past_yaw_rad,
+                  future_xy_m=flip_xy(e.future_xy_m), future_yaw_rad=-e.future_yaw_rad)
+  return Scene(lidar=lidar, map=map_, actors=actors, ego=ego)
+
+
+def mirror_batch(step_key, scene: Scene, prob: float) -> Scene:
+  """Each scene of the batch mirrored (`mirror_scene`) with probability `prob`, drawn from
+  its own fold of the step key; the identity (no work) at prob 0."""
+  if prob <= 0:
+    return scene
+  b = scene.lidar.shape[0]
+  flip = jax.random.bernoulli(jax.random.fold_in(step_key, _MIRROR_STREAM), prob, (b,))
+  pick = lambda m, o: jnp.where(flip.reshape((b,) + (1,) * (o.ndim - 1)), m, o)
+  return jax.tree_util.tree_map(pick, mirror_scene(scene), scene)
 
 
 def perturb_poses(key, xy_m, yaw_rad, valid, *, xy_std_m: float, yaw_std_deg: float):

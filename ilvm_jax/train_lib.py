@@ -134,6 +134,8 @@ def compute_loss(params, batch, key, *, model, config, beta, noise: bool = True)
   noise: perturb the forecasting graph (`augment.training_graph` with `augment.noise_key`);
   False for validation, which scores the clean labelled graph.
   """
+  if noise:   # the identity at probability 0
+    batch = augment.mirror_batch(key, batch, float(config.model.scene_mirror_prob))
   graph = ilvm.labelled_graph(batch.actors, int(config.data.min_points))
   if noise:   # the identity when every noise key is 0
     graph = augment.training_graph(augment.noise_key(key), graph, config.model, config.data)

@@ -10,7 +10,7 @@ import pytest
 from test_ilvm import CFG, MODEL, SCENE, VALID, VARS, _config
 
 from ilvm_jax import augment, train_lib
-from ilvm_jax.model import ilvm
+from ilvm_jax.model import detection, ilvm
 
 CLEAN = ilvm.labelled_graph(SCENE.actors, int(CFG.data.min_points))
 
@@ -131,6 +131,7 @@ def test_validation_scores_the_clean_graph():
 
 
 @pytest.mark.parametrize("key,value", [("graph_drop_prob", 1.5), ("graph_distractor_prob", True),
+                                       ("scene_mirror_prob", -0.1),
                                        ("pose_noise_xy_m", -1.0),
                                        ("graph_distractor_offset_m", -2.0),
                                        ("pose_noise_yaw_deg", float("inf"))])
@@ -140,3 +141,67 @@ def test_bad_training_noise_config_names_the_key(key, value):
   m[key] = value
   with pytest.raises(ValueError, match=f"config key 'model.{key}'"):
     augment.validate_config(m)
+
+
+def _leaves(scene):
+  return [np.asarray(a) for a in jax.tree_util.tree_leaves(scene)]
+
+
+def test_mirror_scene_is_an_involution_and_mirrors_the_detection_targets():
+  """Mirroring twice is the identity; the mirrored scene's detection targets are the
+  original's mirrored (cells reversed along y, the y offset and sin(yaw) negated), so the
+  rasters and the poses are mirrored about the same axis."""
+  m = augment.mirror_scene(SCENE)
+  for a, b in zip(_leaves(augment.mirror_scene(m)), _leaves(SCENE)):
+    np.testing.assert_array_equal(a, b)
+  np.testing.assert_array_equal(np.asarray(m.actors.xy_m[..., 1]),
+                                -np.asarray(SCENE.actors.xy_m[..., 1]))
+  grid = train_lib.detection_grid(CFG)
+  heat, box, pos, ign = detection.detection_targets(SCENE.actors, grid)
+  heat_m, box_m, pos_m, ign_m = detection.detection_targets(m.actors, grid)
+  np.testing.assert_array_equal(np.asarray(pos_m)[:, :, ::-1], np.asarray(pos))
+  np.testing.assert_array_equal(np.asarray(ign_m)[:, :, ::-1], np.asarray(ign))
+  np.testing.assert_allclose(np.asarray(heat_m)[:, :, ::-1], np.asarray(heat), atol=1e-6)
+  sign = np.array([1, -1, 1, 1, 1, -1], np.float32)
+  np.testing.assert_allclose(np.asarray(box_m)[:, :, ::-1] * sign, np.asarray(box), atol=1e-5)
+  assert np.asarray(pos).any()
+
+
+def test_mirror_batch_flips_whole_scenes_by_its_key():
+  """prob 0: the scene itself; prob 1: every scene mirrored; in between each scene of the
+  batch either as it is or mirrored, the same for the same key."""
+  key = jax.random.PRNGKey(3)
+  full = augment.mirror_scene(SCENE)
+  for a, b in zip(_leaves(augment.mirror_batch(key, SCENE, 0.0)), _leaves(SCENE)):
+    np.testing.assert_array_equal(a, b)
+  for a, b in zip(_leaves(augment.mirror_batch(key, SCENE, 1.0)), _leaves(full)):
+    np.testing.assert_array_equal(a, b)
+  seen = set()
+  for k in range(8):
+    half = augment.mirror_batch(jax.random.PRNGKey(k), SCENE, 0.5)
+    flips = []
+    for i in range(SCENE.lidar.shape[0]):
+      same = all(np.array_equal(a[i], b[i]) for a, b in zip(_leaves(half), _leaves(SCENE)))
+      mirrored = all(np.array_equal(a[i], b[i]) for a, b in zip(_leaves(half), _leaves(full)))
+      assert same != mirrored
+      flips.append(mirrored)
+    seen.add(tuple(flips))
+  assert len(seen) > 1
+  again = augment.mirror_batch(jax.random.PRNGKey(0), SCENE, 0.5)
+  for a, b in zip(_leaves(again), _leaves(augment.mirror_batch(jax.random.PRNGKey(0), SCENE, 0.5))):
+    np.testing.assert_array_equal(a, b)
+
+
+def test_the_train_step_mirrors_only_with_noise():
+  """compute_loss with scene_mirror_prob 1 is the loss of the mirrored scene, and validation
+  (noise=False) the clean one."""
+  c = _noisy_config(scene_mirror_prob=1.0)
+  key = jax.random.PRNGKey(5)
+  terms = lambda cfg, scene, noise: train_lib.compute_loss(
+      VARS["params"], scene, key, model=MODEL, config=cfg, beta=1.0, noise=noise)[1]
+  on, want = terms(c, SCENE, True), terms(CFG, augment.mirror_scene(SCENE), True)
+  off, clean = terms(c, SCENE, False), terms(CFG, SCENE, False)
+  for k in want:
+    np.testing.assert_allclose(np.asarray(on[k]), np.asarray(want[k]), rtol=1e-5, err_msg=k)
+    np.testing.assert_allclose(np.asarray(off[k]), np.asarray(clean[k]), rtol=1e-6, err_msg=k)
+  assert not np.isclose(float(on["det"]), float(clean["det"]))
