@@ -5,8 +5,8 @@ import numpy as np
 
 from ilvm_jax import inference
 from ilvm_jax.data.hdmap import CH
-from ilvm_jax.model import detection as det
-from tests.test_ilvm import init_with
+from ilvm_jax.model import detection as det, ilvm
+from tests.test_ilvm import _config, init_with
 
 
 def _mirror_det(d):
@@ -32,8 +32,7 @@ def test_mirror_inputs_is_an_involution_and_swaps_turn_lanes():
 def test_merge_mirrored_keeps_outputs_that_agree_with_their_mirror_image():
   """Head outputs encoding boxes, and the outputs encoding the mirrored boxes on the
   mirrored grid, merge to the first: the sign flips and the cell reversal are right."""
-  c, model, _, _ = init_with()
-  grid = model.detection_grid()
+  grid = ilvm.build_model(_config()).detection_grid()
   fx, fy = grid.shape
   rng = np.random.default_rng(1)
   centres = np.asarray(grid.cell_centres())
