@@ -6,12 +6,13 @@ import math
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
 from configs import test as test_config
-from ilvm_jax import geometry
+from ilvm_jax import eval_lib, geometry
 from ilvm_jax.model import graph, ilvm, sampling, sim
 
 CFG = test_config.get_config()
@@ -208,3 +209,14 @@ def test_sample_temperature_scales_the_prior_noise():
   spread = lambda a: float(np.std(a[:, VALID], axis=0).mean())
   np.testing.assert_array_equal(_sample(4, model=model_at(1.0)), _sample(4))
   assert spread(cold) < 1e-4 < spread(_sample(4)) < spread(_sample(4, model=model_at(2.0)))
+
+
+@pytest.mark.parametrize("tau", [0.0, -1.0, float("inf"), True])
+def test_bad_sample_temperature_names_the_key(tau):
+  cfg = test_config.get_config().to_dict()   # rebuilt untyped: a ConfigDict refuses a bool
+  cfg["model"]["sample_temperature"] = 1.5
+  as_config = lambda d: ml_collections.ConfigDict(d, type_safe=False)
+  eval_lib.validate_eval_config(as_config(cfg))
+  cfg["model"]["sample_temperature"] = tau
+  with pytest.raises(ValueError, match="config key 'model.sample_temperature'"):
+    eval_lib.validate_eval_config(as_config(cfg))
