@@ -19,6 +19,10 @@ so the head must tell front from back. Decoding clips the log sizes to [-6, 6] (
 403 m) so that an untrained head cannot overflow `exp`; encode/decode invert each other
 for every size inside that range.
 
+`mirror_inputs` / `merge_mirrored`: the scene's mirror image across the ego's x axis, and the
+head's outputs on it mapped back and averaged with the scene's (`model.det_flip_tta`, off;
+the training augmentation `augment.mirror_batch` mirrors with the same function).
+
 NMS and voting work on packed (..., 5) boxes in `geometry.BOX_COLUMNS` order
 [x_m, y_m, yaw_rad, length_m, width_m], their IoU is `geometry.box_iou_matrix`.
 """
@@ -214,7 +218,7 @@ def detection_targets(actors, feature_grid: BevGrid, min_points: int = 1,
           ignore.reshape(b, fx, fy))
 
 
-# ------------------------------------------------------------------ mirror test-time aug
+# ---------------------------------------------------------------------- mirror images
 
 
 def mirror_inputs(lidar, map):  # noqa: A002
