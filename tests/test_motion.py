@@ -49,3 +49,27 @@ def test_velocity_volume_marks_shifts_outside_the_roi():
   assert np.all(vol >= -1.0) and np.all(vol <= 1.0 + 1e-5)
   empty = np.asarray(motion.velocity_volume(jnp.zeros((1, ROWS, COLS, K)), 0.1))
   assert np.all(np.isfinite(empty))                           # no returns: no NaN
+
+
+def test_velocity_volume_matches_a_direct_ncc():
+  """Random returns: at every (sweep, velocity) whose window start is a whole cell the volume
+  equals the NCC written out as a loop over windows in numpy (the reference of the batched
+  diagonal sum)."""
+  fine = np.random.default_rng(3).random((2, ROWS, COLS, K)).astype(np.float32)
+  vol = np.asarray(motion.velocity_volume(jnp.asarray(fine), 0.1))
+  behind, cell = motion.FINE_ROI["behind_m"], motion.FINE_CELL_M
+  lo = int(round((behind - motion.TEMPLATE_HALF_M) / cell))
+  hi = int(round((behind + motion.TEMPLATE_HALF_M) / cell))
+  checked = 0
+  for k in range(K - 1):
+    for v, speed in enumerate(motion.VGRID_MPS):
+      j = lo - speed * (K - 1 - k) * 0.1 / cell
+      if abs(j - round(j)) > 1e-4 or not 0 <= round(j) <= ROWS - (hi - lo):
+        continue
+      j = int(round(j))
+      for m in range(2):
+        tpl, win = fine[m, lo:hi, :, K - 1], fine[m, j:j + hi - lo, :, k]
+        ncc = (tpl * win).sum() / (np.linalg.norm(tpl) * np.linalg.norm(win) + 1e-3)
+        np.testing.assert_allclose(vol[m, k, v], ncc, rtol=1e-4, atol=1e-5)
+      checked += 1
+  assert checked > 100

@@ -75,9 +75,14 @@ def velocity_volume(fine, sweep_dt_s: float):
   lt, shifts = hi - lo, l - (hi - lo) + 1        # template rows; window starts j = 0..l - lt
   tpl = f[:, lo:hi, :, k - 1]                    # (M, lt, W)
   old = f[:, :, :, :k - 1]                       # (M, L, W, K - 1)
-  num = 0.0
-  for r in range(lt):                            # correlation along the rows, unrolled
-    num = num + jnp.einsum("mw,mjwk->mjk", tpl[:, r], old[:, r:r + shifts])
+  # num[m, j, k] = sum_{r, w} tpl[m, r, w] old[m, j + r, w, k]: every (template row, RoI
+  # row) product in one batched matmul, then the sum along the diagonals j = i - r. (A loop
+  # over r of sliced einsums is the same sum, but XLA:CPU fused the RoI's gather into each
+  # of the lt slices and recomputed it lt times.)
+  prod = jnp.einsum("mrw,miwk->mirk", tpl, old)                   # (M, L, lt, K - 1)
+  rows = np.arange(shifts)[:, None] + np.arange(lt)[None]         # (J, lt): i = j + r
+  cols = np.broadcast_to(np.arange(lt)[None], (shifts, lt))
+  num = prod[:, rows, cols].sum(2)                                # (M, J, K - 1)
   cs = jnp.pad(jnp.cumsum(jnp.sum(old ** 2, 2), 1), ((0, 0), (1, 0), (0, 0)))
   energy = cs[:, lt:lt + shifts] - cs[:, :shifts]                 # (M, J, K - 1)
   tn = jnp.sqrt(jnp.sum(tpl ** 2, (1, 2)))[:, None, None]
