@@ -2,6 +2,7 @@
 frame, zeros outside the map and for padding, the custom VJP against autodiff."""
 import math
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 from configs import test as test_config
 from ilvm_jax.geometry import BevGrid
 from ilvm_jax.model import roi
+from ilvm_jax.model.backbone import num_groups
 from tests.helpers import init_module
 
 CFG = test_config.get_config()
@@ -93,7 +95,8 @@ def test_roi_gradients_custom_vjp_equal_autodiff_and_jit():
 
 def test_actor_cnn_shape():
   m = CFG.model
-  x = jnp.ones((2, 3, m.roi_size, m.roi_size, CFG.model.header_filters))
+  r = (m.roi_size + 1) // 2                                   # the taps of the RoI
+  x = jnp.ones((2, 3, r, r, CFG.model.header_filters))
   cnn = roi.ActorCNN(tuple(m.actor_cnn_filters), m.actor_feature_dim, m.groups)
   params = init_module(cnn, x)
   out = jax.jit(cnn.apply)(params, x)
@@ -111,3 +114,54 @@ def test_roi_non_square_grid():
   np.testing.assert_allclose(np.asarray(out[0, 0, ..., 0]), 6.0 + u[:, None] + 0 * v, atol=1e-4)
   np.testing.assert_allclose(np.asarray(out[0, 0, ..., 1]), -4.0 + v[None] + 0 * u[:, None],
                              atol=1e-4)
+
+
+@pytest.mark.parametrize("size", [8, 7, (6, 5)])
+def test_taps_only_samples_the_strided_conv_taps(size):
+  """taps_only returns exactly the rows and columns strided_conv_taps names of the full RoI
+  (odd ones of an even axis, even ones of an odd axis), forward and backward."""
+  feats = jax.random.normal(jax.random.PRNGKey(0), (1,) + FGRID.shape + (3,))
+  xy, yaw = jnp.array([[[3.0, -2.0], [-5.0, 4.0]]]), jnp.array([[0.4, -2.0]])
+  rows, cols = roi.roi_shape(size)
+  kw = dict(behind_m=6.0, ahead_m=10.0, side_m=5.0, size=size)
+  full = roi.rotated_roi_align(feats, FGRID, xy, yaw, **kw)
+  taps = roi.rotated_roi_align(feats, FGRID, xy, yaw, taps_only=True, **kw)
+  ref = full[:, :, roi.strided_conv_taps(rows)][:, :, :, roi.strided_conv_taps(cols)]
+  assert taps.shape == (1, 2, (rows + 1) // 2, (cols + 1) // 2, 3)
+  np.testing.assert_allclose(np.asarray(taps), np.asarray(ref), atol=1e-6)
+  w = jax.random.normal(jax.random.PRNGKey(1), taps.shape)
+  g = jax.grad(lambda f: jnp.sum(w * roi.rotated_roi_align(f, FGRID, xy, yaw, taps_only=True,
+                                                           **kw)))(feats)
+  g_ref = jax.grad(lambda f: jnp.sum(w * roi.rotated_roi_align(f, FGRID, xy, yaw, **kw)[
+      :, :, roi.strided_conv_taps(rows)][:, :, :, roi.strided_conv_taps(cols)]))(feats)
+  np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), atol=1e-5)
+
+
+class _StridedActorCNN(nn.Module):
+  """The ActorCNN as the paper describes it: every conv 3x3, stride 2, dilation 2 on the
+  full R x R RoI (the same parameter names)."""
+  filters: tuple
+  feature_dim: int
+  groups: int
+
+  @nn.compact
+  def __call__(self, x):
+    b, n = x.shape[:2]
+    x = x.reshape((b * n,) + x.shape[2:])
+    for k, f in enumerate(self.filters):
+      x = nn.Conv(f, (3, 3), strides=(2, 2), kernel_dilation=(2, 2), padding="SAME",
+                  use_bias=False, name=f"conv{k}")(x)
+      x = nn.relu(nn.GroupNorm(num_groups=num_groups(self.groups, f), name=f"gn{k}")(x))
+    return nn.Dense(self.feature_dim, name="out")(jnp.max(x, (1, 2))).reshape(b, n, -1)
+
+
+@pytest.mark.parametrize("r", [16, 8, 7])
+def test_actor_cnn_on_the_taps_is_the_strided_cnn_on_the_full_roi(r):
+  full = jax.random.normal(jax.random.PRNGKey(2), (2, 3, r, r, 5))
+  filters, dim, groups = (8, 8, 16, 16), 12, 4
+  ref = _StridedActorCNN(filters, dim, groups)
+  params = init_module(ref, full)
+  taps = full[:, :, roi.strided_conv_taps(r)][:, :, :, roi.strided_conv_taps(r)]
+  ours = roi.ActorCNN(filters, dim, groups).apply(params, taps)
+  np.testing.assert_allclose(np.asarray(ours), np.asarray(ref.apply(params, full)),
+                             rtol=1e-4, atol=1e-5)

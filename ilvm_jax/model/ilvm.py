@@ -188,7 +188,7 @@ class ILVM(nn.Module):
     roi = rotated_roi_align(scale_gradient(feats, float(m.roi_grad_scale)), grid, xy_m,
                             yaw_rad, valid=valid, behind_m=float(m.roi_behind_m),
                             ahead_m=float(m.roi_ahead_m), side_m=float(m.roi_side_m),
-                            size=int(m.roi_size))
+                            size=int(m.roi_size), taps_only=True)
     x = self.actor_cnn(roi)
     v = None
     if int(m.local_roi_size) > 0:

@@ -37,21 +37,33 @@ def roi_shape(size) -> tuple[int, int]:
   return int(size), int(size)
 
 
+def strided_conv_taps(n: int) -> slice:
+  """The points of an n-long axis that a 3-tap, stride-2, dilation-2 "SAME" convolution
+  reads: its output i reads 2i - p, 2i - p + 2 and 2i - p + 4, with the low padding p = 1
+  for even n and 2 for odd n, so every other point from the second (even n) or the first
+  (odd n). The ActorCNN's first conv is such a convolution (see `ActorCNN`)."""
+  return slice(1 - n % 2, None, 2)
+
+
 def roi_sample_points(xy_m, yaw_rad, *, behind_m: float, ahead_m: float, side_m: float,
-                      size):
+                      size, taps_only: bool = False):
   """Sampling points of the RoI grids, in the frame of the feature map.
 
   Args:
     xy_m: (..., 2) actor centres, yaw_rad: (...) headings (ego frame).
     size: R (an R x R grid) or (R_along, R_across).
+    taps_only: keep only the rows and columns `strided_conv_taps` names.
   Returns:
     (..., R_along, R_across, 2) points in metres; [r, c] is at
     `-behind + (r + 0.5) * (behind + ahead) / R_along` along the heading and
-    `-side + (c + 0.5) * 2 side / R_across` across it (towards the left).
+    `-side + (c + 0.5) * 2 side / R_across` across it (towards the left). With taps_only
+    (..., ceil(R_along / 2), ceil(R_across / 2), 2), those rows and columns of the grid.
   """
   rows, cols = roi_shape(size)
   u = -behind_m + (jnp.arange(rows, dtype=jnp.float32) + 0.5) * (behind_m + ahead_m) / rows
   v = -side_m + (jnp.arange(cols, dtype=jnp.float32) + 0.5) * (2 * side_m) / cols
+  if taps_only:
+    u, v = u[strided_conv_taps(rows)], v[strided_conv_taps(cols)]
   uu, vv = jnp.meshgrid(u, v, indexing="ij")                                   # (R, R)
   c = jnp.cos(yaw_rad)[..., None, None]
   s = jnp.sin(yaw_rad)[..., None, None]
@@ -124,7 +136,8 @@ def _gather_bwd(res, g):
 _gather_custom.defvjp(_gather_fwd, _gather_bwd)
 
 
-def _roi_align(gather, features, grid, xy_m, yaw_rad, valid, behind_m, ahead_m, side_m, size):
+def _roi_align(gather, features, grid, xy_m, yaw_rad, valid, behind_m, ahead_m, side_m, size,
+               taps_only=False):
   b, fx, fy, c = features.shape
   if (fx, fy) != grid.shape:
     raise ValueError(f"rotated_roi_align: features grid {(fx, fy)} differs from "
@@ -135,9 +148,9 @@ def _roi_align(gather, features, grid, xy_m, yaw_rad, valid, behind_m, ahead_m, 
     yaw_rad = jnp.where(valid, yaw_rad, 0.0)
   xy_m = jax.lax.stop_gradient(jnp.asarray(xy_m, jnp.float32))
   yaw_rad = jax.lax.stop_gradient(jnp.asarray(yaw_rad, jnp.float32))
-  rows, cols = roi_shape(size)
   pts = roi_sample_points(xy_m, yaw_rad, behind_m=behind_m, ahead_m=ahead_m, side_m=side_m,
-                          size=size)                                          # (B, N, R, R, 2)
+                          size=size, taps_only=taps_only)                     # (B, N, R, R, 2)
+  rows, cols = pts.shape[-3:-1]
   idx, w = _bilinear_corners(pts.reshape(b, n * rows * cols, 2), grid)
   if valid is not None:
     w = w * jnp.repeat(valid.astype(w.dtype), rows * cols, axis=1)[..., None]
@@ -147,7 +160,7 @@ def _roi_align(gather, features, grid, xy_m, yaw_rad, valid, behind_m, ahead_m, 
 
 def rotated_roi_align(features, feature_grid: BevGrid, xy_m, yaw_rad, *, valid=None,
                       behind_m: float = 10.0, ahead_m: float = 70.0, side_m: float = 40.0,
-                      size=40):
+                      size=40, taps_only: bool = False):
   """Bilinear rotated RoI Align in each actor's frame (custom VJP, see module docstring).
 
   Args:
@@ -156,13 +169,14 @@ def rotated_roi_align(features, feature_grid: BevGrid, xy_m, yaw_rad, *, valid=N
     valid: optional (B, N) bool; padded actors get all-zero features (and may hold NaN).
     behind_m, ahead_m, side_m, size (R, or a pair (R_along, R_across)): the region and
       resolution (config.model.roi_behind_m / roi_ahead_m / roi_side_m / roi_size).
+    taps_only: sample only the points `strided_conv_taps` names (the input of `ActorCNN`).
   Returns:
     (B, N, R_along, R_across, C): [b, n, r, c] is `features` at the r-th point along actor
     n's heading (from -behind to +ahead) and the c-th across (from -side, its right, to
-    +side).
+    +side). With taps_only (B, N, ceil(R_along / 2), ceil(R_across / 2), C): those points.
   """
   return _roi_align(_gather_custom, features, feature_grid, xy_m, yaw_rad, valid,
-                    behind_m, ahead_m, side_m, size)
+                    behind_m, ahead_m, side_m, size, taps_only)
 
 
 def rotated_roi_align_reference(features, feature_grid: BevGrid, xy_m, yaw_rad, *, valid=None,
@@ -178,11 +192,18 @@ class ActorCNN(nn.Module):
   spatial max-pool, then Dense to `feature_dim` (the paper's 512-d x_n; the final Dense is
   ours (*) so that the width is free of the last conv's filters).
 
+  The first conv reads only every other point of the R x R RoI (`strided_conv_taps`), so
+  the module takes the RoI sampled at those points only (`rotated_roi_align(...,
+  taps_only=True)`) and runs that conv as a 3x3, stride-1 "SAME" conv on them: the same
+  function with the same parameters, on a quarter of the samples (the other three quarters
+  were gathered, scattered back and transposed for nothing).
+
   Attributes:
     filters: conv widths (config.model.actor_cnn_filters). feature_dim:
       config.model.actor_feature_dim. groups: config.model.groups.
 
-  __call__(roi (B, N, R, R, C)) -> (B, N, feature_dim).
+  __call__(roi (B, N, R', R', C), the taps of an R x R RoI, R' = ceil(R / 2))
+    -> (B, N, feature_dim).
   """
   filters: Sequence[int]
   feature_dim: int
@@ -193,7 +214,8 @@ class ActorCNN(nn.Module):
     b, n, r1, r2, c = roi.shape
     x = roi.reshape(b * n, r1, r2, c)
     for k, f in enumerate(self.filters):
-      x = nn.Conv(f, (3, 3), strides=(2, 2), kernel_dilation=(2, 2), padding="SAME",
+      s = 1 if k == 0 else 2          # conv0's stride and dilation are in its input's taps
+      x = nn.Conv(f, (3, 3), strides=(s, s), kernel_dilation=(s, s), padding="SAME",
                   use_bias=False, name=f"conv{k}")(x)
       x = nn.relu(nn.GroupNorm(num_groups=num_groups(self.groups, f), name=f"gn{k}")(x))
     x = jnp.max(x, axis=(1, 2))
