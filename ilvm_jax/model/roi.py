@@ -149,7 +149,7 @@ def _roi_align(gather, features, grid, xy_m, yaw_rad, valid, behind_m, ahead_m, 
   xy_m = jax.lax.stop_gradient(jnp.asarray(xy_m, jnp.float32))
   yaw_rad = jax.lax.stop_gradient(jnp.asarray(yaw_rad, jnp.float32))
   pts = roi_sample_points(xy_m, yaw_rad, behind_m=behind_m, ahead_m=ahead_m, side_m=side_m,
-                          size=size, taps_only=taps_only)                     # (B, N, R, R, 2)
+                          size=size, taps_only=taps_only)        # (B, N, rows, cols, 2)
   rows, cols = pts.shape[-3:-1]
   idx, w = _bilinear_corners(pts.reshape(b, n * rows * cols, 2), grid)
   if valid is not None:
