@@ -129,6 +129,9 @@ def get_config() -> ml_collections.ConfigDict:
   m.nms_iou = 0.5              # paper: 0.1, too strict here: it drops well-placed boxes
                                # (docs/results.md, "NMS at IoU 0.5")
   m.det_vote_iou = 0.5         # box voting over candidates with IoU > this (0: off; detection.py)
+  m.box_refine = True          # a second stage re-places each detected box from a fine RoI of the
+                               # raw sweeps (model/refine.py; trained on jittered labelled boxes)
+  m.box_refine_size = True     # ... and also replaces its length and width by the refiner's
   m.det_flip_tta = False       # inference: detect on the scene and its mirror image, mean outputs
   m.max_detections = 64
   m.sample_temperature = 1.0   # inference: prior samples mu + tau sigma eps (1: the prior itself)
@@ -176,6 +179,7 @@ def get_config() -> ml_collections.ConfigDict:
   t.collision_weight = 0.0     # > 0: + this x the overlap (m) of a decoded prior sample's
                                # boxes, in the forecasting loss (losses.scene_collision_loss);
                                # trains the prior only (docs/results.md, one seed)
+  t.refine_weight = 1.0        # box refinement loss (losses.box_refine_loss; model.box_refine)
   t.huber_delta = 1.0
   t.log_every = 50
   t.checkpoint_every = 500

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ilvm_jax.model import detection as det_lib
+from ilvm_jax.model import refine as refine_lib
 from ilvm_jax.model.ilvm import ILVM
 from ilvm_jax.model.sampling import sample_scenes
 from ilvm_jax.model.latent import actor_to_ego
@@ -37,6 +38,10 @@ from ilvm_jax.model.latent import actor_to_ego
 def _backbone_and_head(module: ILVM, lidar, map):  # noqa: A002
   feats, (logits, box) = module.perceive(lidar, map)
   return feats, logits, box
+
+
+def _refine(module: ILVM, lidar, xy_m, yaw_rad, valid):
+  return module.refine(lidar, xy_m, yaw_rad, valid)
 
 
 def _pool(module: ILVM, feats, xy_m, yaw_rad, valid):
@@ -56,7 +61,9 @@ def perceive(model: ILVM, params, lidar, map, score_threshold=0.0):  # noqa: A00
     det: dict of xy_m (B, D, 2), yaw_rad (B, D), length_m, width_m, score (B, D), valid
       (B, D) bool, D = model.max_detections, sorted by decreasing score (NMS at
       model.nms_iou; with model.det_flip_tta the head's outputs are the mean of the scene's
-      and its mirror image's, `detection.merge_mirrored`);
+      and its mirror image's, `detection.merge_mirrored`); with model.box_refine the kept
+      boxes re-placed by the refiner (`refine.apply_refinement`; with model.box_refine_size
+      also resized), the scores unchanged;
     feats: what `pool_actor_features` reads (`model.ilvm.PerceptionFeatures`).
   """
   m = model.model_config
@@ -68,6 +75,16 @@ def perceive(model: ILVM, params, lidar, map, score_threshold=0.0):  # noqa: A00
   det = det_lib.detect(logits, box, model.detection_grid(), max_detections=int(m.max_detections),
                        nms_iou=float(m.nms_iou), score_threshold=score_threshold,
                        vote_iou=float(m.det_vote_iou))
+  if model.box_refine:
+    out = model.apply(params, lidar, det["xy_m"], det["yaw_rad"], det["valid"], method=_refine)
+    xy, yaw, length, width = refine_lib.apply_refinement(
+        det["xy_m"], det["yaw_rad"], det["length_m"], det["width_m"], out,
+        size=bool(m.box_refine_size))
+    v = det["valid"]
+    det = dict(det, xy_m=jnp.where(v[..., None], xy, det["xy_m"]),
+               yaw_rad=jnp.where(v, yaw, det["yaw_rad"]),
+               length_m=jnp.where(v, length, det["length_m"]),
+               width_m=jnp.where(v, width, det["width_m"]))
   return det, feats
 
 

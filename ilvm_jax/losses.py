@@ -1,10 +1,12 @@
 """ILVM training objective (paper, "Learning"; supplementary, "Optimization Details").
 
-    L = L_det + lambda * L_forecast (+ w_v * L_velocity)
+    L = L_det + lambda * L_forecast (+ w_v * L_velocity) (+ w_r * L_refine)
     L_det = L_cls + alpha * L_reg     (L_cls: BCE with hard negatives, or a heat-map focal loss)
     L_forecast = Huber(Y - Y_gt) + beta * KL(q(Z | X, Y_gt) || p(Z | X))
     L_velocity = smooth-L1(v - v_gt): the auxiliary velocity of the local actor features
       (model/roi.py `LocalFeatures`, our addition; only when the model outputs it)
+    L_refine = Huber(box error): the second-stage box refinement (model/refine.py, ours;
+      only when the model outputs it)
 
 Every function here is pure, jittable and shape-static, and reduces with masks: padding
 (invalid actors, invalid waypoints, non-positive cells for box regression) is replaced by
@@ -25,6 +27,8 @@ depend on the batch size or traffic density, and document the choice):
   * KL: summed over latent dimensions, averaged over the valid actors of the batch (max 1).
   * L_velocity: smooth-L1 (delta 1 m/s) summed over (vx, vy), averaged over the actors with
     a labelled velocity (max 1).
+  * L_refine: Huber (delta 0.1) / 0.1 summed over the 5 box terms, averaged over the
+    refined (jittered visible labelled) boxes (max 1).
 """
 from __future__ import annotations
 
@@ -34,6 +38,7 @@ import jax.numpy as jnp
 from ilvm_jax import geometry
 from ilvm_jax.geometry import box_iou
 from ilvm_jax.metrics import collision
+from ilvm_jax.model.refine import box_error
 
 
 def smooth_l1(x, delta: float = 1.0):
@@ -282,6 +287,33 @@ def velocity_loss(velocity_mps, target_mps, valid):
   return jnp.sum(jnp.where(m, per, 0.0)) / jnp.maximum(jnp.sum(m), 1)
 
 
+REFINE_TERMS = ("along_m", "across_m", "yaw_rad", "log_length", "log_width")
+
+
+def box_refine_loss(out, xy_m, yaw_rad, true_xy_m, true_yaw_rad, true_length_m,
+                    true_width_m, valid, delta: float = 0.1):
+  """Huber loss of `model.refine.BoxRefiner`'s output against the true boxes.
+
+  Args:
+    out: (B, N, 5) (d_along_m, d_across_m, d_yaw_rad, log length_m, log width_m) at the
+      boxes xy_m (B, N, 2), yaw_rad (B, N) it read (jittered labelled boxes).
+    true_*: the labelled boxes (B, N, ...); valid (B, N) bool.
+    delta: the threshold (metres, radians, log units alike) between the quadratic and the
+      linear part; the loss is `smooth_l1 / delta`, so its slope beyond is 1.
+  Returns:
+    (loss: the five terms summed, averaged over valid boxes (0 when none); the mean |error|
+    of each of the five (5,), for the logs).
+  """
+  valid = jnp.asarray(valid, bool)
+  local, dyaw = box_error(xy_m, yaw_rad, true_xy_m, true_yaw_rad)
+  size = [jnp.log(jnp.where(valid, a, 1.0))[..., None] for a in (true_length_m, true_width_m)]
+  target = jnp.concatenate([local, dyaw[..., None]] + size, -1)
+  err = jnp.where(valid[..., None], out - target, 0.0)
+  count = jnp.maximum(jnp.sum(valid), 1)
+  return (jnp.sum(smooth_l1(err, delta)) / (delta * count),
+          jnp.sum(jnp.abs(err), (0, 1)) / count)
+
+
 def scene_collision_loss(traj_ego, xy_m, yaw_rad, length_m, width_m, valid, gt_xy_m,
                          gt_yaw_rad, gt_valid):
   """Overlap of the boxes of one decoded scene sample: what SCR counts, made a loss.
@@ -329,7 +361,7 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
               velocity_weight: float = 1.0, det_cls_loss: str = "bce",
               det_reg_min_heat: float = 0.0, det_iou_weight: float = 0.0,
               det_cell_m: float = 1.0, prior_kl_weight: float = -1.0,
-              collision_weight: float = 0.0):
+              collision_weight: float = 0.0, refine_weight: float = 1.0):
   """The full objective L = L_det + lambda * (L_forecast + collision_weight * L_collision).
 
   L_collision (`scene_collision_loss`) is the overlap of a decoded prior sample's boxes; it
@@ -342,11 +374,12 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
     cls_target, box_target, positive, ignore: detection targets on the feature grid
       (`model.detection.detection_targets`; ignore may be None).
     beta, alpha, lam, huber_delta, neg_ratio, min_negatives, velocity_weight, prior_kl_weight,
-      collision_weight: weights (see above); the velocity term is used when `outputs` has
-      'velocity_mps'.
+      collision_weight, refine_weight: weights (see above); the velocity term is used when
+      `outputs` has 'velocity_mps', the refinement term when it has 'refine_out'.
   Returns:
     (loss, terms): terms holds 'loss', 'det', 'det_cls', 'det_reg', 'forecast', 'huber',
-    'kl', 'beta', ('velocity'), ('collision' with collision_weight > 0) and the counts
+    'kl', 'beta', ('velocity'), ('collision' with collision_weight > 0), ('refine' and
+    'refine_err_along_m' / '_across_m' / '_yaw_rad' / '_log_length' / '_log_width') and the counts
     'num_positives', 'num_negatives', 'num_actors'.
   """
   if collision_weight > 0 and "prior_traj_ego" not in outputs:
@@ -374,6 +407,12 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
                         outputs["velocity_valid"])
     loss = loss + velocity_weight * vel
     terms["velocity"] = vel
+  if "refine_out" in outputs:
+    ref, err = box_refine_loss(outputs["refine_out"], *outputs["refine_boxes"])
+    loss = loss + refine_weight * ref
+    terms["refine"] = ref
+    for i, name in enumerate(REFINE_TERMS):
+      terms[f"refine_err_{name}"] = err[i]
   terms["loss"] = loss
   return loss, terms
 
@@ -388,7 +427,8 @@ LOSS_ARGS = {"alpha": ("alpha", float), "lam": ("lam", float),
              "det_reg_min_heat": ("det_reg_min_heat", float),
              "det_iou_weight": ("det_iou_weight", float),
              "prior_kl_weight": ("kl_prior_weight", float),
-             "collision_weight": ("collision_weight", float)}
+             "collision_weight": ("collision_weight", float),
+             "refine_weight": ("refine_weight", float)}
 TRAIN_KEYS = tuple(key for key, _ in LOSS_ARGS.values())
 
 

@@ -116,7 +116,8 @@ def test_training_outputs_shapes_and_finite_grads(step0):
           "target": (B, N, T, 2), "target_valid": (B, N, T), "prior_mu": (B, N, d),
           "prior_sigma": (B, N, d), "post_mu": (B, N, d), "post_sigma": (B, N, d),
           "actor_valid": (B, N), "velocity_mps": (B, N, 2), "velocity_target_mps": (B, N, 2),
-          "velocity_valid": (B, N)}
+          "velocity_valid": (B, N), "refine_out": (B, N, 5)}
+  assert len(out.pop("refine_boxes")) == 7      # losses.box_refine_loss's other arguments
   assert {k: tuple(v.shape) for k, v in out.items()} == want
   assert np.isfinite(float(loss)) and _finite(out) and _finite(grads)
   # Every sub-network receives gradient (end to end).

@@ -35,6 +35,7 @@ from ilvm_jax.model.detection import DetectionHead
 from ilvm_jax.model.latent import (VELOCITY_BASE_SCALE_MPS, Decoder, Encoder, Prior,
                                    actor_to_ego, ego_to_actor, sample_diag_gaussian)
 from ilvm_jax.model.motion import FINE_ROI, MotionFeatures, fine_sweeps
+from ilvm_jax.model import refine as refine_lib
 from ilvm_jax.model.specs import BackboneSpec, LatentSpec
 from ilvm_jax.model.roi import ActorCNN, LocalFeatures, rotated_roi_align
 from ilvm_jax.types import ForecastGraph
@@ -102,6 +103,8 @@ class ILVM(nn.Module):
                          "model.motion_roi_size or model.local_roi_size > 0")
     if bool(m.ahead_context):
       self.ahead_features = AheadFeatures(int(m.actor_feature_dim))
+    if self.box_refine:
+      self.box_refiner = refine_lib.BoxRefiner()
     lat = LatentSpec.from_config(m)
     self.prior_net = Prior(lat)
     self.encoder = Encoder(lat)
@@ -112,6 +115,19 @@ class ILVM(nn.Module):
   def velocity_base(self) -> bool:
     """model.decoder_velocity_base: x ends with the velocity estimate, decoded as a base."""
     return bool(self.model_config.decoder_velocity_base)
+
+  @property
+  def box_refine(self) -> bool:
+    """model.box_refine: the second-stage box refinement (model/refine.py) is on."""
+    return bool(self.model_config.box_refine)
+
+  def refine(self, lidar, xy_m, yaw_rad, valid):
+    """`BoxRefiner` at given boxes: lidar (B, nx, ny, C_lidar) the input raster (no
+    gradient), xy_m (B, N, 2), yaw_rad (B, N), valid (B, N) -> (B, N, 5) (refine.py)."""
+    roi = rotated_roi_align(jax.lax.stop_gradient(jnp.asarray(lidar, jnp.float32)),
+                            bev_grid(self.data_config), xy_m, yaw_rad, valid=valid,
+                            **refine_lib.REFINE_ROI)
+    return self.box_refiner(roi)
 
   def feature_grid(self) -> BevGrid:
     """The grid of the backbone features (what the RoIs read)."""
@@ -259,7 +275,10 @@ class ILVM(nn.Module):
       target (B, N, T, 2) ground-truth future in the actor frame (0 where invalid);
       target_valid (B, N, T) bool (future_valid and graph.loss_valid);
       prior_mu, prior_sigma, post_mu, post_sigma (B, N, latent_dim);
-      actor_valid (B, N) bool (graph.loss_valid); with local features
+      actor_valid (B, N) bool (graph.loss_valid); with model.box_refine also refine_out
+      (B, N, 5), the refiner at the visible labelled boxes jittered (`refine.jitter_boxes`,
+      'latent' stream) and refine_boxes, the rest of `losses.box_refine_loss`'s arguments;
+      with local features
       (model.local_roi_size > 0) also velocity_mps, velocity_target_mps (B, N, 2) in each
       actor's frame, and velocity_valid (B, N) bool (`past_velocity`); with prior_sample
       also prior_traj_ego (B, N, T, 2) the prior sample's waypoints in the ego frame and
@@ -294,6 +313,14 @@ class ILVM(nn.Module):
     out = {"det_logits": logits, "det_box_params": box, "traj": traj, "target": target,
            "target_valid": target_valid, "prior_mu": prior_mu, "prior_sigma": prior_sigma,
            "post_mu": post_mu, "post_sigma": post_sigma, "actor_valid": valid}
+    if self.box_refine:
+      clean = labelled_graph(a, int(self.data_config.min_points))
+      jxy, jyaw = refine_lib.jitter_boxes(self.make_rng("latent"), clean.xy_m, clean.yaw_rad,
+                                          **refine_lib.JITTER)
+      out["refine_out"] = self.refine(scene.lidar, jxy, jyaw, clean.valid)
+      out["refine_boxes"] = (jxy, jyaw, clean.xy_m, clean.yaw_rad,
+                             jnp.asarray(a.length_m, jnp.float32),
+                             jnp.asarray(a.width_m, jnp.float32), clean.valid)
     if vel is not None:
       out.update(velocity_mps=vel, velocity_target_mps=v_target,
                  velocity_valid=v_valid & valid)
