@@ -54,18 +54,23 @@ class TrainState:
 
 
 PERCEPTION_MODULES = ("backbone", "det_head")
+REFINE_MODULES = ("box_refiner",)     # reads only the input raster: a network of its own
 
 
 def clip_group(params):
   """The gradient-clipping group of each top-level parameter module: 'perception' for
-  PERCEPTION_MODULES, 'forecast' for the rest (a pytree of labels for optax.multi_transform)."""
-  return {k: jax.tree.map(lambda _, g="perception" if k in PERCEPTION_MODULES else "forecast": g,
-                          v) for k, v in params.items()}
+  PERCEPTION_MODULES, 'refine' for REFINE_MODULES, 'forecast' for the rest (a pytree of
+  labels for optax.multi_transform)."""
+  def group(k):
+    return ("perception" if k in PERCEPTION_MODULES else
+            "refine" if k in REFINE_MODULES else "forecast")
+  return {k: jax.tree.map(lambda _, g=group(k): g, v) for k, v in params.items()}
 
 
 def make_optimizer(train_config) -> optax.GradientTransformation:
   """Adam (no weight decay, as in the paper) after gradient clipping by global norm, the
-  perception modules (backbone, detection head) and the forecasting ones clipped apart.
+  perception modules (backbone, detection head), the box refiner and the forecasting ones
+  clipped apart.
 
   Clipped apart because one global norm couples them: the forecasting gradient (Huber on
   10 waypoints, large spikes early in training) set the norm, so clipping shrank the
@@ -80,7 +85,7 @@ def make_optimizer(train_config) -> optax.GradientTransformation:
     raise ValueError(f"config key 'train.learning_rate' must be positive, got {lr}")
   clip = float(train_config.grad_clip_norm)
   clipping = optax.identity() if clip <= 0 else optax.multi_transform(
-      {"perception": optax.clip_by_global_norm(clip), "forecast": optax.clip_by_global_norm(clip)},
+      {g: optax.clip_by_global_norm(clip) for g in ("perception", "refine", "forecast")},
       clip_group)
   return optax.chain(clipping, optax.inject_hyperparams(optax.adam)(learning_rate=lr))
 
