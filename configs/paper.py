@@ -30,6 +30,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.roi_size = 40
   m.nms_iou = 0.1              # the paper's NMS threshold
   m.det_coord_features = False # the paper's head reads the backbone features only
+  m.box_refine = False         # the paper's detections are the head's boxes
   m.local_roi_size = 0         # 0: off (the paper's actor features)
   m.motion_roi_size = 0        # 0: off (the paper's actor features)
   m.motion_corr = False        # (part of the motion stream)
