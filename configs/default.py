@@ -132,6 +132,8 @@ def get_config() -> ml_collections.ConfigDict:
   m.box_refine = True          # a second stage re-places each detected box from a fine RoI of the
                                # raw sweeps (model/refine.py; trained on jittered labelled boxes)
   m.box_refine_size = True     # ... and also replaces its length and width by the refiner's
+  m.box_refine_train_slots = 24  # training: the refiner sees this many visible actors a scene
+                               # (a random subset where there are more; 95% of scenes have <= 24)
   m.det_flip_tta = False       # inference: detect on the scene and its mirror image, mean outputs
   m.max_detections = 64
   m.sample_temperature = 1.0   # inference: prior samples mu + tau sigma eps (1: the prior itself)

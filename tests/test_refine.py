@@ -52,6 +52,20 @@ def test_jitter_moves_along_the_heading_only_when_the_other_stds_are_zero():
   np.testing.assert_array_equal(again[0], jxy)   # a pure function of the key
 
 
+def test_training_slots_take_the_valid_actors_first_and_a_random_subset_of_many():
+  valid = jnp.asarray(np.array([[1, 0, 1, 1, 0, 1, 1, 0], [0, 1, 0, 0, 0, 0, 0, 0]], bool))
+  idx, vis = refine.training_slots(jax.random.PRNGKey(0), valid, 3)
+  assert idx.shape == vis.shape == (2, 3)
+  assert np.all(np.asarray(vis[0])) and np.all(np.asarray(valid)[0, np.asarray(idx[0])])
+  assert len(set(np.asarray(idx[0]).tolist())) == 3
+  assert np.asarray(vis[1]).tolist() == [True, False, False] and int(idx[1, 0]) == 1
+  picks = {tuple(sorted(np.asarray(refine.training_slots(jax.random.PRNGKey(k), valid, 3)[0][0])
+                        .tolist())) for k in range(20)}
+  assert len(picks) > 1                       # which of the five: random, by the key
+  idx, vis = refine.training_slots(jax.random.PRNGKey(0), valid, 99)   # K = N
+  assert idx.shape == (2, 8) and int(jnp.sum(vis)) == int(jnp.sum(valid))
+
+
 def _loss_args(seed, valid):
   xy, yaw = _boxes(seed)
   txy, tyaw = _boxes(seed + 1)
@@ -98,9 +112,13 @@ def test_refiner_is_trained_on_jittered_visible_boxes_and_reads_no_backbone(refi
     return losses.box_refine_loss(out["refine_out"], *out["refine_boxes"])[0], out
 
   (value, out), grads = jax.value_and_grad(loss, has_aux=True)(variables["params"])
-  assert out["refine_out"].shape == scene.actors.valid.shape + (5,)
+  assert out["refine_out"].shape == scene.actors.valid.shape + (5,)   # K = min(24, N = 5)
   jxy, jyaw, txy, tyaw, _, _, vis = out["refine_boxes"]
-  np.testing.assert_array_equal(vis, scene.actors.visible(int(c.data.min_points)))
+  visible = np.asarray(scene.actors.visible(int(c.data.min_points)))
+  for b in range(visible.shape[0]):     # the visible actors' boxes, in some order
+    got = sorted(map(tuple, np.round(np.asarray(txy[b])[np.asarray(vis[b])], 4)))
+    want = sorted(map(tuple, np.round(np.asarray(scene.actors.xy_m[b])[visible[b]], 4)))
+    assert got == want
   moved = np.linalg.norm(np.asarray(jxy - txy), axis=-1)[np.asarray(vis)]
   assert np.all(moved > 0) and np.all(moved < 5 * refine.JITTER["along_std_m"])
   assert np.isfinite(float(value))

@@ -276,8 +276,9 @@ class ILVM(nn.Module):
       target_valid (B, N, T) bool (future_valid and graph.loss_valid);
       prior_mu, prior_sigma, post_mu, post_sigma (B, N, latent_dim);
       actor_valid (B, N) bool (graph.loss_valid); with model.box_refine also refine_out
-      (B, N, 5), the refiner at the visible labelled boxes jittered (`refine.jitter_boxes`,
-      'latent' stream) and refine_boxes, the rest of `losses.box_refine_loss`'s arguments;
+      (B, K, 5), the refiner at K = model.box_refine_train_slots of the visible labelled
+      boxes (`refine.training_slots`), jittered (`refine.jitter_boxes`; 'latent' stream),
+      and refine_boxes, the rest of `losses.box_refine_loss`'s arguments;
       with local features
       (model.local_roi_size > 0) also velocity_mps, velocity_target_mps (B, N, 2) in each
       actor's frame, and velocity_valid (B, N) bool (`past_velocity`); with prior_sample
@@ -315,12 +316,15 @@ class ILVM(nn.Module):
            "post_mu": post_mu, "post_sigma": post_sigma, "actor_valid": valid}
     if self.box_refine:
       clean = labelled_graph(a, int(self.data_config.min_points))
-      jxy, jyaw = refine_lib.jitter_boxes(self.make_rng("latent"), clean.xy_m, clean.yaw_rad,
+      idx, vis = refine_lib.training_slots(self.make_rng("latent"), clean.valid,
+                                           int(self.model_config.box_refine_train_slots))
+      take = lambda x: jnp.take_along_axis(jnp.asarray(x, jnp.float32),
+                                           idx.reshape(idx.shape + (1,) * (x.ndim - 2)), 1)
+      txy, tyaw = take(clean.xy_m), take(clean.yaw_rad)
+      jxy, jyaw = refine_lib.jitter_boxes(self.make_rng("latent"), txy, tyaw,
                                           **refine_lib.JITTER)
-      out["refine_out"] = self.refine(scene.lidar, jxy, jyaw, clean.valid)
-      out["refine_boxes"] = (jxy, jyaw, clean.xy_m, clean.yaw_rad,
-                             jnp.asarray(a.length_m, jnp.float32),
-                             jnp.asarray(a.width_m, jnp.float32), clean.valid)
+      out["refine_out"] = self.refine(scene.lidar, jxy, jyaw, vis)
+      out["refine_boxes"] = (jxy, jyaw, txy, tyaw, take(a.length_m), take(a.width_m), vis)
     if vel is not None:
       out.update(velocity_mps=vel, velocity_target_mps=v_target,
                  velocity_valid=v_valid & valid)

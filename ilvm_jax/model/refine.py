@@ -78,6 +78,17 @@ def apply_refinement(xy_m, yaw_rad, length_m, width_m, out, *, size: bool):
   return xy, yaw, length_m, width_m
 
 
+def training_slots(key, valid, num: int):
+  """Which `num` of the N actor slots the refiner trains on: the valid ones first, a random
+  subset of them where a scene has more (training cost grows with the slots, not the
+  actors; the default data has 12.8 visible actors a scene, 99% of scenes at most 32).
+  valid (B, N) bool -> (indices (B, K) int32, K = min(num, N); valid at them (B, K))."""
+  k = min(int(num), valid.shape[-1])
+  priority = valid.astype(jnp.float32) + 0.5 * jax.random.uniform(key, valid.shape)
+  _, idx = jax.lax.top_k(priority, k)
+  return idx, jnp.take_along_axis(valid, idx, -1)
+
+
 def jitter_boxes(key, xy_m, yaw_rad, *, along_std_m: float, across_std_m: float,
                  yaw_std_rad: float):
   """Labelled boxes moved like detections: Gaussian offsets along / across each box and of
