@@ -55,10 +55,10 @@ def test_merge_mirrored_keeps_outputs_that_agree_with_their_mirror_image():
 def test_perceive_with_flip_tta_is_mirror_equivariant():
   """With the option the detections of the mirrored scene are the mirrored detections (up
   to front and back); the untrained network alone is not (so the property tests the merge,
-  not the network)."""
+  not the network). The box refiner, a second network after the merge, is off here."""
   gaps = {}
   for tta in (True, False):
-    _, model, scene, variables = init_with(det_flip_tta=tta)
+    _, model, scene, variables = init_with(det_flip_tta=tta, box_refine=False)
     lidar, m = jnp.asarray(scene.lidar), jnp.asarray(scene.map)
     d0, _ = inference.perceive(model, variables, lidar, m)
     d1, _ = inference.perceive(model, variables, *det.mirror_inputs(lidar, m))

@@ -314,17 +314,6 @@ class ILVM(nn.Module):
     out = {"det_logits": logits, "det_box_params": box, "traj": traj, "target": target,
            "target_valid": target_valid, "prior_mu": prior_mu, "prior_sigma": prior_sigma,
            "post_mu": post_mu, "post_sigma": post_sigma, "actor_valid": valid}
-    if self.box_refine:
-      clean = labelled_graph(a, int(self.data_config.min_points))
-      idx, vis = refine_lib.training_slots(self.make_rng("latent"), clean.valid,
-                                           int(self.model_config.box_refine_train_slots))
-      take = lambda x: jnp.take_along_axis(jnp.asarray(x, jnp.float32),
-                                           idx.reshape(idx.shape + (1,) * (x.ndim - 2)), 1)
-      txy, tyaw = take(clean.xy_m), take(clean.yaw_rad)
-      jxy, jyaw = refine_lib.jitter_boxes(self.make_rng("latent"), txy, tyaw,
-                                          **refine_lib.JITTER)
-      out["refine_out"] = self.refine(scene.lidar, jxy, jyaw, vis)
-      out["refine_boxes"] = (jxy, jyaw, txy, tyaw, take(a.length_m), take(a.width_m), vis)
     if vel is not None:
       out.update(velocity_mps=vel, velocity_target_mps=v_target,
                  velocity_valid=v_valid & valid)
@@ -339,6 +328,17 @@ class ILVM(nn.Module):
       out["collision_boxes"] = (xy, yaw, jnp.asarray(a.length_m, jnp.float32),
                                 jnp.asarray(a.width_m, jnp.float32), valid, fut,
                                 jnp.asarray(a.future_yaw_rad, jnp.float32), target_valid)
+    if self.box_refine:   # last, so that it leaves the other draws of 'latent' as they were
+      clean = labelled_graph(a, int(self.data_config.min_points))
+      idx, vis = refine_lib.training_slots(self.make_rng("latent"), clean.valid,
+                                           int(self.model_config.box_refine_train_slots))
+      take = lambda x: jnp.take_along_axis(jnp.asarray(x, jnp.float32),
+                                           idx.reshape(idx.shape + (1,) * (x.ndim - 2)), 1)
+      txy, tyaw = take(clean.xy_m), take(clean.yaw_rad)
+      jxy, jyaw = refine_lib.jitter_boxes(self.make_rng("latent"), txy, tyaw,
+                                          **refine_lib.JITTER)
+      out["refine_out"] = self.refine(scene.lidar, jxy, jyaw, vis)
+      out["refine_boxes"] = (jxy, jyaw, txy, tyaw, take(a.length_m), take(a.width_m), vis)
     return out
 
 
