@@ -153,7 +153,7 @@ def get_config() -> ml_collections.ConfigDict:
   # ---------------------------------------------------------------- train
   t = c.train = ml_collections.ConfigDict()
   t.batch_size = 2
-  t.num_steps = 2000           # ~28.5 min on a 2-core 260 GFLOP/s host (docs/results.md)
+  t.num_steps = 2000           # ~25-30 min on a 2-core host (README, docs/results.md)
   t.learning_rate = 1e-3       # peak of the schedule (schedules.warmup_cosine_lr)
   t.lr_warmup_steps = 50
   t.lr_decay_steps = -1        # cosine decay ends here; -1: train.num_steps; 0: constant rate
