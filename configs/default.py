@@ -133,7 +133,7 @@ def get_config() -> ml_collections.ConfigDict:
                                # raw sweeps (model/refine.py; trained on jittered labelled boxes)
   m.box_refine_size = True     # ... and also replaces its length and width by the refiner's
   m.box_refine_train_slots = 24  # training: the refiner sees this many visible actors a scene
-                               # (a random subset where there are more; 95% of scenes have <= 24)
+                               # (a random subset where there are more; docs/results.md)
   m.det_flip_tta = False       # inference: detect on the scene and its mirror image, mean outputs
   m.max_detections = 64
   m.sample_temperature = 1.0   # inference: prior samples mu + tau sigma eps (1: the prior itself)

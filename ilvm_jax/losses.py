@@ -362,7 +362,8 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
               det_reg_min_heat: float = 0.0, det_iou_weight: float = 0.0,
               det_cell_m: float = 1.0, prior_kl_weight: float = -1.0,
               collision_weight: float = 0.0, refine_weight: float = 1.0):
-  """The full objective L = L_det + lambda * (L_forecast + collision_weight * L_collision).
+  """The full objective L = L_det + lambda * (L_forecast + collision_weight * L_collision)
+  (+ velocity_weight * L_velocity + refine_weight * L_refine, when the model outputs them).
 
   L_collision (`scene_collision_loss`) is the overlap of a decoded prior sample's boxes; it
   needs the outputs of `ILVM.__call__(..., prior_sample=True)` and is off at weight 0.

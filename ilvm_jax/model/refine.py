@@ -1,8 +1,8 @@
 """Second-stage box refinement from a fine RoI of the raw sweeps (ours; the paper is silent).
 
 The detection head places each box on a 1 m grid from 2 m backbone features. Its error that
-costs IoU 0.7 is along the car (median 0.31 m, vs 0.06 m across and 2 degrees of heading;
-docs/results.md, "What limits AP@0.7"). `BoxRefiner` looks again at each detected box: a
+costs IoU 0.7 is along the car, not across it or in heading (docs/results.md, "What limits
+AP@0.7"). `BoxRefiner` looks again at each detected box: a
 rotated RoI of the INPUT LiDAR raster (every sweep and height bin, no gradient) around it,
 `REFINE_ROI` (+-6 m along, +-2.5 m across, 0.25 m cells, so a bus's ends are inside it and a
 car's ends are resolved to half an input cell), a per-cell Dense, three 3x3 convolutions
@@ -26,7 +26,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ilvm_jax.geometry.frames import wrap_angle
+from ilvm_jax.geometry.frames import from_frame, to_frame, wrap_angle
 
 # The RoI (kwargs of roi.rotated_roi_align): 0.25 m cells, 12 x 5 m around the box centre.
 REFINE_ROI = dict(behind_m=6.0, ahead_m=6.0, side_m=2.5, size=(48, 20))
@@ -59,19 +59,14 @@ class BoxRefiner(nn.Module):
 def box_error(xy_m, yaw_rad, true_xy_m, true_yaw_rad):
   """The targets of the offset terms: (d_along, d_across) of the true centre in the box's
   frame (..., 2), metres, and the heading residual (...,) wrapped to [-pi, pi)."""
-  d = true_xy_m - xy_m
-  c, s = jnp.cos(yaw_rad), jnp.sin(yaw_rad)
-  local = jnp.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
-  return local, wrap_angle(true_yaw_rad - yaw_rad)
+  return to_frame(true_xy_m, xy_m, yaw_rad), wrap_angle(true_yaw_rad - yaw_rad)
 
 
 def apply_refinement(xy_m, yaw_rad, length_m, width_m, out, *, size: bool):
   """Boxes moved by `BoxRefiner`'s output (..., 5): the centre by the offset (box frame),
   the heading by the residual (clipped to +-MAX_YAW_STEP_RAD); with `size` also the
   refiner's length and width. Returns (xy_m, yaw_rad, length_m, width_m)."""
-  c, s = jnp.cos(yaw_rad), jnp.sin(yaw_rad)
-  da, dc = out[..., 0], out[..., 1]
-  xy = xy_m + jnp.stack([c * da - s * dc, s * da + c * dc], -1)
+  xy = from_frame(out[..., :2], xy_m, yaw_rad)
   yaw = wrap_angle(yaw_rad + jnp.clip(out[..., 2], -MAX_YAW_STEP_RAD, MAX_YAW_STEP_RAD))
   if size:
     length_m, width_m = jnp.exp(out[..., 3]), jnp.exp(out[..., 4])
@@ -81,7 +76,7 @@ def apply_refinement(xy_m, yaw_rad, length_m, width_m, out, *, size: bool):
 def training_slots(key, valid, num: int):
   """Which `num` of the N actor slots the refiner trains on: the valid ones first, a random
   subset of them where a scene has more (training cost grows with the slots, not the
-  actors; the default data has 12.8 visible actors a scene, 99% of scenes at most 32).
+  actors; docs/results.md has how many visible actors the default data's scenes hold).
   valid (B, N) bool -> (indices (B, K) int32, K = min(num, N); valid at them (B, K))."""
   k = min(int(num), valid.shape[-1])
   priority = valid.astype(jnp.float32) + 0.5 * jax.random.uniform(key, valid.shape)
@@ -95,9 +90,8 @@ def jitter_boxes(key, xy_m, yaw_rad, *, along_std_m: float, across_std_m: float,
   its heading. xy_m (..., 2), yaw_rad (...,) -> (xy_m, yaw_rad)."""
   k_a, k_c, k_y = jax.random.split(key, 3)
   shape = yaw_rad.shape
-  da = along_std_m * jax.random.normal(k_a, shape, xy_m.dtype)
-  dc = across_std_m * jax.random.normal(k_c, shape, xy_m.dtype)
-  c, s = jnp.cos(yaw_rad), jnp.sin(yaw_rad)
-  xy = xy_m + jnp.stack([c * da - s * dc, s * da + c * dc], -1)
+  d = jnp.stack([along_std_m * jax.random.normal(k_a, shape, xy_m.dtype),
+                 across_std_m * jax.random.normal(k_c, shape, xy_m.dtype)], -1)
+  xy = from_frame(d, xy_m, yaw_rad)
   yaw = wrap_angle(yaw_rad + yaw_std_rad * jax.random.normal(k_y, shape, yaw_rad.dtype))
   return xy, yaw
