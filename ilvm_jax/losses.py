@@ -314,6 +314,31 @@ def box_refine_loss(out, xy_m, yaw_rad, true_xy_m, true_yaw_rad, true_length_m,
           jnp.sum(jnp.abs(err), (0, 1)) / count)
 
 
+def prior_best_of_k_loss(prior_traj, target, target_valid, actor_valid, *,
+                         huber_delta: float):
+  """Best of K decoded prior samples, scene by scene: what minSFDE scores, made a loss.
+
+  The reconstruction (`forecast_loss`) trains the decoder on posterior latents only and the
+  prior only through beta KL(q || p), so nothing checks what the prior's own samples decode
+  to. This is the Huber error of each scene sample (summed over its valid actors and steps,
+  as the reconstruction's) at the sample with the least error, per valid actor: each
+  scene's truth must be near one of the K samples the prior draws.
+
+  Args:
+    prior_traj: (B, K, N, T, 2) decoded prior samples, actor frame, metres.
+    target: (B, N, T, 2); target_valid: (B, N, T) bool; actor_valid: (B, N) bool.
+    huber_delta: Huber threshold, metres.
+  Returns:
+    () the summed best-sample error per valid actor; 0 without actors.
+  """
+  actor_valid = jnp.asarray(actor_valid, bool)
+  mask = (jnp.asarray(target_valid, bool) & actor_valid[..., None])[:, None, ..., None]
+  err = jnp.where(mask, smooth_l1(jnp.where(mask, prior_traj - target[:, None], 0.0),
+                                  huber_delta), 0.0)
+  per_scene = jnp.sum(err, (-1, -2, -3))                       # (B, K)
+  return jnp.sum(jnp.min(per_scene, -1)) / jnp.maximum(jnp.sum(actor_valid), 1)
+
+
 def scene_collision_loss(traj_ego, xy_m, yaw_rad, length_m, width_m, valid, gt_xy_m,
                          gt_yaw_rad, gt_valid):
   """Overlap of the boxes of one decoded scene sample: what SCR counts, made a loss.
@@ -361,12 +386,15 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
               velocity_weight: float = 1.0, det_cls_loss: str = "bce",
               det_reg_min_heat: float = 0.0, det_iou_weight: float = 0.0,
               det_cell_m: float = 1.0, prior_kl_weight: float = -1.0,
-              collision_weight: float = 0.0, refine_weight: float = 1.0):
-  """The full objective L = L_det + lambda * (L_forecast + collision_weight * L_collision)
-  (+ velocity_weight * L_velocity + refine_weight * L_refine, when the model outputs them).
+              collision_weight: float = 0.0, prior_min_weight: float = 0.0,
+              refine_weight: float = 1.0):
+  """The full objective L = L_det + lambda * (L_forecast + collision_weight * L_collision
+  + prior_min_weight * L_prior_min) (+ velocity_weight * L_velocity + refine_weight *
+  L_refine, when the model outputs them).
 
-  L_collision (`scene_collision_loss`) is the overlap of a decoded prior sample's boxes; it
-  needs the outputs of `ILVM.__call__(..., prior_sample=True)` and is off at weight 0.
+  L_collision (`scene_collision_loss`) is the overlap of a decoded prior sample's boxes,
+  L_prior_min (`prior_best_of_k_loss`) the error of the best of K decoded prior samples;
+  they need the outputs of `ILVM.__call__(..., prior_samples=K)` and are off at weight 0.
 
   Args:
     outputs: the dict returned by `ILVM.apply` ('det_logits', 'det_box_params', 'traj',
@@ -375,17 +403,21 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
     cls_target, box_target, positive, ignore: detection targets on the feature grid
       (`model.detection.detection_targets`; ignore may be None).
     beta, alpha, lam, huber_delta, neg_ratio, min_negatives, velocity_weight, prior_kl_weight,
-      collision_weight, refine_weight: weights (see above); the velocity term is used when
+      collision_weight, prior_min_weight, refine_weight: weights (see above); the velocity
+      term is used when
       `outputs` has 'velocity_mps', the refinement term when it has 'refine_out'.
   Returns:
     (loss, terms): terms holds 'loss', 'det', 'det_cls', 'det_reg', 'forecast', 'huber',
-    'kl', 'beta', ('velocity'), ('collision' with collision_weight > 0), ('refine' and
+    'kl', 'beta', ('velocity'), ('collision' with collision_weight > 0), ('prior_min'
+    with prior_min_weight > 0), ('refine' and
     'refine_err_along_m' / '_across_m' / '_yaw_rad' / '_log_length' / '_log_width') and the counts
     'num_positives', 'num_negatives', 'num_actors'.
   """
-  if collision_weight > 0 and "prior_traj_ego" not in outputs:
-    raise ValueError("config key 'train.collision_weight' > 0 needs the model's prior sample "
-                     "(ILVM.__call__ with prior_sample=True)")
+  for key, weight in (("collision_weight", collision_weight),
+                      ("prior_min_weight", prior_min_weight)):
+    if weight > 0 and "prior_traj" not in outputs:
+      raise ValueError(f"config key 'train.{key}' > 0 needs the model's prior samples "
+                       "(ILVM.__call__ with prior_samples > 0)")
   det, det_terms = detection_loss(outputs["det_logits"], outputs["det_box_params"], cls_target,
                                   box_target, positive, ignore, alpha=alpha,
                                   neg_ratio=neg_ratio, min_negatives=min_negatives,
@@ -402,6 +434,12 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
     col = scene_collision_loss(outputs["prior_traj_ego"], *outputs["collision_boxes"])
     fc = fc + collision_weight * col
     terms["collision"] = col
+  if prior_min_weight > 0:
+    pmin = prior_best_of_k_loss(outputs["prior_traj"], outputs["target"],
+                                outputs["target_valid"], outputs["actor_valid"],
+                                huber_delta=huber_delta)
+    fc = fc + prior_min_weight * pmin
+    terms["prior_min"] = pmin
   loss = det + lam * fc
   if "velocity_mps" in outputs:
     vel = velocity_loss(outputs["velocity_mps"], outputs["velocity_target_mps"],
@@ -429,6 +467,7 @@ LOSS_ARGS = {"alpha": ("alpha", float), "lam": ("lam", float),
              "det_iou_weight": ("det_iou_weight", float),
              "prior_kl_weight": ("kl_prior_weight", float),
              "collision_weight": ("collision_weight", float),
+             "prior_min_weight": ("prior_min_weight", float),
              "refine_weight": ("refine_weight", float)}
 TRAIN_KEYS = tuple(key for key, _ in LOSS_ARGS.values())
 

@@ -130,7 +130,16 @@ def detection_grid(config) -> BevGrid:
 
 
 # Train-config keys that compute_loss reads itself (the loss weights: losses.TRAIN_KEYS).
-LOSS_TRAIN_KEYS = ("det_heat_size_fraction",)
+LOSS_TRAIN_KEYS = ("det_heat_size_fraction", "prior_min_samples")
+
+
+def prior_samples(train_config) -> int:
+  """How many prior samples the training forward pass decodes for the losses on them:
+  `train.prior_min_samples` with the best-of-K term on, else 1 with the collision term
+  on, else 0."""
+  if float(train_config.prior_min_weight) > 0:
+    return int(train_config.prior_min_samples)
+  return 1 if float(train_config.collision_weight) > 0 else 0
 
 
 def compute_loss(params, batch, key, *, model, config, beta, noise: bool = True):
@@ -145,7 +154,7 @@ def compute_loss(params, batch, key, *, model, config, beta, noise: bool = True)
   if noise:   # the identity when every noise key is 0
     graph = augment.training_graph(augment.noise_key(key), graph, config.model, config.data)
   outputs = model.apply({"params": params}, batch, graph,
-                        prior_sample=float(config.train.collision_weight) > 0,
+                        prior_samples=prior_samples(config.train),
                         rngs={"latent": key})
   grid = detection_grid(config)
   cls_t, box_t, pos, ignore = detection_targets(
@@ -371,9 +380,12 @@ def validate_train_config(config) -> None:
       raise ValueError(f"config key 'train.{key}' must be an int >= 0, got {v!r}")
   if not 0.0 <= float(t.ema_decay) < 1.0:
     raise ValueError(f"config key 'train.ema_decay' must be in [0, 1) (0: off), got {t.ema_decay!r}")
-  if not float(t.collision_weight) >= 0:
-    raise ValueError("config key 'train.collision_weight' must be >= 0 (0: off), got "
-                     f"{t.collision_weight!r}")
+  for key in ("collision_weight", "prior_min_weight"):
+    if not float(t[key]) >= 0:
+      raise ValueError(f"config key 'train.{key}' must be >= 0 (0: off), got {t[key]!r}")
+  v = t.prior_min_samples
+  if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+    raise ValueError(f"config key 'train.prior_min_samples' must be an int >= 1, got {v!r}")
   if not float(t.perception_lr_scale) > 0:
     raise ValueError("config key 'train.perception_lr_scale' must be positive, got "
                      f"{t.perception_lr_scale!r}")

@@ -108,7 +108,7 @@ def test_model_decodes_a_prior_sample_and_the_loss_trains_the_prior_not_the_deco
   graph = ilvm.labelled_graph(scene.actors, int(cfg.data.min_points))
 
   def col(params):
-    out = MODEL.apply({"params": params}, scene, graph, prior_sample=True,
+    out = MODEL.apply({"params": params}, scene, graph, prior_samples=1,
                       rngs={"latent": key})
     return losses.scene_collision_loss(out["prior_traj_ego"], *out["collision_boxes"]), out
 

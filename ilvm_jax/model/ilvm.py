@@ -256,7 +256,7 @@ class ILVM(nn.Module):
     mu, _ = self.prior(x, xy_m, yaw_rad, valid)
     return self.decode(x, mu, xy_m, yaw_rad, valid)
 
-  def __call__(self, scene, graph: ForecastGraph | None = None, prior_sample: bool = False):
+  def __call__(self, scene, graph: ForecastGraph | None = None, prior_samples: int = 0):
     """Training forward pass on a batched, padded `ilvm_jax.types.Scene`.
 
     Args:
@@ -264,9 +264,11 @@ class ILVM(nn.Module):
         clean labelled graph of the visible actors (`labelled_graph`), which is what
         inference, able to detect only what the sensor saw, forecasts. The train step passes
         a perturbed one (`augment.training_graph`).
-      prior_sample: also decode one reparameterised prior sample, as inference draws them,
-        for the scene-collision loss (`losses.scene_collision_loss`, train.collision_weight);
-        its gradient reaches the prior (and what the prior reads), not the decoder.
+      prior_samples: also decode this many (static) reparameterised prior samples, as
+        inference draws them, for the losses on prior samples (`losses.scene_collision_loss`,
+        train.collision_weight, on the first; `losses.prior_best_of_k_loss`,
+        train.prior_min_weight); their gradient reaches the prior (and what the prior
+        reads), not the decoder.
     Needs the 'latent' rng stream (`rngs={'latent': key}`) for the posterior sample.
 
     Returns:
@@ -281,8 +283,9 @@ class ILVM(nn.Module):
       and refine_boxes, the rest of `losses.box_refine_loss`'s arguments;
       with local features
       (model.local_roi_size > 0) also velocity_mps, velocity_target_mps (B, N, 2) in each
-      actor's frame, and velocity_valid (B, N) bool (`past_velocity`); with prior_sample
-      also prior_traj_ego (B, N, T, 2) the prior sample's waypoints in the ego frame and
+      actor's frame, and velocity_valid (B, N) bool (`past_velocity`); with prior_samples
+      K > 0 also prior_traj (B, K, N, T, 2) the samples' waypoints in each actor's frame,
+      prior_traj_ego (B, N, T, 2) the first sample's in the ego frame and
       collision_boxes, the rest of `scene_collision_loss`'s arguments (graph boxes at t,
       labelled sizes, loss_valid, labelled future centres, headings and target_valid).
     """
@@ -317,14 +320,18 @@ class ILVM(nn.Module):
     if vel is not None:
       out.update(velocity_mps=vel, velocity_target_mps=v_target,
                  velocity_valid=v_valid & valid)
-    if prior_sample:
-      # The decoder is frozen for this sample (variables and feature input under
-      # stop_gradient), so only the reconstruction shapes it and the loss moves the prior.
-      z_prior = sample_diag_gaussian(self.make_rng("latent"), prior_mu, prior_sigma)
+    if prior_samples > 0:
+      # The decoder is frozen for these samples (variables and feature input under
+      # stop_gradient), so only the reconstruction shapes it and the losses move the prior.
+      k = int(prior_samples)
+      z_prior = sample_diag_gaussian(self.make_rng("latent"),
+                                     jnp.broadcast_to(prior_mu, (k,) + prior_mu.shape),
+                                     jnp.broadcast_to(prior_sigma, (k,) + prior_sigma.shape))
       frozen = jax.tree.map(jax.lax.stop_gradient, self.decoder.variables)
-      traj_p = self.decoder.clone(parent=None).apply(frozen, jax.lax.stop_gradient(x), z_prior,
-                                                     xy, yaw, graph_valid)
-      out["prior_traj_ego"] = actor_to_ego(traj_p, xy, yaw)
+      decoder, x_sg = self.decoder.clone(parent=None), jax.lax.stop_gradient(x)
+      traj_p = jax.vmap(lambda z: decoder.apply(frozen, x_sg, z, xy, yaw, graph_valid))(z_prior)
+      out["prior_traj"] = jnp.moveaxis(traj_p, 0, 1)
+      out["prior_traj_ego"] = actor_to_ego(traj_p[0], xy, yaw)
       out["collision_boxes"] = (xy, yaw, jnp.asarray(a.length_m, jnp.float32),
                                 jnp.asarray(a.width_m, jnp.float32), valid, fut,
                                 jnp.asarray(a.future_yaw_rad, jnp.float32), target_valid)
