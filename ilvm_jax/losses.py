@@ -436,7 +436,7 @@ def ilvm_loss(outputs, cls_target, box_target, positive, ignore=None, *, beta, a
     terms["collision"] = col
   if prior_min_weight > 0:
     pmin = prior_best_of_k_loss(outputs["prior_traj"], outputs["target"],
-                                outputs["target_valid"], outputs["actor_valid"],
+                                outputs["target_valid"], outputs["prior_valid"],
                                 huber_delta=huber_delta)
     fc = fc + prior_min_weight * pmin
     terms["prior_min"] = pmin

@@ -130,7 +130,7 @@ def detection_grid(config) -> BevGrid:
 
 
 # Train-config keys that compute_loss reads itself (the loss weights: losses.TRAIN_KEYS).
-LOSS_TRAIN_KEYS = ("det_heat_size_fraction", "prior_min_samples")
+LOSS_TRAIN_KEYS = ("det_heat_size_fraction", "prior_min_samples", "prior_sample_slots")
 
 
 def prior_samples(train_config) -> int:
@@ -155,6 +155,7 @@ def compute_loss(params, batch, key, *, model, config, beta, noise: bool = True)
     graph = augment.training_graph(augment.noise_key(key), graph, config.model, config.data)
   outputs = model.apply({"params": params}, batch, graph,
                         prior_samples=prior_samples(config.train),
+                        prior_slots=int(config.train.prior_sample_slots),
                         rngs={"latent": key})
   grid = detection_grid(config)
   cls_t, box_t, pos, ignore = detection_targets(
@@ -383,9 +384,10 @@ def validate_train_config(config) -> None:
   for key in ("collision_weight", "prior_min_weight"):
     if not float(t[key]) >= 0:
       raise ValueError(f"config key 'train.{key}' must be >= 0 (0: off), got {t[key]!r}")
-  v = t.prior_min_samples
-  if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-    raise ValueError(f"config key 'train.prior_min_samples' must be an int >= 1, got {v!r}")
+  for key, low in (("prior_min_samples", 1), ("prior_sample_slots", 0)):
+    v = t[key]
+    if isinstance(v, bool) or not isinstance(v, int) or v < low:
+      raise ValueError(f"config key 'train.{key}' must be an int >= {low}, got {v!r}")
   if not float(t.perception_lr_scale) > 0:
     raise ValueError("config key 'train.perception_lr_scale' must be positive, got "
                      f"{t.perception_lr_scale!r}")

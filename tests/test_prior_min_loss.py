@@ -117,3 +117,28 @@ def test_model_decodes_k_prior_samples_and_the_loss_trains_the_prior_not_the_dec
   norm = lambda name: sum(float(jnp.sum(g ** 2)) for g in jax.tree.leaves(grads[name]))
   assert norm("prior_net") > 0          # the best sample's error moves the prior ...
   assert norm("decoder") == 0.0         # ... and never the decoder, frozen for the samples
+
+
+def test_slots_holding_every_actor_decode_what_the_full_padding_decodes():
+  """The prior samples on fewer slots than the padding N: the same draws and, when every
+  valid actor fits, the same waypoints (the SIM is padding invariant); with fewer slots than
+  actors only the decoded ones are in prior_valid."""
+  from tests.test_ilvm import CFG, MODEL, SCENE, VARS
+  from ilvm_jax.model import ilvm
+  graph = ilvm.labelled_graph(SCENE.actors, int(CFG.data.min_points))
+  key = jax.random.PRNGKey(5)
+  run = lambda slots: MODEL.apply(VARS, SCENE, graph, prior_samples=2, prior_slots=slots,
+                                  rngs={"latent": key})
+  full = run(0)
+  count = int(np.max(np.sum(np.asarray(graph.valid), -1)))
+  n = graph.valid.shape[-1]
+  assert 1 < count < n
+  fit = run(count)
+  np.testing.assert_array_equal(np.asarray(fit["prior_valid"]), np.asarray(full["prior_valid"]))
+  np.testing.assert_allclose(np.asarray(fit["prior_traj"]), np.asarray(full["prior_traj"]),
+                             rtol=1e-5, atol=1e-5)
+  few = run(1)
+  kept = np.asarray(few["prior_valid"])
+  assert np.all(kept.sum(-1) <= 1) and np.all(kept <= np.asarray(graph.loss_valid))
+  traj = np.asarray(few["prior_traj"])                       # (B, K, N, T, 2)
+  assert np.all(traj.transpose(0, 2, 1, 3, 4)[~kept] == 0)    # actors outside the slots

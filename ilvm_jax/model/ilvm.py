@@ -256,7 +256,8 @@ class ILVM(nn.Module):
     mu, _ = self.prior(x, xy_m, yaw_rad, valid)
     return self.decode(x, mu, xy_m, yaw_rad, valid)
 
-  def __call__(self, scene, graph: ForecastGraph | None = None, prior_samples: int = 0):
+  def __call__(self, scene, graph: ForecastGraph | None = None, prior_samples: int = 0,
+               prior_slots: int = 0):
     """Training forward pass on a batched, padded `ilvm_jax.types.Scene`.
 
     Args:
@@ -269,6 +270,10 @@ class ILVM(nn.Module):
         train.collision_weight, on the first; `losses.prior_best_of_k_loss`,
         train.prior_min_weight); their gradient reaches the prior (and what the prior
         reads), not the decoder.
+      prior_slots: > 0: decode the prior samples on this many actor slots only (static),
+        the graph's valid actors first and a random subset where a scene has more
+        (`refine.training_slots`); the decoder's SIM costs N^2, and training scenes hold
+        far fewer actors than the padding N. 0: all N.
     Needs the 'latent' rng stream (`rngs={'latent': key}`) for the posterior sample.
 
     Returns:
@@ -284,7 +289,8 @@ class ILVM(nn.Module):
       with local features
       (model.local_roi_size > 0) also velocity_mps, velocity_target_mps (B, N, 2) in each
       actor's frame, and velocity_valid (B, N) bool (`past_velocity`); with prior_samples
-      K > 0 also prior_traj (B, K, N, T, 2) the samples' waypoints in each actor's frame,
+      K > 0 also prior_traj (B, K, N, T, 2) the samples' waypoints in each actor's frame
+      (0 outside the slots), prior_valid (B, N) the loss actors decoded in the slots,
       prior_traj_ego (B, N, T, 2) the first sample's in the ego frame and
       collision_boxes, the rest of `scene_collision_loss`'s arguments (graph boxes at t,
       labelled sizes, loss_valid, labelled future centres, headings and target_valid).
@@ -323,17 +329,29 @@ class ILVM(nn.Module):
     if prior_samples > 0:
       # The decoder is frozen for these samples (variables and feature input under
       # stop_gradient), so only the reconstruction shapes it and the losses move the prior.
-      k = int(prior_samples)
-      z_prior = sample_diag_gaussian(self.make_rng("latent"),
-                                     jnp.broadcast_to(prior_mu, (k,) + prior_mu.shape),
-                                     jnp.broadcast_to(prior_sigma, (k,) + prior_sigma.shape))
+      k, n = int(prior_samples), valid.shape[-1]
+      m = n if prior_slots <= 0 else min(int(prior_slots), n)
+      key = self.make_rng("latent")
+      idx, _ = refine_lib.training_slots(jax.random.fold_in(key, 1), graph_valid, m)
+      take = lambda v: jnp.take_along_axis(v, idx.reshape(idx.shape + (1,) * (v.ndim - 2)), 1)
+      # drawn for all N actors, then taken: the slots do not change any actor's draw
+      z_all = sample_diag_gaussian(key, jnp.broadcast_to(prior_mu, (k,) + prior_mu.shape),
+                                   jnp.broadcast_to(prior_sigma, (k,) + prior_sigma.shape))
+      z_prior = jax.vmap(take)(z_all)
       frozen = jax.tree.map(jax.lax.stop_gradient, self.decoder.variables)
-      decoder, x_sg = self.decoder.clone(parent=None), jax.lax.stop_gradient(x)
-      traj_p = jax.vmap(lambda z: decoder.apply(frozen, x_sg, z, xy, yaw, graph_valid))(z_prior)
+      decoder = self.decoder.clone(parent=None)
+      x_s, xy_s, yaw_s, gv_s = take(jax.lax.stop_gradient(x)), take(xy), take(yaw), take(
+          graph_valid)
+      traj_s = jax.vmap(lambda z: decoder.apply(frozen, x_s, z, xy_s, yaw_s, gv_s))(z_prior)
+      scatter = jax.vmap(lambda full, i, v: full.at[i].set(v), in_axes=(None, 0, 0))
+      traj_p = jax.vmap(lambda t: scatter(jnp.zeros((n,) + t.shape[-2:], t.dtype), idx, t))(
+          traj_s)                                                          # (K, B, N, T, 2)
+      in_slot = scatter(jnp.zeros((n,), bool), idx, jnp.ones(idx.shape, bool))
       out["prior_traj"] = jnp.moveaxis(traj_p, 0, 1)
+      out["prior_valid"] = valid & in_slot
       out["prior_traj_ego"] = actor_to_ego(traj_p[0], xy, yaw)
       out["collision_boxes"] = (xy, yaw, jnp.asarray(a.length_m, jnp.float32),
-                                jnp.asarray(a.width_m, jnp.float32), valid, fut,
+                                jnp.asarray(a.width_m, jnp.float32), out["prior_valid"], fut,
                                 jnp.asarray(a.future_yaw_rad, jnp.float32), target_valid)
     if self.box_refine:   # last, so that it leaves the other draws of 'latent' as they were
       clean = labelled_graph(a, int(self.data_config.min_points))
