@@ -181,9 +181,9 @@ def get_config() -> ml_collections.ConfigDict:
   t.collision_weight = 0.0     # > 0: + this x the overlap (m) of a decoded prior sample's
                                # boxes, in the forecasting loss (losses.scene_collision_loss);
                                # trains the prior only (docs/results.md, one seed)
-  t.prior_min_weight = 0.0     # > 0: + this x the error of the best of prior_min_samples
-  t.prior_min_samples = 6      # decoded prior samples (losses.prior_best_of_k_loss); trains
-                               # the prior only (docs/results.md)
+  t.prior_min_weight = 1.0     # + this x the error of the best of prior_min_samples decoded
+  t.prior_min_samples = 6      # prior samples (losses.prior_best_of_k_loss; 0: off); trains
+                               # the prior only (docs/results.md, "The prior's own samples")
   t.prior_sample_slots = 32    # prior samples are decoded on this many actor slots (the
                                # valid ones first; 0: all data.max_actors)
   t.refine_weight = 1.0        # box refinement loss (losses.box_refine_loss; model.box_refine)

@@ -246,6 +246,8 @@ def test_total_loss_combination_and_jit():
       "actor_valid": jnp.array([[True, True, False], [False, False, False]]),
       "prior_mu": jnp.zeros((b, n, d)), "prior_sigma": jnp.ones((b, n, d)),
       "post_mu": jax.random.normal(k[4], (b, n, d)), "post_sigma": jnp.ones((b, n, d)) * 0.5,
+      "prior_traj": jax.random.normal(k[2], (b, 2, n, t, 2)) * 3.0,
+      "prior_valid": jnp.array([[True, True, False], [False, False, False]]),
   }
   pos = jax.random.uniform(k[5], (b, fx, fy)) > 0.8
   args = (outputs, pos.astype(jnp.float32), jnp.zeros((b, fx, fy, 6)), pos)
@@ -254,7 +256,12 @@ def test_total_loss_combination_and_jit():
   np.testing.assert_allclose(terms["forecast"], terms["huber"] + 0.05 * terms["kl"], rtol=1e-6)
   reg = terms["det_reg"] + cfg.det_iou_weight * terms.get("det_iou", 0.0)
   np.testing.assert_allclose(terms["det"], terms["det_cls"] + cfg.alpha * reg, rtol=1e-6)
-  np.testing.assert_allclose(loss, terms["det"] + cfg.lam * terms["forecast"], rtol=1e-6)
+  assert cfg.prior_min_weight > 0 and float(terms["prior_min"]) > 0
+  np.testing.assert_allclose(terms["prior_min"], losses.prior_best_of_k_loss(
+      outputs["prior_traj"], outputs["target"], outputs["target_valid"],
+      outputs["prior_valid"], huber_delta=cfg.huber_delta), rtol=1e-6)
+  fc = terms["forecast"] + cfg.prior_min_weight * terms["prior_min"]
+  np.testing.assert_allclose(loss, terms["det"] + cfg.lam * fc, rtol=1e-6)
   jl, _ = jax.jit(lambda *a: losses.ilvm_loss_from_config(*a, beta=0.05, train_config=cfg))(*args)
   np.testing.assert_allclose(jl, loss, rtol=1e-5)
 

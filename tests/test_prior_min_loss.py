@@ -74,9 +74,12 @@ def test_padding_cannot_reach_the_value_or_the_gradient():
 
 def test_config_keys_are_validated_and_need_the_prior_samples():
   c = default_config.get_config()
-  assert c.train.prior_min_weight == 0.0 and train_lib.prior_samples(c.train) == 0
-  c.train.prior_min_weight = 1.0
-  assert train_lib.prior_samples(c.train) == c.train.prior_min_samples
+  assert c.train.prior_min_weight == 1.0
+  assert train_lib.prior_samples(c.train) == c.train.prior_min_samples == 6
+  c.train.prior_min_weight = 0.0
+  assert train_lib.prior_samples(c.train) == 0      # off: no extra decode
+  c.train.collision_weight = 0.1
+  assert train_lib.prior_samples(c.train) == 1      # the collision term's one sample
   for key, bad in (("prior_min_weight", -1.0), ("prior_min_samples", 0)):
     d = default_config.get_config()
     d.train[key] = bad

@@ -179,7 +179,7 @@ def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(synth_dir, cache_di
   bad_step = int(str(err.value).split("step ")[1].split(":")[0])
   named = str(err.value).split(": ")[1].split(" (")[0].split(", ")
   assert set(named) <= {"loss", "det", "det_cls", "det_reg", "forecast", "huber", "kl",
-                        "velocity", "refine", "grad_norm", "update_norm", "param_norm",
+                        "velocity", "refine", "prior_min", "grad_norm", "update_norm", "param_norm",
                         *(f"refine_err_{t}" for t in losses.REFINE_TERMS)} and named
   saved = sorted(int(s) for s in os.listdir(tmp_path / "checkpoints") if s.isdigit())
   assert saved and max(saved) == bad_step - 1
