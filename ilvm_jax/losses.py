@@ -1,8 +1,11 @@
 """ILVM training objective (paper, "Learning"; supplementary, "Optimization Details").
 
-    L = L_det + lambda * L_forecast (+ w_v * L_velocity) (+ w_r * L_refine)
+    L = L_det + lambda * (L_forecast + w_m * L_prior_min) (+ w_v * L_velocity)
+        (+ w_r * L_refine)
     L_det = L_cls + alpha * L_reg     (L_cls: BCE with hard negatives, or a heat-map focal loss)
     L_forecast = Huber(Y - Y_gt) + beta * KL(q(Z | X, Y_gt) || p(Z | X))
+    L_prior_min = min over K decoded prior samples of the scene's Huber error (ours; trains
+      the prior only, the decoder frozen for them)
     L_velocity = smooth-L1(v - v_gt): the auxiliary velocity of the local actor features
       (model/roi.py `LocalFeatures`, our addition; only when the model outputs it)
     L_refine = Huber(box error): the second-stage box refinement (model/refine.py, ours;
@@ -25,6 +28,8 @@ depend on the batch size or traffic density, and document the choice):
   * Huber: summed over waypoints and (x, y) (as in the paper), averaged over the valid actors
     of the batch (max 1).
   * KL: summed over latent dimensions, averaged over the valid actors of the batch (max 1).
+  * L_prior_min: each scene's Huber error (as above) at its best sample, summed over the
+    batch's scenes, divided by the number of decoded valid actors (max 1).
   * L_velocity: smooth-L1 (delta 1 m/s) summed over (vx, vy), averaged over the actors with
     a labelled velocity (max 1).
   * L_refine: Huber (delta 0.1) / 0.1 summed over the 5 box terms, averaged over the

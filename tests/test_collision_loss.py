@@ -94,9 +94,31 @@ def test_config_key_is_validated_and_needs_the_prior_sample():
                      collision_weight=1.0)
 
 
-def test_model_decodes_a_prior_sample_and_the_loss_trains_the_prior_not_the_decoder():
-  from tests.test_ilvm import CFG, MODEL, SCENE, VARS, _finite
+def prior_only_gradient(loss_of_outputs, scene, prior_samples, key):
+  """(value, outputs, grads) of a loss on the model's prior samples, after checking that its
+  gradient moves the prior and never the decoder (frozen for the prior samples)."""
+  from tests.test_ilvm import CFG, MODEL, VARS, _finite
   from ilvm_jax.model import ilvm
+  graph = ilvm.labelled_graph(scene.actors, int(CFG.data.min_points))
+
+  def loss(params):
+    out = MODEL.apply({"params": params}, scene, graph, prior_samples=prior_samples,
+                      rngs={"latent": key})
+    return loss_of_outputs(out), out
+
+  (value, out), grads = jax.value_and_grad(loss, has_aux=True)(VARS["params"])
+  assert float(value) > 0 and _finite(grads)
+  plain = MODEL.apply(VARS, scene, graph, rngs={"latent": key})
+  assert "prior_traj" not in plain   # without prior_samples: no extra decode
+  np.testing.assert_array_equal(np.asarray(plain["traj"]), np.asarray(out["traj"]))
+  norm = lambda name: sum(float(jnp.sum(g ** 2)) for g in jax.tree.leaves(grads[name]))
+  assert norm("prior_net") > 0          # the loss moves the prior ...
+  assert norm("decoder") == 0.0         # ... and never the decoder, frozen for the samples
+  return value, out, grads
+
+
+def test_model_decodes_a_prior_sample_and_the_loss_trains_the_prior_not_the_decoder():
+  from tests.test_ilvm import CFG, MODEL, SCENE, VARS
   cfg = CFG.copy_and_resolve_references()
   cfg.train.collision_weight = 1.0
   key = jax.random.PRNGKey(3)
@@ -105,23 +127,10 @@ def test_model_decodes_a_prior_sample_and_the_loss_trains_the_prior_not_the_deco
   xy = np.array(SCENE.actors.xy_m)
   xy[0, 1] = xy[0, 0] + 1.0
   scene = dataclasses.replace(SCENE, actors=dataclasses.replace(SCENE.actors, xy_m=xy))
-  graph = ilvm.labelled_graph(scene.actors, int(cfg.data.min_points))
-
-  def col(params):
-    out = MODEL.apply({"params": params}, scene, graph, prior_samples=1,
-                      rngs={"latent": key})
-    return losses.scene_collision_loss(out["prior_traj_ego"], *out["collision_boxes"]), out
-
-  (value, out), grads = jax.value_and_grad(col, has_aux=True)(VARS["params"])
+  col = lambda out: losses.scene_collision_loss(out["prior_traj_ego"], *out["collision_boxes"])
+  _, out, _ = prior_only_gradient(col, scene, 1, key)
   assert out["prior_traj_ego"].shape == out["traj"].shape
-  assert float(value) > 0 and _finite(grads)
-  plain = MODEL.apply(VARS, scene, graph, rngs={"latent": key})
-  assert "prior_traj_ego" not in plain   # off by default: no extra decode
-  np.testing.assert_array_equal(np.asarray(plain["traj"]), np.asarray(out["traj"]))
   loss, terms = train_lib.compute_loss(VARS["params"], scene, key, model=MODEL,
                                        config=train_lib.step_config(cfg), beta=0.1,
                                        noise=False)
   assert float(terms["collision"]) > 0 and np.isfinite(float(loss))
-  norm = lambda name: sum(float(jnp.sum(g ** 2)) for g in jax.tree.leaves(grads[name]))
-  assert norm("prior_net") > 0          # the sample's overlap moves the prior ...
-  assert norm("decoder") == 0.0         # ... and never the decoder, frozen for this sample

@@ -91,35 +91,24 @@ def test_config_keys_are_validated_and_need_the_prior_samples():
 
 
 def test_model_decodes_k_prior_samples_and_the_loss_trains_the_prior_not_the_decoder():
-  from tests.test_ilvm import CFG, MODEL, SCENE, VARS, _finite
-  from ilvm_jax.model import ilvm
+  from tests.test_collision_loss import prior_only_gradient
+  from tests.test_ilvm import CFG, MODEL, SCENE, VARS
   cfg = CFG.copy_and_resolve_references()
   cfg.train.prior_min_weight = 1.0
   cfg.train.prior_min_samples = 3
   key = jax.random.PRNGKey(4)
-  graph = ilvm.labelled_graph(SCENE.actors, int(cfg.data.min_points))
-
-  def pmin(params):
-    out = MODEL.apply({"params": params}, SCENE, graph, prior_samples=3, rngs={"latent": key})
-    return losses.prior_best_of_k_loss(out["prior_traj"], out["target"], out["target_valid"],
-                                       out["actor_valid"], huber_delta=1.0), out
-
-  (value, out), grads = jax.value_and_grad(pmin, has_aux=True)(VARS["params"])
+  pmin = lambda out: losses.prior_best_of_k_loss(out["prior_traj"], out["target"],
+                                                 out["target_valid"], out["prior_valid"],
+                                                 huber_delta=1.0)
+  _, out, _ = prior_only_gradient(pmin, SCENE, 3, key)
   b, n, t, _ = out["traj"].shape
   assert out["prior_traj"].shape == (b, 3, n, t, 2)
   samples = np.asarray(out["prior_traj"])
   assert not np.allclose(samples[:, 0], samples[:, 1])   # distinct draws
-  assert float(value) > 0 and _finite(grads)
-  plain = MODEL.apply(VARS, SCENE, graph, rngs={"latent": key})
-  assert "prior_traj" not in plain   # off by default: no extra decode
-  np.testing.assert_array_equal(np.asarray(plain["traj"]), np.asarray(out["traj"]))
   loss, terms = train_lib.compute_loss(VARS["params"], SCENE, key, model=MODEL,
                                        config=train_lib.step_config(cfg), beta=0.1,
                                        noise=False)
   assert float(terms["prior_min"]) > 0 and np.isfinite(float(loss))
-  norm = lambda name: sum(float(jnp.sum(g ** 2)) for g in jax.tree.leaves(grads[name]))
-  assert norm("prior_net") > 0          # the best sample's error moves the prior ...
-  assert norm("decoder") == 0.0         # ... and never the decoder, frozen for the samples
 
 
 def test_slots_holding_every_actor_decode_what_the_full_padding_decodes():
