@@ -110,10 +110,15 @@ def test_noise_does_not_move_the_posterior_sample_key(monkeypatch):
   noisy = _noisy_config(pose_noise_xy_m=0.5, pose_noise_yaw_deg=10.0, graph_drop_prob=0.3,
                         graph_distractor_prob=1.0)
   key = jax.random.PRNGKey(11)
+  per_run = []
   for c in (CFG, noisy):
+    seen.clear()
     train_lib.compute_loss(VARS["params"], SCENE, key, model=MODEL, config=c, beta=1.0)
-  assert len(seen) == 2
-  np.testing.assert_array_equal(np.asarray(seen[0]), np.asarray(seen[1]))
+    per_run.append([np.asarray(k) for k in seen])
+  # the posterior sample, then the prior samples of the best-of-K term (on by default)
+  assert len(per_run[0]) == len(per_run[1]) == 2
+  for a, b in zip(*per_run):
+    np.testing.assert_array_equal(a, b)
 
 
 def test_validation_scores_the_clean_graph():
