@@ -1,4 +1,4 @@
-"""The scene-collision loss (losses.scene_collision_loss, train.collision_weight)."""
+"""The scene-collision loss (sample_losses.scene_collision_loss, train.collision_weight)."""
 import dataclasses
 
 import jax
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from configs import default as default_config
-from ilvm_jax import losses, train_lib
+from ilvm_jax import losses, sample_losses, train_lib
 
 T = 4
 
@@ -28,7 +28,7 @@ def _scene():
 
 
 def _loss(s, traj=None):
-  return losses.scene_collision_loss(s["traj"] if traj is None else traj, s["xy"], s["yaw"],
+  return sample_losses.scene_collision_loss(s["traj"] if traj is None else traj, s["xy"], s["yaw"],
                                      s["length"], s["width"], s["valid"], s["gt"], s["gt_yaw"],
                                      s["gt_valid"])
 
@@ -77,7 +77,7 @@ def test_actor_permutation_and_se2_invariance_and_jit():
   moved = dict(s, traj=s["traj"] @ rot.T + shift, xy=s["xy"] @ rot.T + shift,
                gt=s["gt"] @ rot.T + shift, yaw=s["yaw"] + th, gt_yaw=s["gt_yaw"] + th)
   assert float(_loss(moved)) == pytest.approx(ref, abs=1e-4)
-  jitted = jax.jit(losses.scene_collision_loss)(s["traj"], s["xy"], s["yaw"], s["length"],
+  jitted = jax.jit(sample_losses.scene_collision_loss)(s["traj"], s["xy"], s["yaw"], s["length"],
                                                  s["width"], s["valid"], s["gt"], s["gt_yaw"],
                                                  s["gt_valid"])
   assert float(jitted) == pytest.approx(ref, abs=1e-6)
@@ -127,7 +127,7 @@ def test_model_decodes_a_prior_sample_and_the_loss_trains_the_prior_not_the_deco
   xy = np.array(SCENE.actors.xy_m)
   xy[0, 1] = xy[0, 0] + 1.0
   scene = dataclasses.replace(SCENE, actors=dataclasses.replace(SCENE.actors, xy_m=xy))
-  col = lambda out: losses.scene_collision_loss(out["prior_traj_ego"], *out["collision_boxes"])
+  col = lambda out: sample_losses.scene_collision_loss(out["prior_traj_ego"], *out["collision_boxes"])
   _, out, _ = prior_only_gradient(col, scene, 1, key)
   assert out["prior_traj_ego"].shape == out["traj"].shape
   loss, terms = train_lib.compute_loss(VARS["params"], scene, key, model=MODEL,

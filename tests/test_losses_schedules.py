@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from configs import default as default_config
-from ilvm_jax import losses, schedules
+from ilvm_jax import losses, sample_losses, schedules
 
 
 # ----------------------------------------------------------------------------- Huber / BCE
@@ -257,7 +257,7 @@ def test_total_loss_combination_and_jit():
   reg = terms["det_reg"] + cfg.det_iou_weight * terms.get("det_iou", 0.0)
   np.testing.assert_allclose(terms["det"], terms["det_cls"] + cfg.alpha * reg, rtol=1e-6)
   assert cfg.prior_min_weight > 0 and float(terms["prior_min"]) > 0
-  np.testing.assert_allclose(terms["prior_min"], losses.prior_best_of_k_loss(
+  np.testing.assert_allclose(terms["prior_min"], sample_losses.prior_best_of_k_loss(
       outputs["prior_traj"], outputs["target"], outputs["target_valid"],
       outputs["prior_valid"], huber_delta=cfg.huber_delta), rtol=1e-6)
   fc = terms["forecast"] + cfg.prior_min_weight * terms["prior_min"]

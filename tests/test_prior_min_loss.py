@@ -1,11 +1,11 @@
-"""The best-of-K prior-sample loss (losses.prior_best_of_k_loss, train.prior_min_weight)."""
+"""The best-of-K prior-sample loss (sample_losses.prior_best_of_k_loss, train.prior_min_weight)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from configs import default as default_config
-from ilvm_jax import losses, train_lib
+from ilvm_jax import losses, sample_losses, train_lib
 
 
 def _case(seed=0, b=2, k=3, n=4, t=5):
@@ -29,8 +29,8 @@ def _reference(traj, target, target_valid, actor_valid, delta=1.0):
 def test_matches_a_numpy_reference_and_jit():
   case = _case()
   ref = _reference(*case)
-  got = losses.prior_best_of_k_loss(*case, huber_delta=1.0)
-  jitted = jax.jit(lambda *a: losses.prior_best_of_k_loss(*a, huber_delta=1.0))(*case)
+  got = sample_losses.prior_best_of_k_loss(*case, huber_delta=1.0)
+  jitted = jax.jit(lambda *a: sample_losses.prior_best_of_k_loss(*a, huber_delta=1.0))(*case)
   assert float(got) == pytest.approx(ref, rel=1e-5)
   assert float(jitted) == pytest.approx(ref, rel=1e-5)
 
@@ -38,11 +38,11 @@ def test_matches_a_numpy_reference_and_jit():
 def test_zero_when_one_sample_is_the_truth_and_invariant_to_the_sample_order():
   traj, target, tv, av = _case(1)
   traj[:, 2] = target
-  assert float(losses.prior_best_of_k_loss(traj, target, tv, av, huber_delta=1.0)) == 0.0
+  assert float(sample_losses.prior_best_of_k_loss(traj, target, tv, av, huber_delta=1.0)) == 0.0
   traj, target, tv, av = _case(2)
   perm = traj[:, ::-1]
-  a = losses.prior_best_of_k_loss(traj, target, tv, av, huber_delta=1.0)
-  b = losses.prior_best_of_k_loss(perm, target, tv, av, huber_delta=1.0)
+  a = sample_losses.prior_best_of_k_loss(traj, target, tv, av, huber_delta=1.0)
+  b = sample_losses.prior_best_of_k_loss(perm, target, tv, av, huber_delta=1.0)
   assert float(a) == pytest.approx(float(b), rel=1e-6)
 
 
@@ -53,14 +53,14 @@ def test_scene_level_min_not_actor_level():
   traj = np.zeros((1, 2, 2, 1, 2), np.float32)
   traj[0, 0, 1] = 3.0   # sample 0: actor 1 off by (3, 3)
   traj[0, 1, 0] = 3.0   # sample 1: actor 0 off by (3, 3)
-  val = losses.prior_best_of_k_loss(traj, target, np.ones((1, 2, 1), bool),
+  val = sample_losses.prior_best_of_k_loss(traj, target, np.ones((1, 2, 1), bool),
                                     np.ones((1, 2), bool), huber_delta=1.0)
   assert float(val) == pytest.approx(2 * 2.5 / 2)
 
 
 def test_padding_cannot_reach_the_value_or_the_gradient():
   traj, target, tv, av = _case(3)
-  f = lambda tr: losses.prior_best_of_k_loss(tr, target_p, tv, av, huber_delta=1.0)
+  f = lambda tr: sample_losses.prior_best_of_k_loss(tr, target_p, tv, av, huber_delta=1.0)
   target_p = target.copy()
   clean_v, clean_g = jax.value_and_grad(f)(jnp.asarray(traj))
   bad = traj.copy()
@@ -97,7 +97,7 @@ def test_model_decodes_k_prior_samples_and_the_loss_trains_the_prior_not_the_dec
   cfg.train.prior_min_weight = 1.0
   cfg.train.prior_min_samples = 3
   key = jax.random.PRNGKey(4)
-  pmin = lambda out: losses.prior_best_of_k_loss(out["prior_traj"], out["target"],
+  pmin = lambda out: sample_losses.prior_best_of_k_loss(out["prior_traj"], out["target"],
                                                  out["target_valid"], out["prior_valid"],
                                                  huber_delta=1.0)
   _, out, _ = prior_only_gradient(pmin, SCENE, 3, key)

@@ -266,8 +266,8 @@ class ILVM(nn.Module):
         inference, able to detect only what the sensor saw, forecasts. The train step passes
         a perturbed one (`augment.training_graph`).
       prior_samples: also decode this many (static) reparameterised prior samples, as
-        inference draws them, for the losses on prior samples (`losses.scene_collision_loss`,
-        train.collision_weight, on the first; `losses.prior_best_of_k_loss`,
+        inference draws them, for the losses on them (`ilvm_jax.sample_losses`: the
+        collision term, train.collision_weight, on the first; the best-of-K term,
         train.prior_min_weight); their gradient reaches the prior (and what the prior
         reads), not the decoder.
       prior_slots: > 0: decode the prior samples on this many actor slots only (static),
