@@ -141,6 +141,8 @@ def get_config() -> ml_collections.ConfigDict:
   # Forecasting heads on cached actor features (ilvm_jax/heads: ablations M1-M5, baselines).
   h = m.heads = ml_collections.ConfigDict()
   h.huber_delta = 1.0          # Huber threshold (m) of the implicit heads (as train.huber_delta)
+  h.prior_min_weight = 1.0     # latent heads: best-of-K prior term (as train.prior_min_weight)
+  h.prior_min_samples = 6      # ... its K (as train.prior_min_samples)
   h.sigma_min_m = 0.05         # lower bound of every Gaussian output sigma, metres
   h.mlp_hidden = 128           # per-actor MLP width of MTP / MultiPath
   h.num_modes = 6              # MTP / MultiPath trajectory modes K

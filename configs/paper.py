@@ -55,4 +55,5 @@ def get_config() -> ml_collections.ConfigDict:
   t.beta_cycle_steps = 10_000
   t.beta_warmup_steps = 40_000
   t.prior_min_weight = 0.0     # the paper trains the prior by the KL alone
+  c.model.heads.prior_min_weight = 0.0   # ... and so do its heads (M0-M5)
   return c

@@ -13,7 +13,11 @@ the implicit heads use `ilvm_jax.losses.forecast_loss` (Huber summed over waypoi
 (x, y), mean over valid actors, + beta KL(q || p), KL mean over valid actors) exactly as the
 full model; M1 replaces the Huber term by the bivariate-Gaussian NLL summed over valid
 waypoints (same reduction). For M2, p = N(0, I) (the KL is against it, and it is what is
-sampled at inference).
+sampled at inference). With `model.heads.prior_min_weight` > 0 (as `train.prior_min_weight`
+for the full model) the loss adds `sample_losses.prior_best_of_k_loss` of
+`model.heads.prior_min_samples` prior samples decoded with the decoder frozen, so the term
+trains the prior only (M1: on each sample's mean waypoints; M2: skipped, its prior has no
+parameters).
 
 Sampling ('sample'): the prior runs once, S latents Z^s = mu + sigma * eps^s are drawn and
 decoded in parallel: z carries a leading S axis that broadcasts through the decoder
@@ -33,7 +37,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ilvm_jax import losses
+from ilvm_jax import losses, sample_losses
 from ilvm_jax.heads import gaussian
 from ilvm_jax.heads.base import (HeadBase, actor_mean, base_metrics, masked, sanitize_inputs,
                                  sanitize_target, waypoint_sum)
@@ -128,19 +132,50 @@ class LatentHead(HeadBase):
     post_mu, post_sigma = self.encoder(x, target, mask, xy_m, yaw_rad, valid)
     z = latent.sample_diag_gaussian(self.make_rng("sample"), post_mu, post_sigma)
     out = self.decoder(x, masked(z, valid), xy_m, yaw_rad, valid)
+    extra = {}
+    if self.prior_min_weight > 0:
+      extra["prior_min"] = self.prior_min(x, xy_m, yaw_rad, valid, prior_mu, prior_sigma,
+                                          target, mask)
     if not self.explicit:
       loss, terms = losses.forecast_loss(out, target, mask, valid, prior_mu, prior_sigma,
                                          post_mu, post_sigma, beta=beta,
                                          huber_delta=float(self.hc.huber_delta))
-      return loss, base_metrics(loss, terms["huber"], terms["kl"], valid, huber=terms["huber"])
+      loss = loss + self.prior_min_weight * extra.get("prior_min", 0.0)
+      return loss, base_metrics(loss, terms["huber"], terms["kl"], valid, huber=terms["huber"],
+                                **extra)
     mu, sigma, rho = out
     nll = actor_mean(waypoint_sum(gaussian.nll(target, mu, sigma, rho), mask), valid)
     v = valid[..., None]
     kl_actor = losses.gaussian_kl(jnp.where(v, post_mu, 0.0), jnp.where(v, post_sigma, 1.0),
                                   jnp.where(v, prior_mu, 0.0), jnp.where(v, prior_sigma, 1.0))
     kl = actor_mean(kl_actor, valid)
-    loss = nll + beta * kl
-    return loss, base_metrics(loss, nll, kl, valid, nll=nll)
+    loss = nll + beta * kl + self.prior_min_weight * extra.get("prior_min", 0.0)
+    return loss, base_metrics(loss, nll, kl, valid, nll=nll, **extra)
+
+  @property
+  def prior_min_weight(self) -> float:
+    """Weight of the best-of-K prior term; 0 for the fixed prior (nothing to train)."""
+    w = float(self.hc.get("prior_min_weight", 0.0))
+    return 0.0 if self.prior_kind == "fixed" else w
+
+  def prior_min(self, x, xy_m, yaw_rad, valid, prior_mu, prior_sigma, target, mask):
+    """() `sample_losses.prior_best_of_k_loss` of K = `model.heads.prior_min_samples` prior
+    samples (one draw of the 'sample' rng, after the posterior's), decoded with the decoder's
+    variables and the features under stop_gradient: its gradient reaches the prior only.
+    M1 scores each sample's mean waypoints."""
+    k = int(self.hc.prior_min_samples)
+    shape = (k,) + prior_mu.shape
+    z = latent.sample_diag_gaussian(self.make_rng("sample"), jnp.broadcast_to(prior_mu, shape),
+                                    jnp.broadcast_to(prior_sigma, shape))   # (K, B, N, L)
+    frozen = jax.tree.map(jax.lax.stop_gradient, self.decoder.variables)
+    out = self.decoder.clone(parent=None).apply(frozen, jax.lax.stop_gradient(x),
+                                                masked(z, valid), xy_m, yaw_rad, valid)
+    traj = out[0] if self.explicit else out                            # (K, ..., N, T, 2)
+    n, t = valid.shape[-1], target.shape[-2]
+    traj = jnp.moveaxis(traj.reshape((k, -1, n, t, 2)), 0, 1)            # (B', K, N, T, 2)
+    return sample_losses.prior_best_of_k_loss(
+        traj, target.reshape((-1, n, t, 2)), mask.reshape((-1, n, t)), valid.reshape((-1, n)),
+        huber_delta=float(self.hc.huber_delta))
 
   def noise_spec(self, num_samples, batch_shape):
     spec = {"z": ((num_samples,) + batch_shape + (int(self.model_config.latent_dim),),
