@@ -188,6 +188,8 @@ def get_config() -> ml_collections.ConfigDict:
                                # the prior only (docs/results.md, "The prior's own samples")
   t.prior_sample_slots = 32    # prior samples are decoded on this many actor slots (the
                                # valid ones first; 0: all data.max_actors)
+  t.prior_sample_decoder_grad = False  # True: the losses on prior samples train the decoder
+                               # too (its variables; the features stay frozen)
   t.refine_weight = 1.0        # box refinement loss (losses.box_refine_loss; model.box_refine)
   t.huber_delta = 1.0
   t.log_every = 50

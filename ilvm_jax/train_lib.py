@@ -130,7 +130,8 @@ def detection_grid(config) -> BevGrid:
 
 
 # Train-config keys that compute_loss reads itself (the loss weights: losses.TRAIN_KEYS).
-LOSS_TRAIN_KEYS = ("det_heat_size_fraction", "prior_min_samples", "prior_sample_slots")
+LOSS_TRAIN_KEYS = ("det_heat_size_fraction", "prior_min_samples", "prior_sample_slots",
+                   "prior_sample_decoder_grad")
 
 
 def prior_samples(train_config) -> int:
@@ -156,6 +157,7 @@ def compute_loss(params, batch, key, *, model, config, beta, noise: bool = True)
   outputs = model.apply({"params": params}, batch, graph,
                         prior_samples=prior_samples(config.train),
                         prior_slots=int(config.train.prior_sample_slots),
+                        prior_decoder_grad=bool(config.train.prior_sample_decoder_grad),
                         rngs={"latent": key})
   grid = detection_grid(config)
   cls_t, box_t, pos, ignore = detection_targets(
@@ -388,6 +390,9 @@ def validate_train_config(config) -> None:
     v = t[key]
     if isinstance(v, bool) or not isinstance(v, int) or v < low:
       raise ValueError(f"config key 'train.{key}' must be an int >= {low}, got {v!r}")
+  if not isinstance(t.prior_sample_decoder_grad, bool):
+    raise ValueError("config key 'train.prior_sample_decoder_grad' must be a bool, got "
+                     f"{t.prior_sample_decoder_grad!r}")
   if not float(t.perception_lr_scale) > 0:
     raise ValueError("config key 'train.perception_lr_scale' must be positive, got "
                      f"{t.perception_lr_scale!r}")

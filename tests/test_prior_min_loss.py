@@ -111,6 +111,34 @@ def test_model_decodes_k_prior_samples_and_the_loss_trains_the_prior_not_the_dec
   assert float(terms["prior_min"]) > 0 and np.isfinite(float(loss))
 
 
+def test_decoder_grad_option_trains_the_decoder_and_leaves_every_other_gradient():
+  """train.prior_sample_decoder_grad: the decoder's variables take the term's gradient; the
+  prior's and every other module's gradient is the frozen decoder's (the decoder's feature
+  input stays under stop_gradient)."""
+  from tests.test_ilvm import CFG, MODEL, SCENE, VARS
+  from ilvm_jax.model import ilvm
+  graph = ilvm.labelled_graph(SCENE.actors, int(CFG.data.min_points))
+  key = jax.random.PRNGKey(4)
+
+  def grads(decoder_grad):
+    def loss(params):
+      out = MODEL.apply({"params": params}, SCENE, graph, prior_samples=3,
+                        prior_decoder_grad=decoder_grad, rngs={"latent": key})
+      return sample_losses.prior_best_of_k_loss(out["prior_traj"], out["target"],
+                                                out["target_valid"], out["prior_valid"],
+                                                huber_delta=1.0)
+    return jax.grad(loss)(VARS["params"])
+
+  frozen, trained = grads(False), grads(True)
+  norm = lambda tree: sum(float(jnp.sum(g ** 2)) for g in jax.tree.leaves(tree))
+  assert norm(frozen["decoder"]) == 0.0 and norm(trained["decoder"]) > 0.0
+  assert norm(trained["prior_net"]) > 0.0
+  for name in frozen:
+    if name != "decoder":
+      jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-8),
+                   frozen[name], trained[name])
+
+
 def test_slots_holding_every_actor_decode_what_the_full_padding_decodes():
   """The prior samples on fewer slots than the padding N: the same draws and, when every
   valid actor fits, the same waypoints (the SIM is padding invariant); with fewer slots than

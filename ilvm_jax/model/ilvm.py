@@ -257,7 +257,7 @@ class ILVM(nn.Module):
     return self.decode(x, mu, xy_m, yaw_rad, valid)
 
   def __call__(self, scene, graph: ForecastGraph | None = None, prior_samples: int = 0,
-               prior_slots: int = 0):
+               prior_slots: int = 0, prior_decoder_grad: bool = False):
     """Training forward pass on a batched, padded `ilvm_jax.types.Scene`.
 
     Args:
@@ -269,7 +269,9 @@ class ILVM(nn.Module):
         inference draws them, for the losses on them (`ilvm_jax.sample_losses`: the
         collision term, train.collision_weight, on the first; the best-of-K term,
         train.prior_min_weight); their gradient reaches the prior (and what the prior
-        reads), not the decoder.
+        reads), not the decoder, unless prior_decoder_grad.
+      prior_decoder_grad: the decoder's variables take these losses' gradient too (the
+        features it reads stay under stop_gradient); train.prior_sample_decoder_grad.
       prior_slots: > 0: decode the prior samples on this many actor slots only (static),
         the graph's valid actors first and a random subset where a scene has more
         (`refine.training_slots`); the decoder's SIM costs N^2, and training scenes hold
@@ -328,7 +330,9 @@ class ILVM(nn.Module):
                  velocity_valid=v_valid & valid)
     if prior_samples > 0:
       # The decoder is frozen for these samples (variables and feature input under
-      # stop_gradient), so only the reconstruction shapes it and the losses move the prior.
+      # stop_gradient), so only the reconstruction shapes it and the losses move the prior;
+      # with prior_decoder_grad its variables learn from them too (the SIM decoder is the
+      # one part that sees every actor's latent, so it alone can make samples agree).
       k, n = int(prior_samples), valid.shape[-1]
       m = n if prior_slots <= 0 else min(int(prior_slots), n)
       key = self.make_rng("latent")
@@ -338,7 +342,8 @@ class ILVM(nn.Module):
       z_all = sample_diag_gaussian(key, jnp.broadcast_to(prior_mu, (k,) + prior_mu.shape),
                                    jnp.broadcast_to(prior_sigma, (k,) + prior_sigma.shape))
       z_prior = jax.vmap(take)(z_all)
-      frozen = jax.tree.map(jax.lax.stop_gradient, self.decoder.variables)
+      frozen = (self.decoder.variables if prior_decoder_grad else
+                jax.tree.map(jax.lax.stop_gradient, self.decoder.variables))
       decoder = self.decoder.clone(parent=None)
       x_s, xy_s, yaw_s, gv_s = take(jax.lax.stop_gradient(x)), take(xy), take(yaw), take(
           graph_valid)
