@@ -141,6 +141,13 @@ def validate_eval_config(config) -> None:
   tau = config.model.sample_temperature
   if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not 0 < tau < float("inf"):
     raise ValueError(f"config key 'model.sample_temperature' must be a number > 0, got {tau!r}")
+  rho, ell = config.model.sample_correlation, config.model.sample_correlation_m
+  if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not 0 <= rho < 1:
+    raise ValueError(f"config key 'model.sample_correlation' must be a number in [0, 1), got "
+                     f"{rho!r}")
+  if isinstance(ell, bool) or not isinstance(ell, (int, float)) or not ell > 0:
+    raise ValueError(f"config key 'model.sample_correlation_m' must be a number > 0, got "
+                     f"{ell!r}")
 
 
 def format_table(result: dict) -> str:

@@ -220,3 +220,62 @@ def test_bad_sample_temperature_names_the_key(tau):
   cfg["model"]["sample_temperature"] = tau
   with pytest.raises(ValueError, match="config key 'model.sample_temperature'"):
     eval_lib.validate_eval_config(as_config(cfg))
+
+
+# ---------------------------------------------------------------- correlated actor noise
+def _corr_model(rho, length_m=20.0):
+  cfg = test_config.get_config()
+  cfg.model.sample_correlation = rho
+  cfg.model.sample_correlation_m = length_m
+  return ilvm.build_model(cfg)
+
+
+def test_noise_root_squares_to_the_kernel_with_unit_marginals_and_identity_padding():
+  _, xy, _, v = SCENE
+  root = np.asarray(sampling.noise_sqrt_covariance(xy, v, 0.8, 10.0), np.float64)
+  k = root @ root.T
+  np.testing.assert_allclose(np.diag(k), 1.0, atol=1e-5)          # each actor's prior marginal
+  np.testing.assert_allclose(root, root.T, atol=1e-6)             # the symmetric root
+  xyv = np.asarray(xy, np.float64)[VALID]
+  d2 = np.sum((xyv[:, None] - xyv[None]) ** 2, -1)
+  want = 0.8 * np.exp(-d2 / 200.0) + 0.2 * np.eye(len(xyv))
+  np.testing.assert_allclose(k[np.ix_(VALID, VALID)], want, atol=1e-5)
+  np.testing.assert_allclose(root[np.ix_(~VALID, ~VALID)], np.eye(int((~VALID).sum())),
+                             atol=1e-6)
+  assert np.all(root[np.ix_(VALID, ~VALID)] == 0)
+  assert want[~np.eye(len(xyv), dtype=bool)].max() > 0.3         # some pairs are close
+
+
+def test_correlated_samples_keep_the_sampler_properties():
+  """rho > 0: bucketing, chunks and the slot order of padding leave the samples as they are,
+  a permutation of the actors permutes them; rho = 0 is bitwise the independent sampler."""
+  np.testing.assert_array_equal(_sample(4, model=_corr_model(0.0)), _sample(4))
+  m = _corr_model(0.7)
+  full, bucketed = _sample(5, 0, bucket=0, model=m), _sample(5, 0, bucket=8, model=m)
+  np.testing.assert_allclose(bucketed, full, rtol=1e-5, atol=1e-4)
+  np.testing.assert_allclose(_sample(5, 2, model=m), bucketed, rtol=1e-5, atol=1e-4)
+  assert np.isfinite(full).all() and np.all(full[:, ~VALID] == 0)
+  assert np.abs(full - _sample(5))[:, VALID].max() > 1e-3          # the noise did change
+
+
+def test_correlated_noise_is_permutation_equivariant():
+  _, xy, _, v = SCENE
+  perm = np.random.default_rng(3).permutation(N)
+  eps = jax.random.normal(jax.random.PRNGKey(1), (N, 4))
+  root = sampling.noise_sqrt_covariance(xy, v, 0.6, 15.0)
+  root_p = sampling.noise_sqrt_covariance(xy[perm], v[perm], 0.6, 15.0)
+  np.testing.assert_allclose(sampling.correlate_noise(eps[perm], root_p),
+                             np.asarray(sampling.correlate_noise(eps, root))[perm], atol=1e-5)
+
+
+@pytest.mark.parametrize("key,value", [("sample_correlation", 1.0),
+                                       ("sample_correlation", -0.1),
+                                       ("sample_correlation", True),
+                                       ("sample_correlation_m", 0.0)])
+def test_bad_sample_correlation_names_the_key(key, value):
+  cfg = test_config.get_config().to_dict()
+  as_config = lambda d: ml_collections.ConfigDict(d, type_safe=False)
+  eval_lib.validate_eval_config(as_config(cfg))
+  cfg["model"][key] = value
+  with pytest.raises(ValueError, match=f"config key 'model.{key}'"):
+    eval_lib.validate_eval_config(as_config(cfg))

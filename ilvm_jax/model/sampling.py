@@ -17,6 +17,12 @@ chunk, not S. What keeps the work down:
   whatever the bucket, the chunk or the slot order of padding (tested bitwise on CPU).
 * Terms that do not depend on Z (the pose part of the edge MLP, W_x x in H0) are computed
   once per call by construction (latent.py, sim.py); the last edge bias after the max.
+* `model.sample_correlation` rho > 0 (0: the paper's independent actors) correlates the
+  actors' noise by distance, eps = K^(1/2) eps_indep with K_ij = (1 - rho) [i = j] +
+  rho exp(-d_ij^2 / 2 l^2), l = `model.sample_correlation_m` (`correlate_noise`): every
+  actor's samples keep exactly its prior marginal, only the joint changes, so nearby
+  actors (a queue) draw alike. The symmetric square root keeps samples permutation
+  equivariant, and padded actors are uncorrelated, so bucketing does not change them.
 * Chunks are cache-sized (`auto_chunk`) and balanced (S = 15 at a budget of 14 runs two
   chunks of 8, not 14 + 14): `resolve_chunk` and `map_chunks`, which the latent heads
   (`heads/latent_head.py`) sample with too.
@@ -99,6 +105,35 @@ def map_chunks(fn, xs, chunk: int):
   return jax.tree.map(lambda a: a.reshape((n_chunks * chunk,) + a.shape[2:])[:s], y)
 
 
+def noise_sqrt_covariance(xy_m, valid, rho: float, length_m: float):
+  """(..., N, N) K^(1/2) of the actors' noise correlation K_ij = (1 - rho) [i = j] +
+  rho exp(-|xy_i - xy_j|^2 / (2 length_m^2)) among valid actors, the identity elsewhere.
+
+  K is positive definite (an RBF kernel, PSD, plus (1 - rho) I) with unit diagonal, so
+  K^(1/2) eps has each actor's N(0, 1) marginal; the symmetric root (eigh) commutes with
+  a permutation of the actors (a Cholesky factor would depend on their order).
+  """
+  valid = jnp.asarray(valid, bool)
+  xy = jnp.where(valid[..., None], jnp.asarray(xy_m, jnp.float32), 0.0)
+  d2 = jnp.sum((xy[..., :, None, :] - xy[..., None, :, :]) ** 2, -1)
+  pair = valid[..., :, None] & valid[..., None, :]
+  n = valid.shape[-1]
+  eye = jnp.eye(n, dtype=jnp.float32)
+  k = jnp.where(pair, rho * jnp.exp(-d2 / (2.0 * length_m ** 2)), 0.0) * (1.0 - eye)
+  k = k + eye
+  lam, vec = jnp.linalg.eigh(k)
+  root = jnp.einsum("...ij,...j,...kj->...ik", vec, jnp.sqrt(jnp.maximum(lam, 0.0)), vec)
+  # K is block diagonal (valid block, identity); eigh may mix the blocks' eigenvectors of
+  # eigenvalue 1 in the last bits, so the blocks are cut apart exactly
+  return jnp.where(pair, root, eye)
+
+
+def correlate_noise(eps, root):
+  """eps (..., N, L) independent N(0, 1) -> root @ eps (root (..., N, N) from
+  `noise_sqrt_covariance`): each latent dimension correlated across actors."""
+  return jnp.einsum("...ij,...jl->...il", root, eps)
+
+
 def sample_keys(rng, num_samples: int):
   """The per-sample keys `sample_scenes` uses: sample s decodes z_s drawn with keys[s]."""
   return jax.random.split(rng, num_samples)
@@ -162,9 +197,14 @@ def _sample(model, params, x, xy_m, yaw_rad, valid, perm, rng, num_samples: int,
   mu, sigma = model.apply(params, xk, xyk, yawk, vk, method=ILVM.prior)
   sigma = sigma * float(model.model_config.sample_temperature)
   noise_shape = valid.shape + mu.shape[-1:]          # the caller's slots: bucket-invariant
+  rho = float(model.model_config.get("sample_correlation", 0.0))
+  root = (noise_sqrt_covariance(xyk, vk, rho, float(model.model_config.sample_correlation_m))
+          if rho > 0 else None)
 
   def decode_one(key):
     eps = _take(jax.random.normal(key, noise_shape, mu.dtype), slots, -2)
+    if root is not None:
+      eps = correlate_noise(eps, root)
     z = mu + sigma * eps
     return model.apply(params, xk, z, xyk, yawk, vk, method=ILVM.decode)
 
