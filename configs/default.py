@@ -137,9 +137,10 @@ def get_config() -> ml_collections.ConfigDict:
   m.det_flip_tta = False       # inference: detect on the scene and its mirror image, mean outputs
   m.max_detections = 64
   m.sample_temperature = 1.0   # inference: prior samples mu + tau sigma eps (1: the prior itself)
-  m.sample_correlation = 0.0   # inference: rho of the actors' noise correlation by distance
-                               # (model/sampling.py; 0: independent, the paper; marginals kept)
-  m.sample_correlation_m = 20.0  # ... its length scale l (m)
+  m.sample_correlation = 0.95  # inference: rho of the actors' noise correlation by distance
+                               # (model/sampling.py; 0: independent, the paper; each actor's
+                               # marginal is kept; docs/results.md, "Sample consistency")
+  m.sample_correlation_m = 30.0  # ... its length scale l (m)
   m.sample_chunk = 0           # S decoded in chunks of this many samples; 0: auto (ilvm.auto_chunk)
   # Forecasting heads on cached actor features (ilvm_jax/heads: ablations M1-M5, baselines).
   h = m.heads = ml_collections.ConfigDict()

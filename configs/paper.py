@@ -56,4 +56,5 @@ def get_config() -> ml_collections.ConfigDict:
   t.beta_warmup_steps = 40_000
   t.prior_min_weight = 0.0     # the paper trains the prior by the KL alone
   c.model.heads.prior_min_weight = 0.0   # ... and so do its heads (M0-M5)
+  c.model.sample_correlation = 0.0       # the paper draws every actor's latent independently
   return c
