@@ -248,14 +248,22 @@ def test_noise_root_squares_to_the_kernel_with_unit_marginals_and_identity_paddi
 
 def test_correlated_samples_keep_the_sampler_properties():
   """rho > 0: bucketing, chunks and the slot order of padding leave the samples as they are,
-  a permutation of the actors permutes them; rho = 0 is bitwise the independent sampler."""
-  np.testing.assert_array_equal(_sample(4, model=_corr_model(0.0)), _sample(4))
+  a permutation of the actors permutes them; rho = 0 is the independent sampler, z_s = mu +
+  sigma eps_s with eps_s drawn from sample_keys(rng)[s] (the default: rho > 0)."""
+  independent = _sample(3, model=_corr_model(0.0))
+  x, xy, yaw, v = SCENE
+  mu, sigma = MODEL.apply(VARS, x, xy, yaw, v, method=ilvm.ILVM.prior)
+  for s, key in enumerate(sampling.sample_keys(RNG, 3)):
+    z = mu + sigma * jax.random.normal(key, mu.shape, mu.dtype)
+    want = np.asarray(MODEL.apply(VARS, x, z, xy, yaw, v, method=ilvm.ILVM.decode))
+    np.testing.assert_allclose(independent[s][VALID], want[VALID], rtol=1e-5, atol=1e-4)
+  assert np.abs(independent - _sample(3))[:, VALID].max() > 1e-3   # the default correlates
   m = _corr_model(0.7)
   full, bucketed = _sample(5, 0, bucket=0, model=m), _sample(5, 0, bucket=8, model=m)
   np.testing.assert_allclose(bucketed, full, rtol=1e-5, atol=1e-4)
   np.testing.assert_allclose(_sample(5, 2, model=m), bucketed, rtol=1e-5, atol=1e-4)
   assert np.isfinite(full).all() and np.all(full[:, ~VALID] == 0)
-  assert np.abs(full - _sample(5))[:, VALID].max() > 1e-3          # the noise did change
+  assert np.abs(full - _sample(5, model=_corr_model(0.0)))[:, VALID].max() > 1e-3
 
 
 def test_correlated_noise_is_permutation_equivariant():
