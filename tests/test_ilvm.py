@@ -193,8 +193,12 @@ def test_sampler_chunked_vmapped_and_looped_agree():
   np.testing.assert_allclose(np.asarray(chunked), np.asarray(whole), rtol=1e-5, atol=1e-4)
   mu, sigma = jax.jit(lambda: MODEL.apply(VARS, X, XY, YAW, V, method=ilvm.ILVM.prior))()
   decode = jax.jit(lambda z: MODEL.apply(VARS, X, z, XY, YAW, V, method=ilvm.ILVM.decode))
+  m = MODEL.model_config      # the actors' noise correlated as `sampling` defines it
+  rho, ell = float(m.sample_correlation), float(m.sample_correlation_m)
+  root = sampling.noise_sqrt_covariance(XY, V, rho, ell)
   for k, key in enumerate(sampling.sample_keys(RNG, s)):       # one sample at a time
-    z = latent.sample_diag_gaussian(key, mu, sigma)
+    eps = jax.random.normal(key, mu.shape, mu.dtype)
+    z = mu + sigma * (sampling.correlate_noise(eps, root) if rho > 0 else eps)
     y = decode(z)
     np.testing.assert_allclose(np.asarray(whole[k]), np.asarray(y), rtol=1e-5, atol=1e-4)
   # Deterministic: same inputs and key -> bitwise the same samples.
