@@ -247,9 +247,9 @@ def test_noise_root_squares_to_the_kernel_with_unit_marginals_and_identity_paddi
 
 
 def test_correlated_samples_keep_the_sampler_properties():
-  """rho > 0: bucketing, chunks and the slot order of padding leave the samples as they are,
-  a permutation of the actors permutes them; rho = 0 is the independent sampler, z_s = mu +
-  sigma eps_s with eps_s drawn from sample_keys(rng)[s] (the default: rho > 0)."""
+  """rho = 0 is the independent sampler, z_s = mu + sigma eps_s with eps_s drawn from
+  sample_keys(rng)[s] (the default, rho > 0, differs); rho > 0: bucketing and chunks leave
+  the samples as they are, padded actors stay 0 (permutation: the next test)."""
   independent = _sample(3, model=_corr_model(0.0))
   x, xy, yaw, v = SCENE
   mu, sigma = MODEL.apply(VARS, x, xy, yaw, v, method=ilvm.ILVM.prior)

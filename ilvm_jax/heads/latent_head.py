@@ -132,15 +132,16 @@ class LatentHead(HeadBase):
     post_mu, post_sigma = self.encoder(x, target, mask, xy_m, yaw_rad, valid)
     z = latent.sample_diag_gaussian(self.make_rng("sample"), post_mu, post_sigma)
     out = self.decoder(x, masked(z, valid), xy_m, yaw_rad, valid)
-    extra = {}
+    extra, pmin_term = {}, 0.0
     if self.prior_min_weight > 0:
       extra["prior_min"] = self.prior_min(x, xy_m, yaw_rad, valid, prior_mu, prior_sigma,
                                           target, mask)
+      pmin_term = self.prior_min_weight * extra["prior_min"]
     if not self.explicit:
       loss, terms = losses.forecast_loss(out, target, mask, valid, prior_mu, prior_sigma,
                                          post_mu, post_sigma, beta=beta,
                                          huber_delta=float(self.hc.huber_delta))
-      loss = loss + self.prior_min_weight * extra.get("prior_min", 0.0)
+      loss = loss + pmin_term
       return loss, base_metrics(loss, terms["huber"], terms["kl"], valid, huber=terms["huber"],
                                 **extra)
     mu, sigma, rho = out
@@ -149,7 +150,7 @@ class LatentHead(HeadBase):
     kl_actor = losses.gaussian_kl(jnp.where(v, post_mu, 0.0), jnp.where(v, post_sigma, 1.0),
                                   jnp.where(v, prior_mu, 0.0), jnp.where(v, prior_sigma, 1.0))
     kl = actor_mean(kl_actor, valid)
-    loss = nll + beta * kl + self.prior_min_weight * extra.get("prior_min", 0.0)
+    loss = nll + beta * kl + pmin_term
     return loss, base_metrics(loss, nll, kl, valid, nll=nll, **extra)
 
   @property
