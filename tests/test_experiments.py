@@ -57,6 +57,17 @@ def test_bad_config_key_named(tiny_config):
     ex.validate_experiments_config(c)
 
 
+def test_bad_sampler_key_named_before_any_stage(tiny_config, tmp_path):
+  """The heads sample with model.sample_correlation: a bad value stops the runner with the
+  key named before any stage writes to the workdir."""
+  c = tiny_config.copy_and_resolve_references()
+  c.model.sample_correlation = 1.5
+  workdir = str(tmp_path / "w")
+  with pytest.raises(ValueError, match="model.sample_correlation"):
+    ex.run_experiments(c, workdir, suite="table1")
+  assert not os.path.exists(workdir)
+
+
 def test_all_suite_writes_tables(run_all):
   config, workdir, summary = run_all
   res = os.path.join(workdir, "results")

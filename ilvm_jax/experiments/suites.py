@@ -90,6 +90,8 @@ def validate_experiments_config(config) -> None:
                      f"{e.head_learning_rate}")
   if not all(float(b) >= 0 for b in e.betas):
     raise ValueError(f"config key 'experiments.betas' must be >= 0, got {e.betas}")
+  from ilvm_jax import eval_lib   # the e2e stage's eval.* keys and the sampler's model.* keys,
+  eval_lib.validate_eval_config(config)   # which the latent heads sample with too
 
 
 def validate_planning_config(config) -> None:

@@ -24,7 +24,10 @@ decoded in parallel: z carries a leading S axis that broadcasts through the deco
 (equivalent to vmapping the decoder over S with shared actor features and poses, and the
 Z-independent terms (W_x x, the SIM's pose term) are computed once, as in
 `ilvm.sample_scenes`). M1 then draws every waypoint from its own Gaussian (ancestral).
-Noise leaves: 'z' (S, B, N, latent_dim) and, for M1, 'waypoints' (S, B, N, T, 2).
+Noise leaves: 'z' (S, B, N, latent_dim) and, for M1, 'waypoints' (S, B, N, T, 2). With
+`model.sample_correlation` rho > 0 the actors' 'z' noise is correlated by distance exactly
+as in the full model's sampler (`model/sampling.py`), before the chunks; M1's waypoint noise
+stays independent (it is its explicit output distribution).
 
 S is decoded in chunks of `model.sample_chunk` samples (0: cache-sized edge tensors),
 sequentially over chunks, with the full model's `sampling.map_chunks` (`sample_with_noise`).
@@ -203,6 +206,11 @@ class LatentHead(HeadBase):
     """
     x, xy_m, yaw_rad, valid = sanitize_inputs(x, xy_m, yaw_rad, valid)
     mu, sigma = self.prior(x, xy_m, yaw_rad, valid)
+    rho = float(self.model_config.get("sample_correlation", 0.0))
+    if rho > 0:   # the full model's correlated actor noise (`sampling.noise_sqrt_covariance`)
+      root = sampling.noise_sqrt_covariance(xy_m, valid, rho,
+                                            float(self.model_config.sample_correlation_m))
+      noise = dict(noise, z=sampling.correlate_noise(noise["z"], root))
     ctx = (x, mu, sigma, xy_m, yaw_rad, valid)
     chunk = self.sample_chunk(noise["z"].shape[0], valid.shape)
     decoder = functools.partial(self.decoder.clone(parent=None).apply, self.decoder.variables)
