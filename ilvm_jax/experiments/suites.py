@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import math
 
+from ilvm_jax import eval_lib
+
 SUITES = ("table1", "ablations", "beta", "planning", "all")
 E2E_RUN = "ilvm_e2e"
 MODES = ("detections", "gt_boxes")
@@ -90,8 +92,9 @@ def validate_experiments_config(config) -> None:
                      f"{e.head_learning_rate}")
   if not all(float(b) >= 0 for b in e.betas):
     raise ValueError(f"config key 'experiments.betas' must be >= 0, got {e.betas}")
-  from ilvm_jax import eval_lib   # the e2e stage's eval.* keys and the sampler's model.* keys,
-  eval_lib.validate_eval_config(config)   # which the latent heads sample with too
+  # The e2e stage's eval.* keys and the sampler's model.* keys (the latent heads sample with
+  # model.sample_correlation too).
+  eval_lib.validate_eval_config(config)
 
 
 def validate_planning_config(config) -> None:
