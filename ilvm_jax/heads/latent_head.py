@@ -206,10 +206,8 @@ class LatentHead(HeadBase):
     """
     x, xy_m, yaw_rad, valid = sanitize_inputs(x, xy_m, yaw_rad, valid)
     mu, sigma = self.prior(x, xy_m, yaw_rad, valid)
-    rho = float(self.model_config.get("sample_correlation", 0.0))
-    if rho > 0:   # the full model's correlated actor noise (`sampling.noise_sqrt_covariance`)
-      root = sampling.noise_sqrt_covariance(xy_m, valid, rho,
-                                            float(self.model_config.sample_correlation_m))
+    root = sampling.config_noise_root(self.model_config, xy_m, valid)   # the full model's
+    if root is not None:                                                 # correlated actors
       noise = dict(noise, z=sampling.correlate_noise(noise["z"], root))
     ctx = (x, mu, sigma, xy_m, yaw_rad, valid)
     chunk = self.sample_chunk(noise["z"].shape[0], valid.shape)

@@ -128,6 +128,15 @@ def noise_sqrt_covariance(xy_m, valid, rho: float, length_m: float):
   return jnp.where(pair, root, eye)
 
 
+def config_noise_root(model_config, xy_m, valid):
+  """`noise_sqrt_covariance` at the model config's `sample_correlation` rho and
+  `sample_correlation_m` l, or None when rho = 0 (independent actors, nothing to apply)."""
+  rho = float(model_config.get("sample_correlation", 0.0))
+  if rho <= 0:
+    return None
+  return noise_sqrt_covariance(xy_m, valid, rho, float(model_config.sample_correlation_m))
+
+
 def correlate_noise(eps, root):
   """eps (..., N, L) independent N(0, 1) -> root @ eps (root (..., N, N) from
   `noise_sqrt_covariance`): each latent dimension correlated across actors."""
@@ -197,9 +206,7 @@ def _sample(model, params, x, xy_m, yaw_rad, valid, perm, rng, num_samples: int,
   mu, sigma = model.apply(params, xk, xyk, yawk, vk, method=ILVM.prior)
   sigma = sigma * float(model.model_config.sample_temperature)
   noise_shape = valid.shape + mu.shape[-1:]          # the caller's slots: bucket-invariant
-  rho = float(model.model_config.get("sample_correlation", 0.0))
-  root = (noise_sqrt_covariance(xyk, vk, rho, float(model.model_config.sample_correlation_m))
-          if rho > 0 else None)
+  root = config_noise_root(model.model_config, xyk, vk)
 
   def decode_one(key):
     eps = _take(jax.random.normal(key, noise_shape, mu.dtype), slots, -2)
